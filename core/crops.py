@@ -1,0 +1,306 @@
+"""Square image crops of one object instance in several linked views, with GT in crop coordinates.
+
+A crop is a square region of the full image around the projected object
+(side = ``pad`` x the longer side of the projected model's bounding box,
+like SurfEmb), resampled to ``res x res``. Pixel centres are at integer
+coordinates in both images, so a full-image pixel ``u`` maps to
+``u_crop = s * (u + 0.5 - x0) - 0.5`` with ``s = res / side`` and the crop's
+top-left edge at ``x0``; ``K_crop = A @ K`` with that affine map ``A``.
+
+The GT object-coordinate image and the full (amodal) mask come from exact ray
+casting of the mesh through every crop pixel centre (no 8-bit colour coding);
+the visible mask is the dataset's ``mask_visib`` resampled (nearest) and
+limited to the full mask.
+
+Typical use::
+
+    from core.bop import BopDataset
+    from core.crops import gt_crop_set
+    ds = BopDataset("sample_scenes")
+    crops = gt_crop_set(ds, scene_id=1)          # first 4-view group, first instance
+    crops.views[0].K_crop, crops.world_T_obj      # (3, 3), (4, 4) mm
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+
+from core.bop import BopDataset, Scene
+from core.errors import DataError
+from core.groups import LinkedInstance, ViewGroup, linked_instances, scene_groups
+
+
+@dataclass
+class CropView:
+    """One view of a linked instance, cropped to ``res x res``.
+
+    Attributes:
+        scene_id, im_id, gt_id, obj_id: where it comes from.
+        rgb: (r, r, 3) uint8 crop.
+        K_crop: (3, 3) intrinsics of the crop.
+        cam_T_world: (4, 4) camera extrinsics (``world_T_cam`` is its inverse).
+        box: (x0, y0, side) crop square in full-image edge coordinates, pixels.
+        image_size: (width, height) of the full image.
+        K: (3, 3) intrinsics of the full image.
+        cam_T_obj: (4, 4) GT pose of the object in this camera, mm (None without GT).
+        mask_full: (r, r) bool GT amodal mask (None without GT).
+        mask_visib: (r, r) bool GT visible mask (None without GT).
+        obj_coords: (r, r, 3) float32 GT object coordinates of the first surface hit, mm;
+            0 outside ``mask_full`` (None without GT).
+        depth: (r, r) float32 dataset depth in mm, nearest-resampled (None if absent).
+    """
+
+    scene_id: int
+    im_id: int
+    gt_id: int
+    obj_id: int
+    rgb: np.ndarray
+    K_crop: np.ndarray
+    cam_T_world: np.ndarray
+    box: tuple[float, float, float]
+    image_size: tuple[int, int]
+    K: np.ndarray
+    cam_T_obj: np.ndarray | None = None
+    mask_full: np.ndarray | None = None
+    mask_visib: np.ndarray | None = None
+    obj_coords: np.ndarray | None = None
+    depth: np.ndarray | None = None
+
+    @property
+    def res(self) -> int:
+        return self.rgb.shape[0]
+
+    @property
+    def world_T_cam(self) -> np.ndarray:
+        return np.linalg.inv(self.cam_T_world)
+
+
+@dataclass
+class CropSet:
+    """Linked crops of one object instance in 1 to V views.
+
+    Attributes:
+        obj_id: object id; ``gt_id``: GT index linking the views.
+        views: the crops, in the group's view order.
+        world_T_obj: (4, 4) GT pose in the world frame, mm (None without GT).
+    """
+
+    scene_id: int
+    group_id: int
+    gt_id: int
+    obj_id: int
+    views: list[CropView]
+    world_T_obj: np.ndarray | None = None
+
+    @property
+    def res(self) -> int:
+        return self.views[0].res
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+
+def crop_box(points_2d: np.ndarray, pad: float = 1.2) -> tuple[float, float, float]:
+    """Square crop ``(x0, y0, side)`` in edge coordinates around 2D points (N, 2), pixels."""
+    lo, hi = points_2d.min(axis=0) - 0.5, points_2d.max(axis=0) + 0.5
+    centre = (lo + hi) / 2
+    side = float(max(hi - lo) * pad)
+    return float(centre[0] - side / 2), float(centre[1] - side / 2), side
+
+
+def crop_affine(box: tuple[float, float, float], res: int) -> np.ndarray:
+    """(3, 3) map from full-image pixel coordinates to crop pixel coordinates."""
+    x0, y0, side = box
+    s = res / side
+    return np.array([[s, 0, s * (0.5 - x0) - 0.5], [0, s, s * (0.5 - y0) - 0.5], [0, 0, 1.0]])
+
+
+def _warp(img: np.ndarray, A: np.ndarray, res: int, nearest: bool) -> np.ndarray:
+    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.warpAffine(
+        img, A[:2], (res, res), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
+
+
+def ray_cast_coords(
+    mesh: trimesh.Trimesh, cam_T_obj: np.ndarray, K: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact object coordinates of the first surface hit through every pixel centre.
+
+    Args:
+        mesh: object mesh, mm.
+        cam_T_obj: (4, 4) pose.
+        K: (3, 3) intrinsics of the image.
+        width, height: image size.
+
+    Returns:
+        mask (H, W) bool and coords (H, W, 3) float32 object-frame mm (0 where no hit).
+    """
+    obj_T_cam = np.linalg.inv(cam_T_obj)
+    ys, xs = np.mgrid[0:height, 0:width]
+    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1).astype(np.float64)
+    dirs_cam = pix @ np.linalg.inv(K).T
+    dirs = dirs_cam @ obj_T_cam[:3, :3].T
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = np.broadcast_to(obj_T_cam[:3, 3], dirs.shape)
+    locs, ray_idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    mask = np.zeros(width * height, dtype=bool)
+    coords = np.zeros((width * height, 3), dtype=np.float32)
+    mask[ray_idx] = True
+    coords[ray_idx] = locs
+    return mask.reshape(height, width), coords.reshape(height, width, 3)
+
+
+def make_crop_view(
+    scene: Scene,
+    im_id: int,
+    gt_id: int,
+    res: int = 224,
+    pad: float = 1.2,
+    box: tuple[float, float, float] | None = None,
+    with_gt: bool = True,
+) -> CropView:
+    """Crop one view around one GT instance (or around ``box`` if given).
+
+    Args:
+        scene: the scene.
+        im_id, gt_id: image and GT index.
+        res: crop resolution, pixels.
+        pad: crop side / longer side of the projected model's bounding box.
+        box: explicit crop square (x0, y0, side); default from the GT projection.
+        with_gt: also compute GT masks and object coordinates in the crop.
+    """
+    cam = scene.camera(im_id)
+    if cam.cam_T_world is None:
+        raise DataError(
+            f"{scene.path / 'scene_camera.json'}: image {im_id} has no cam_R_w2c/cam_t_w2c; "
+            "multi-view crops need camera extrinsics"
+        )
+    gts = scene.gt(im_id)
+    if not 0 <= gt_id < len(gts):
+        raise DataError(
+            f"{scene.path / 'scene_gt.json'}: image {im_id} has {len(gts)} instances, "
+            f"no GT index {gt_id}"
+        )
+    inst = gts[gt_id]
+    mesh = scene.dataset.mesh(inst.obj_id)
+    if box is None:
+        hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
+        pts = hull @ inst.cam_T_obj[:3, :3].T + inst.cam_T_obj[:3, 3]
+        if np.any(pts[:, 2] <= 1e-6):
+            raise DataError(f"scene {scene.scene_id} image {im_id} GT {gt_id}: object behind camera")
+        uv = (pts @ cam.K.T)[:, :2] / pts[:, 2:3]
+        box = crop_box(uv, pad)
+    A = crop_affine(box, res)
+    K_crop = A @ cam.K
+    rgb_full = scene.rgb(im_id)
+    view = CropView(
+        scene_id=scene.scene_id,
+        im_id=im_id,
+        gt_id=gt_id,
+        obj_id=inst.obj_id,
+        rgb=_warp(rgb_full, A, res, nearest=False),
+        K_crop=K_crop,
+        cam_T_world=cam.cam_T_world,
+        box=box,
+        image_size=(rgb_full.shape[1], rgb_full.shape[0]),
+        K=cam.K,
+    )
+    if (scene.path / "depth").is_dir():
+        view.depth = _warp(scene.depth(im_id), A, res, nearest=True)
+    if with_gt:
+        view.cam_T_obj = inst.cam_T_obj
+        view.mask_full, view.obj_coords = ray_cast_coords(mesh, inst.cam_T_obj, K_crop, res, res)
+        visib = _warp(scene.mask_visib(im_id, gt_id).astype(np.uint8), A, res, nearest=True) > 0
+        view.mask_visib = visib & view.mask_full
+    return view
+
+
+def make_crop_set(
+    dataset: BopDataset,
+    instance: LinkedInstance,
+    res: int = 224,
+    pad: float = 1.2,
+    with_gt: bool = True,
+) -> CropSet:
+    """Linked crops of one instance in every view of its group where it is visible."""
+    scene = dataset.scene(instance.scene_id)
+    views = [
+        make_crop_view(scene, im_id, instance.gt_id, res=res, pad=pad, with_gt=with_gt)
+        for im_id in instance.im_ids
+    ]
+    world_T_obj = None
+    if with_gt:
+        world_T_obj = views[0].world_T_cam @ views[0].cam_T_obj
+    return CropSet(
+        scene_id=instance.scene_id,
+        group_id=instance.group_id,
+        gt_id=instance.gt_id,
+        obj_id=instance.obj_id,
+        views=views,
+        world_T_obj=world_T_obj,
+    )
+
+
+def select_instance(
+    dataset: BopDataset,
+    scene_id: int,
+    group: int | None = None,
+    obj_id: int | None = None,
+    instance: int | None = None,
+    n_views: int = 4,
+    min_views: int = 2,
+) -> tuple[ViewGroup, LinkedInstance]:
+    """Pick a group and a linked instance of a scene.
+
+    Defaults: the first group with ``n_views`` views and, in it, the first instance
+    seen in at least ``min_views`` views. ``obj_id`` picks the first instance of that
+    object; ``instance`` picks by GT index.
+    """
+    groups = scene_groups(dataset, scene_id, n_views=n_views)
+    if group is None:
+        full = [g for g in groups if len(g.im_ids) == n_views]
+        chosen = (full or groups)[0]
+    else:
+        if not 0 <= group < len(groups):
+            raise DataError(
+                f"scene {int(scene_id):06d} has {len(groups)} groups of up to {n_views} views; "
+                f"no group {group}"
+            )
+        chosen = groups[group]
+    insts = linked_instances(dataset, chosen)
+    if instance is not None:
+        picked = [i for i in insts if i.gt_id == instance]
+        what = f"GT index {instance}"
+    elif obj_id is not None:
+        dataset.object(obj_id)
+        picked = [i for i in insts if i.obj_id == obj_id]
+        what = f"object {obj_id}"
+    else:
+        picked = [i for i in insts if len(i.im_ids) >= min_views] or insts
+        what = "any instance"
+    if not picked:
+        listed = ", ".join(f"GT {i.gt_id} (obj {i.obj_id}, {len(i.im_ids)} views)" for i in insts)
+        raise DataError(
+            f"scene {int(scene_id):06d} group {chosen.group_id} has no visible {what} "
+            f"(it has: {listed or 'none'})"
+        )
+    return chosen, picked[0]
+
+
+def gt_crop_set(
+    dataset: BopDataset,
+    scene_id: int,
+    group: int | None = None,
+    obj_id: int | None = None,
+    instance: int | None = None,
+    res: int = 224,
+    n_views: int = 4,
+) -> CropSet:
+    """The linked multi-view GT crop set for one instance of a scene (see ``select_instance``)."""
+    _, inst = select_instance(dataset, scene_id, group, obj_id, instance, n_views)
+    return make_crop_set(dataset, inst, res=res)

@@ -1,0 +1,7 @@
+"""Errors raised for bad user input (one clear line, never a deep traceback)."""
+
+from __future__ import annotations
+
+
+class DataError(ValueError):
+    """Bad or missing input data: the message names the path, the field and what was expected."""

@@ -1,0 +1,5 @@
+import sys
+
+from episurf_viz.cli import main
+
+sys.exit(main())

@@ -1,0 +1,23 @@
+"""Shared fixtures: the shipped sample scenes."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from core.bop import BopDataset  # noqa: E402
+from episurf_viz.paths import sample_scenes_path  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def sample_dataset() -> BopDataset:
+    return BopDataset(sample_scenes_path())
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _isolated_cache(tmp_path_factory):
+    """Keep derived-data caches of the test run out of the user's home."""
+    os.environ["EPISURF_CACHE"] = str(tmp_path_factory.mktemp("cache"))
