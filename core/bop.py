@@ -52,7 +52,9 @@ def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise DataError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}")
+        raise DataError(
+            f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}"
+        ) from None
 
 
 def _field(entry: dict, key: str, path: Path, where: str, n: int | None = None) -> Any:
@@ -64,7 +66,9 @@ def _field(entry: dict, key: str, path: Path, where: str, n: int | None = None) 
         try:
             arr = np.asarray(value, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
-            raise DataError(f"{path}: {where} field '{key}' must be {n} numbers, got {value!r}")
+            raise DataError(
+                f"{path}: {where} field '{key}' must be {n} numbers, got {value!r}"
+            ) from None
         if arr.size != n or not np.all(np.isfinite(arr)):
             raise DataError(
                 f"{path}: {where} field '{key}' must be {n} finite numbers, got {arr.size}"
@@ -299,7 +303,9 @@ class BopDataset:
     def __init__(self, root: str | Path, split: str | None = None, models: str | None = None):
         self.root = Path(root)
         if not self.root.is_dir():
-            raise DataError(f"dataset folder {self.root} does not exist ({_listing(self.root.parent)})")
+            raise DataError(
+                f"dataset folder {self.root} does not exist ({_listing(self.root.parent)})"
+            )
         self.models_path = self._resolve(models, MODELS_DIRS, "models")
         self.split_path = self._resolve(split, SPLIT_DIRS, "split")
         self._scenes: dict[int, Scene] = {}
@@ -329,7 +335,7 @@ class BopDataset:
             try:
                 obj_id = int(key)
             except ValueError:
-                raise DataError(f"{path}: object key {key!r} is not an integer id")
+                raise DataError(f"{path}: object key {key!r} is not an integer id") from None
             where = f"object {obj_id}"
             diameter = float(_field(e, "diameter", path, where, 1)[0])
             bmin = np.array([float(e.get(f"min_{a}", 0.0)) for a in "xyz"])
@@ -395,7 +401,7 @@ class BopDataset:
         try:
             sid = int(scene_id)
         except ValueError:
-            raise DataError(f"scene id must be a number like 000001, got {scene_id!r}")
+            raise DataError(f"scene id must be a number like 000001, got {scene_id!r}") from None
         if sid not in self._scenes:
             path = self.split_path / f"{sid:06d}"
             if not path.is_dir():
@@ -427,7 +433,7 @@ def _load_mesh(path: Path) -> trimesh.Trimesh:
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
     except Exception as e:  # trimesh raises many kinds of errors for broken files
-        raise DataError(f"unreadable mesh {path}: {e}")
+        raise DataError(f"unreadable mesh {path}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise DataError(f"{path}: expected a triangle mesh")
     return mesh

@@ -192,7 +192,9 @@ def make_crop_view(
         hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
         pts = hull @ inst.cam_T_obj[:3, :3].T + inst.cam_T_obj[:3, 3]
         if np.any(pts[:, 2] <= 1e-6):
-            raise DataError(f"scene {scene.scene_id} image {im_id} GT {gt_id}: object behind camera")
+            raise DataError(
+                f"scene {scene.scene_id} image {im_id} GT {gt_id}: object behind camera"
+            )
         uv = (pts @ cam.K.T)[:, :2] / pts[:, 2:3]
         box = crop_box(uv, pad)
     A = crop_affine(box, res)

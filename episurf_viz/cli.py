@@ -66,15 +66,19 @@ def cmd_info(args: argparse.Namespace) -> int:
             sym.append(f"{len(o.symmetries_discrete)} discrete")
         if o.symmetries_continuous:
             sym.append(f"{len(o.symmetries_continuous)} continuous")
-        print(f"  obj {o.obj_id:3d}  diameter {o.diameter:7.1f} mm  symmetries: "
-              f"{', '.join(sym) or 'none'}")
+        print(
+            f"  obj {o.obj_id:3d}  diameter {o.diameter:7.1f} mm  symmetries: "
+            f"{', '.join(sym) or 'none'}"
+        )
     print(f"{len(ds.scene_ids)} scenes: {', '.join(f'{s:06d}' for s in ds.scene_ids)}")
     scenes = [args.scene] if args.scene is not None else []
     for sid in scenes:
         for g in scene_groups(ds, sid, n_views=args.views):
             print(f"scene {int(sid):06d} group {g.group_id}: images {list(g.im_ids)}")
             for inst in linked_instances(ds, g):
-                print(f"    GT {inst.gt_id:2d}  obj {inst.obj_id:3d}  visible in {list(inst.im_ids)}")
+                print(
+                    f"    GT {inst.gt_id:2d}  obj {inst.obj_id:3d}  visible in {list(inst.im_ids)}"
+                )
     return 0
 
 

@@ -32,8 +32,9 @@ def test_sample_scenes_round_trip(sample_dataset):
     im = scene.image_ids[0]
     cam = scene.camera(im)
     assert cam.K.shape == (3, 3) and cam.cam_T_world.shape == (4, 4)
-    np.testing.assert_allclose(cam.cam_T_world[:3, :3] @ cam.cam_T_world[:3, :3].T, np.eye(3),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        cam.cam_T_world[:3, :3] @ cam.cam_T_world[:3, :3].T, np.eye(3), atol=1e-6
+    )
     rgb, depth = scene.rgb(im), scene.depth(im)
     assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
     assert depth.shape == rgb.shape[:2] and depth.dtype == np.float32

@@ -1,0 +1,466 @@
+"""The EpiSurfEmb estimator: all stages in order, reporting to a trace.
+
+Typical use::
+
+    from core.bop import BopDataset
+    from core.crops import gt_crop_set
+    from core.estimate import estimate_pose
+    from core.models.oracle import OracleModel
+    from core.trace import MemoryTrace
+
+    ds = BopDataset("sample_scenes")
+    crops = gt_crop_set(ds, scene_id=1)
+    trace = MemoryTrace()
+    run = estimate_pose(crops, OracleModel(ds), ds, trace=trace)
+    run.result.world_T_obj, run.result.errors       # (4, 4) mm; errors against GT
+    run.draw(view=0, pix=(112, 120))                  # live probe of any pixel (a trace Draw)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from core.bop import BopDataset
+from core.config import EstimatorConfig
+from core.crops import CropSet
+from core.geometry import transform_points
+from core.metrics import mspd, mssd, rt_errors
+from core.models.base import CorrespondenceModel
+from core.problem import Problem, prepare_problem
+from core.refine import refine_pose
+from core.sampling import DrawBatch, Uniforms, draw_batch, line_segments, sample_u1
+from core.scoring import combine_scores, score_maps, score_poses
+from core.surface import SurfaceSamples, sample_surface
+from core.symmetry import symmetric_point_distance, symmetry_transforms
+from core.trace import (
+    Correspondences,
+    Draw,
+    EpipolarLine,
+    Hypotheses,
+    Inputs,
+    Masks,
+    MaskSamples,
+    NullTrace,
+    Refinement,
+    Result,
+    Trace,
+    Triplets,
+)
+from core.triplets import best_triplets
+
+Progress = Callable[[str], None]
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().numpy()
+
+
+@dataclass
+class GroundTruth:
+    """GT used for diagnostics only (never by the estimator itself).
+
+    Attributes:
+        world_T_obj: (4, 4); ``syms``: (S, 4, 4) symmetry transforms, identity first.
+        coords: (V, r*r, 3) GT object coordinates per crop pixel; ``has``: (V, r*r) bool.
+        eval_points: (P, 3) model points for pose errors (a subset of the mesh vertices).
+    """
+
+    world_T_obj: torch.Tensor
+    syms: torch.Tensor
+    coords: torch.Tensor
+    has: torch.Tensor
+    eval_points: torch.Tensor
+
+    @staticmethod
+    def from_crops(crops: CropSet, syms: np.ndarray, vertices: np.ndarray, device) -> GroundTruth:
+        v0 = crops.views[0]
+        if crops.world_T_obj is None or v0.obj_coords is None:
+            return None
+        r = crops.res
+        coords = np.stack([v.obj_coords.reshape(r * r, 3) for v in crops.views])
+        has = np.stack([v.mask_full.reshape(r * r) for v in crops.views])
+        step = max(1, len(vertices) // 400)
+        return GroundTruth(
+            world_T_obj=torch.tensor(crops.world_T_obj, dtype=torch.float64, device=device),
+            syms=torch.tensor(syms, dtype=torch.float64, device=device),
+            coords=torch.tensor(coords, device=device),
+            has=torch.tensor(has, device=device),
+            eval_points=torch.tensor(vertices[::step], dtype=torch.float64, device=device),
+        )
+
+    def pose_err(self, world_T_obj: torch.Tensor, chunk: int = 100) -> np.ndarray:
+        """MSSD (mm) of poses (H, 4, 4) on the subset of model points."""
+        errs = [
+            mssd(T, self.world_T_obj, self.eval_points, self.syms)[0]
+            for T in world_T_obj.split(chunk)
+        ]
+        return _np(torch.cat(errs))
+
+
+@dataclass
+class Run:
+    """The outcome of one estimate: the result, the trace, and what a probe needs."""
+
+    result: Result
+    trace: Trace
+    problem: Problem
+    config: EstimatorConfig
+    surface: SurfaceSamples
+    gt: GroundTruth | None
+    u1_view: torch.Tensor | None = None
+    u1_pix: torch.Tensor | None = None
+    uniforms: Uniforms | None = None
+    extras: dict = field(default_factory=dict)
+
+    def draw(
+        self,
+        view: int | None = None,
+        pix: tuple[int, int] | None = None,
+        index: int | None = None,
+        seed: int = 0,
+    ) -> Draw:
+        """Recompute one draw's full distributions on demand (cheap).
+
+        Either ``index`` (a draw of the run: identical to the run's samples) or a pixel
+        ``(x, y)`` of ``view`` (a live probe, with uniforms from ``seed``).
+        """
+        C, K = self.config.n_c_per_u1, self.config.n_u2_per_c
+        dev = self.problem.device
+        if index is not None:
+            if self.u1_view is None:
+                raise ValueError("this run has no multi-view draws")
+            v = self.u1_view[index : index + 1]
+            p = self.u1_pix[index : index + 1]
+            u_c, u_u2 = self.uniforms.c[index : index + 1], self.uniforms.u2[index : index + 1]
+        else:
+            if view is None or pix is None:
+                raise ValueError("give a draw index, or a view and a pixel")
+            if not (
+                0 <= view < self.problem.V
+                and 0 <= pix[0] < self.problem.r
+                and 0 <= pix[1] < self.problem.r
+            ):
+                raise ValueError(f"pixel {pix} of view {view} is outside the crops")
+            v = torch.tensor([view], device=dev)
+            p = torch.tensor([list(pix)], device=dev)
+            g = torch.Generator().manual_seed(seed)
+            un = Uniforms.draw(1, C, K, g, dev)
+            u_c, u_u2 = un.c, un.u2
+        batch = draw_batch(self.problem, v, p, u_c, u_u2, keep_full=True)
+        return _draw_artifact(self.problem, batch, 0, -1 if index is None else index, self.gt)
+
+
+@contextmanager
+def _timed(timings: dict[str, float], name: str, device: torch.device):
+    t0 = time.perf_counter()
+    yield
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _draw_artifact(
+    problem: Problem, b: DrawBatch, i: int, index: int, gt: GroundTruth | None
+) -> Draw:
+    """A trace Draw for row ``i`` of a batch computed with ``keep_full``."""
+    p_c = torch.softmax(b.c_log[i], dim=-1)
+    seg = line_segments(problem, b.view[i : i + 1], b.pix[i : i + 1])[0]  # (V, 2, 2)
+    lines = []
+    for w in range(problem.V):
+        if w == int(b.view[i]):
+            continue
+        ok = b.raster.valid[i, w]
+        lines.append(
+            EpipolarLine(
+                view=w,
+                segment=_np(seg[w]).astype(np.float32),
+                pix=_np(b.raster.uv[i, w][ok]).astype(np.float32),
+                log_p_u2=_np(b.u2_log[i, :, w][:, ok]).astype(np.float32),
+            )
+        )
+    c = problem.points[b.c_idx[i]]
+    c_err = x_err = None
+    if gt is not None:
+        flat = int(b.pix[i, 1]) * problem.r + int(b.pix[i, 0])
+        v = int(b.view[i])
+        if bool(gt.has[v, flat]):
+            true_c = gt.coords[v, flat].to(c)
+            c_err = _np(symmetric_point_distance(c, true_c.expand_as(c), gt.syms))
+            true_x = transform_points(gt.world_T_obj, true_c.double()[None])[0]
+            x_err = _np((b.x[i] - true_x).norm(dim=-1))
+    return Draw(
+        index=index,
+        view=int(b.view[i]),
+        pix=_np(b.pix[i]).astype(np.float32),
+        p_c=_np(p_c).astype(np.float32),
+        c_idx=_np(b.c_idx[i]),
+        c=_np(c),
+        lines=lines,
+        u2_view=_np(b.view2[i]),
+        u2_pix=_np(b.uv2[i]).astype(np.float32),
+        x=_np(b.x[i]).astype(np.float32),
+        ray1_origin=_np(b.o1[i]),
+        ray1_dir=_np(b.d1[i]),
+        ray2_origin=_np(b.o2[i]),
+        ray2_dir=_np(b.d2[i]),
+        c_err=c_err,
+        x_err=x_err,
+    )
+
+
+def estimate_pose(
+    crops: CropSet,
+    model: CorrespondenceModel,
+    dataset: BopDataset,
+    config: EstimatorConfig | None = None,
+    trace: Trace | None = None,
+    device: torch.device | str = "cpu",
+    progress: Progress | None = None,
+) -> Run:
+    """Estimate ``world_T_obj`` of one instance from its linked crops.
+
+    Args:
+        crops: linked crops (1 to V views); GT in them is used for diagnostics only.
+        model: correspondence model.
+        dataset: for the object's mesh and symmetries.
+        config: parameters (paper defaults).
+        trace: receives artifacts (default: :class:`NullTrace`).
+        device: torch device.
+        progress: called with the name of each stage as it starts.
+    """
+    cfg = config or EstimatorConfig()
+    trace = trace or NullTrace()
+    dev = torch.device(device)
+    say = progress or (lambda _s: None)
+    timings: dict[str, float] = {}
+    gen = torch.Generator().manual_seed(cfg.seed)
+    obj_id = crops.obj_id
+    info = dataset.object(obj_id)
+    mesh = dataset.mesh(obj_id)
+    surface = sample_surface(mesh, cfg.n_surface)
+
+    say("model")
+    with _timed(timings, "model", dev):
+        out = model.infer(crops.views, obj_id)
+        keys = model.keys(obj_id, torch.as_tensor(surface.points, device=dev))
+    with _timed(timings, "prepare", dev):
+        problem = prepare_problem(crops, out, keys, surface, info.diameter, cfg, gen, dev)
+    syms = symmetry_transforms(info)
+    gt = (
+        GroundTruth.from_crops(crops, syms, np.asarray(mesh.vertices), dev)
+        if trace.active
+        else None
+    )
+    if trace.active:
+        trace.emit(
+            Inputs(
+                obj_id=obj_id,
+                n_views=problem.V,
+                res=problem.r,
+                K_crops=_np(problem.K),
+                cam_T_world=_np(problem.cam_T_world),
+                surface_points=surface.points,
+                surface_normals=surface.normals,
+                world_T_obj_gt=crops.world_T_obj,
+                config=cfg.to_dict(),
+            )
+        )
+        trace.emit(Masks(probs=_np(torch.sigmoid(problem.mask_logits))))
+    if problem.V == 1:
+        from core.single_view import estimate_single_view
+
+        return estimate_single_view(
+            problem,
+            crops,
+            cfg,
+            trace,
+            gt,
+            surface,
+            timings,
+            gen,
+            say,
+            syms,
+            np.asarray(mesh.vertices),
+        )
+
+    # ---- stage 1: u1 from the masks
+    say("sample u1")
+    C, Kc = cfg.n_c_per_u1, cfg.n_u2_per_c
+    with _timed(timings, "sample_u1", dev):
+        u1_view, u1_pix = sample_u1(problem, cfg.n_mask_samples, gen)
+        uni = Uniforms.draw(cfg.n_mask_samples, C, Kc, gen, dev)
+    if trace.active:
+        trace.emit(MaskSamples(view=_np(u1_view), pix=_np(u1_pix)))
+
+    # ---- stages 2-3: c from p(c|u1), u2 along the epipolar lines, triangulation
+    say("sample correspondences")
+    xs, cidx, valid, view2, uv2 = [], [], [], [], []
+    with _timed(timings, "sample_c_u2", dev):
+        for s in range(0, cfg.n_mask_samples, cfg.batch_u1):
+            sl = slice(s, s + cfg.batch_u1)
+            b = draw_batch(problem, u1_view[sl], u1_pix[sl], uni.c[sl], uni.u2[sl])
+            xs.append(b.x.reshape(-1, 3))
+            cidx.append(b.c_idx[:, :, None].expand(-1, C, Kc).reshape(-1))
+            valid.append(b.valid.reshape(-1))
+            view2.append(b.view2.reshape(-1))
+            uv2.append(b.uv2.reshape(-1, 2))
+    x_all, c_idx_all, valid_all = torch.cat(xs), torch.cat(cidx), torch.cat(valid)
+    c_all = problem.points[c_idx_all]
+    run = Run(
+        result=None,
+        trace=trace,
+        problem=problem,
+        config=cfg,
+        surface=surface,
+        gt=gt,
+        u1_view=u1_view,
+        u1_pix=u1_pix,
+        uniforms=uni,
+    )
+    if trace.active:
+        for i in trace.draw_indices:
+            if 0 <= i < cfg.n_mask_samples:
+                trace.emit(run.draw(index=i))
+        x_err = None
+        if gt is not None:
+            x_obj = transform_points(torch.linalg.inv(gt.world_T_obj), x_all)
+            x_err = _np(
+                torch.cat(
+                    [
+                        symmetric_point_distance(a, b.double(), gt.syms)
+                        for a, b in zip(x_obj.split(8192), c_all.split(8192), strict=False)
+                    ]
+                )
+            )
+        trace.emit(
+            Correspondences(
+                x=_np(x_all).astype(np.float32),
+                c=_np(c_all),
+                c_idx=_np(c_idx_all),
+                draw=np.repeat(np.arange(cfg.n_mask_samples), C * Kc),
+                view2=_np(torch.cat(view2)),
+                u2_pix=_np(torch.cat(uv2)).astype(np.float32),
+                valid=_np(valid_all),
+                x_err=x_err,
+            )
+        )
+
+    # ---- stage 4: triplets and Kabsch
+    say("triplets")
+    ok = valid_all.nonzero()[:, 0]
+    if len(ok) < 3:
+        raise RuntimeError(
+            "fewer than 3 valid 3D-3D correspondences: the masks or the "
+            "epipolar geometry give nothing to triangulate"
+        )
+    with _timed(timings, "triplets_kabsch", dev):
+        tri_idx, snr, poses = best_triplets(
+            x_all[ok], c_all[ok], cfg.n_triplets, cfg.n_hypotheses, gen
+        )
+    pose_err = gt.pose_err(poses) if gt is not None else None
+    if trace.active:
+        trace.emit(
+            Triplets(
+                idx=_np(ok[tri_idx]),
+                snr=_np(snr),
+                poses=_np(poses),
+                n_drawn=cfg.n_triplets,
+                pose_err=pose_err,
+            )
+        )
+
+    # ---- stage 5: scoring
+    say("score hypotheses")
+    with _timed(timings, "score", dev):
+        maps = score_maps(problem, cfg.score_downsample, cfg.score_lse_keys, cfg.mask_floor, gen)
+        ms, cs = score_poses(problem, maps, poses, cfg.score_chunk)
+        per_view, total = combine_scores(problem, ms, cs)
+        best = int(total.argmax())
+    if trace.active:
+        trace.emit(
+            Hypotheses(
+                poses=_np(poses),
+                mask_score=_np(ms.mean(-1)),
+                corr_score=_np(cs.mean(-1)),
+                total=_np(total),
+                per_view_total=_np(per_view),
+                best=best,
+                pose_err=pose_err,
+            )
+        )
+    world_T_obj = poses[best]
+    score = float(total[best])
+
+    # ---- stage 6: refinement
+    if cfg.refine:
+        say("refine")
+        with _timed(timings, "refine", dev):
+            traj, obj = refine_pose(
+                problem, world_T_obj, cfg.refine_max_iter, cfg.refine_points, generator=gen
+            )
+        if trace.active:
+            err = gt.pose_err(torch.tensor(traj, device=dev)) if gt is not None else None
+            trace.emit(Refinement(poses=traj, objective=obj, pose_err=err))
+        world_T_obj = torch.tensor(traj[-1], dtype=torch.float64, device=dev)
+
+    run.result = _result(
+        problem, crops, world_T_obj, score, timings, "multi_view", syms, np.asarray(mesh.vertices)
+    )
+    if trace.active:
+        trace.emit(run.result)
+    return run
+
+
+def _result(
+    problem: Problem,
+    crops: CropSet,
+    world_T_obj: torch.Tensor,
+    score: float,
+    timings: dict[str, float],
+    method: str,
+    syms: np.ndarray,
+    vertices: np.ndarray,
+) -> Result:
+    cam_T_obj = problem.cam_T_world @ world_T_obj
+    errors = None
+    if crops.world_T_obj is not None:
+        errors = pose_errors(crops, _np(world_T_obj), syms, vertices)
+    return Result(
+        world_T_obj=_np(world_T_obj),
+        cam_T_obj=_np(cam_T_obj),
+        score=score,
+        timings=dict(timings),
+        method=method,
+        errors=errors,
+    )
+
+
+def pose_errors(
+    crops: CropSet, world_T_obj: np.ndarray, syms: np.ndarray, vertices: np.ndarray
+) -> dict[str, float]:
+    """Errors of a world_T_obj against the crops' GT: MSSD (mm), the worst view's MSPD (px),
+    rotation (deg) and translation (mm) against the nearest symmetric GT pose."""
+    T = torch.tensor(world_T_obj, dtype=torch.float64)[None]
+    G = torch.tensor(crops.world_T_obj, dtype=torch.float64)
+    pts = torch.tensor(vertices, dtype=torch.float64)
+    syms = torch.tensor(syms, dtype=torch.float64)
+    e, arg = mssd(T, G, pts, syms)
+    rot, trans = rt_errors(T, G, syms, arg)
+    mspds = []
+    for v in crops.views:
+        cam = torch.tensor(v.cam_T_world, dtype=torch.float64)
+        mspds.append(
+            float(mspd(cam @ T, cam @ G, torch.tensor(v.K), pts, syms, v.image_size[0])[0])
+        )
+    return {
+        "mssd_mm": float(e[0]),
+        "mspd_px": max(mspds),
+        "rot_deg": float(rot[0]),
+        "trans_mm": float(trans[0]),
+    }

@@ -1,0 +1,70 @@
+"""Symmetry-aware pose errors (BOP semantics): MSSD, MSPD, rotation and translation errors."""
+
+from __future__ import annotations
+
+import torch
+
+from core.geometry import project, rotation_angle_between, transform_points
+
+
+def _sym_poses(T_gt: torch.Tensor, syms: torch.Tensor) -> torch.Tensor:
+    """(S, 4, 4) GT poses composed with every symmetry: T_gt @ S."""
+    return T_gt.to(torch.float64) @ syms.to(T_gt.device, torch.float64)
+
+
+def mssd(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor, syms: torch.Tensor):
+    """Maximum symmetry-aware surface distance, mm.
+
+    ``min_S max_x |T_est x - T_gt S x|`` over model points x.
+
+    Args:
+        T_est: (H, 4, 4) estimates; T_gt: (4, 4) GT (same frame, e.g. world_T_obj).
+        pts: (P, 3) model points (BOP: the mesh vertices), mm.
+        syms: (S, 4, 4) symmetry transforms, identity included.
+
+    Returns:
+        (H,) errors and (H,) index of the best symmetry.
+    """
+    pts = pts.to(T_est.device, torch.float64)
+    gt = transform_points(_sym_poses(T_gt, syms), pts)  # (S, P, 3)
+    est = transform_points(T_est.to(torch.float64), pts)  # (H, P, 3)
+    err = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1)  # (H, S)
+    best, arg = err.min(dim=-1)
+    return best, arg
+
+
+def mspd(
+    cam_T_obj_est: torch.Tensor,
+    cam_T_obj_gt: torch.Tensor,
+    K: torch.Tensor,
+    pts: torch.Tensor,
+    syms: torch.Tensor,
+    image_width: int,
+) -> torch.Tensor:
+    """Maximum symmetry-aware projection distance, px scaled by 640 / image width.
+
+    Args:
+        cam_T_obj_est: (H, 4, 4); cam_T_obj_gt: (4, 4); K: (3, 3) image intrinsics.
+
+    Returns:
+        (H,) errors.
+    """
+    pts = pts.to(cam_T_obj_est.device, torch.float64)
+    K = K.to(torch.float64)
+    gt = project(K, transform_points(_sym_poses(cam_T_obj_gt, syms), pts))  # (S, P, 2)
+    est = project(K, transform_points(cam_T_obj_est.to(torch.float64), pts))  # (H, P, 2)
+    err = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1).amin(dim=-1)
+    return err * (640.0 / image_width)
+
+
+def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_index: torch.Tensor):
+    """Rotation (deg) and translation (mm) errors against the GT composed with given symmetries.
+
+    Args:
+        T_est: (H, 4, 4); T_gt: (4, 4); syms: (S, 4, 4); sym_index: (H,) e.g. from :func:`mssd`.
+    """
+    G = _sym_poses(T_gt, syms)[sym_index]
+    T_est = T_est.to(torch.float64)
+    rot = rotation_angle_between(T_est[:, :3, :3], G[:, :3, :3])
+    trans = (T_est[:, :3, 3] - G[:, :3, 3]).norm(dim=-1)
+    return rot, trans

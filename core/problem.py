@@ -1,0 +1,135 @@
+"""The prepared inputs of one estimate: model outputs, cameras and keys as device tensors."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from core.config import EstimatorConfig
+from core.crops import CropSet
+from core.geometry import fundamental_from_cameras, invert_pose
+from core.models.base import ModelOutput
+from core.surface import SurfaceSamples
+
+
+@dataclass
+class Problem:
+    """Everything the stages read, on one device.
+
+    Attributes:
+        obj_id: object id; ``V`` views; ``r`` crop size; ``N`` surface samples; ``E`` emb dim.
+        K: (V, 3, 3) float64 crop intrinsics; ``cam_T_world``, ``world_T_cam``: (V, 4, 4) float64.
+        F: (V, V, 3, 3) float64 fundamental matrices, ``F[a, b]`` maps pixels of view a to
+            lines of view b (zero on the diagonal).
+        mask_logits: (V, r, r) float32; ``log_mask``: (V, r*r) log sigmoid(logits).
+        queries: (V, r*r, E) float32.
+        keys: (N, E) float32; ``points``, ``normals``: (N, 3) float32 object frame, mm.
+        lse: (V, r*r) float32 ``logsumexp_j(q·k_j)`` per pixel (estimated from
+            ``config.lse_keys`` keys) where the mask probability is at least
+            ``config.mask_floor``; elsewhere ``log N``, the value for a zero query.
+        u2_base: (V, r*r) float32 ``log sigmoid(mask) - lse``, the c-independent part of
+            log p(u2 | u1, c); -inf below the mask floor (never drawn as u2).
+        diameter: object diameter, mm (for scale-aware steps).
+    """
+
+    obj_id: int
+    V: int
+    r: int
+    N: int
+    E: int
+    K: torch.Tensor
+    cam_T_world: torch.Tensor
+    world_T_cam: torch.Tensor
+    F: torch.Tensor
+    mask_logits: torch.Tensor
+    log_mask: torch.Tensor
+    queries: torch.Tensor
+    keys: torch.Tensor
+    points: torch.Tensor
+    normals: torch.Tensor
+    lse: torch.Tensor
+    u2_base: torch.Tensor
+    diameter: float
+
+    @property
+    def device(self) -> torch.device:
+        return self.keys.device
+
+
+def logsumexp_subset(
+    q: torch.Tensor,
+    keys: torch.Tensor,
+    n_keys: int,
+    generator: torch.Generator | None,
+    chunk_elements: int = 1 << 22,
+) -> torch.Tensor:
+    """Estimate ``logsumexp_j(q · k_j)`` over all N keys from a random subset of ``n_keys``.
+
+    Args:
+        q: (..., E) queries; keys: (N, E).
+        n_keys: subset size (``0`` or >= N: exact over all keys).
+
+    Returns:
+        (...,) estimates; the subset sum is scaled by N / n_keys.
+    """
+    N = keys.shape[0]
+    offset = 0.0
+    if n_keys and n_keys < N:
+        idx = torch.randperm(N, generator=generator, device="cpu")[:n_keys].to(keys.device)
+        keys, offset = keys[idx], math.log(N / n_keys)
+    flat = q.reshape(-1, q.shape[-1])
+    rows = max(1, chunk_elements // keys.shape[0])  # bounded memory, cache-friendly
+    out = torch.cat([torch.logsumexp(c @ keys.T, dim=-1) for c in flat.split(rows)])
+    return out.reshape(q.shape[:-1]) + offset
+
+
+def prepare_problem(
+    crops: CropSet,
+    out: ModelOutput,
+    keys: torch.Tensor,
+    surface: SurfaceSamples,
+    diameter: float,
+    config: EstimatorConfig,
+    generator: torch.Generator,
+    device: torch.device | str = "cpu",
+) -> Problem:
+    """Move model outputs and cameras to ``device`` and cache per-pixel terms."""
+    dev = torch.device(device)
+    V, r = out.mask_logits.shape[0], out.mask_logits.shape[-1]
+    f64 = dict(dtype=torch.float64, device=dev)
+    K = torch.tensor(np.stack([v.K_crop for v in crops.views]), **f64)
+    cam_T_world = torch.tensor(np.stack([v.cam_T_world for v in crops.views]), **f64)
+    F = fundamental_from_cameras(K[:, None], cam_T_world[:, None], K[None], cam_T_world[None])
+    same = torch.eye(V, dtype=torch.bool, device=dev)[..., None, None]
+    F = torch.where(same, torch.zeros_like(F), F)
+    logits = out.mask_logits.to(dev, torch.float32)
+    queries = out.queries.to(dev, torch.float32).reshape(V, r * r, -1)
+    keys = keys.to(dev, torch.float32)
+    log_mask = torch.nn.functional.logsigmoid(logits).reshape(V, r * r)
+    use = log_mask >= math.log(config.mask_floor)
+    lse = torch.full((V, r * r), math.log(keys.shape[0]), device=dev)
+    lse[use] = logsumexp_subset(queries[use], keys, config.lse_keys, generator)
+    u2_base = torch.where(use, log_mask - lse, -math.inf)
+    return Problem(
+        obj_id=crops.obj_id,
+        V=V,
+        r=r,
+        N=keys.shape[0],
+        E=keys.shape[1],
+        K=K,
+        cam_T_world=cam_T_world,
+        world_T_cam=invert_pose(cam_T_world),
+        F=F,
+        mask_logits=logits,
+        log_mask=log_mask,
+        queries=queries,
+        keys=keys,
+        points=torch.as_tensor(surface.points, device=dev),
+        normals=torch.as_tensor(surface.normals, device=dev),
+        lse=lse,
+        u2_base=u2_base,
+        diameter=diameter,
+    )

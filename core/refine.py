@@ -1,0 +1,149 @@
+"""Stage 6: multi-view pose refinement (BFGS on axis-angle + translation, autograd gradients).
+
+Maximises, averaged over views, the correspondence score of the surface samples
+visible at the initial pose (queries and mask logits sampled bilinearly at
+their projections) plus the part of the mask score inside the rendered mask:
+
+    J = mean_v [ mean_i log p(c_i | u_i) / log N + mean_i log sigmoid(mask(u_i)) / log 2 ]
+
+with ``log p(c_i | u) = q(u) · k_i - lse(u)``. The softmax denominator ``lse`` is
+the per-pixel image the problem already holds (estimated from 2,048 keys),
+sampled bilinearly like the queries. (The reference code re-estimated it from
+4,096 keys at every evaluation; sampling the cached image gives the same
+objective up to interpolation at a small fraction of the cost on a CPU.)
+
+The pose is ``world_T_obj(θ) = [exp(ω) R0 | t0 + τ d / 10]`` with ``θ = (ω, τ)``
+and the diameter ``d`` (so both halves of θ are about unit scale); every
+iterate is recorded.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.optimize
+import torch
+import torch.nn.functional as Fnn
+
+from core.geometry import axis_angle_to_matrix, project, transform_points
+from core.problem import Problem
+from core.splat import splat_visible
+
+
+def visible_samples(
+    problem: Problem, world_T_obj: torch.Tensor, max_per_view: int, generator: torch.Generator
+) -> list[torch.Tensor]:
+    """Indices of surface samples visible at a pose, per view (at most ``max_per_view``)."""
+    cam_T_obj = (problem.cam_T_world @ world_T_obj).float()  # (V, 4, 4)
+    out = []
+    for v in range(problem.V):
+        rend = splat_visible(
+            problem.points,
+            problem.normals,
+            cam_T_obj[v : v + 1],
+            problem.K[v],
+            problem.r,
+            problem.r,
+        )
+        idx = torch.unique(rend.index[rend.index >= 0])
+        if len(idx) > max_per_view:
+            pick = torch.randperm(len(idx), generator=generator)[:max_per_view]
+            idx = idx[pick.to(idx.device)]
+        out.append(idx)
+    return out
+
+
+class RefineObjective:
+    """The refinement objective J(θ) of a problem around an initial pose (see module doc)."""
+
+    def __init__(
+        self,
+        problem: Problem,
+        world_T_obj0: torch.Tensor,
+        max_points_per_view: int,
+        generator: torch.Generator,
+    ):
+        self.p = problem
+        self.T0 = world_T_obj0.to(torch.float64)
+        self.visible = visible_samples(problem, self.T0, max_points_per_view, generator)
+        V, r, E = problem.V, problem.r, problem.E
+        # one image per view with channels: E queries, the lse, the mask logit
+        self.img = (
+            torch.cat(
+                [
+                    problem.queries.reshape(V, r, r, E),
+                    problem.lse.reshape(V, r, r, 1),
+                    problem.mask_logits.reshape(V, r, r, 1),
+                ],
+                dim=-1,
+            )
+            .permute(0, 3, 1, 2)
+            .contiguous()
+        )
+        self.t_scale = problem.diameter / 10.0
+
+    def pose(self, theta: torch.Tensor) -> torch.Tensor:
+        """world_T_obj (4, 4) float64 for parameters θ (6,)."""
+        T = torch.eye(4, dtype=torch.float64, device=theta.device)
+        T = T.clone()
+        R = axis_angle_to_matrix(theta[:3]) @ self.T0[:3, :3]
+        t = self.T0[:3, 3] + theta[3:] * self.t_scale
+        return torch.cat([torch.cat([R, t[:, None]], 1), T[3:]], 0)
+
+    def value(self, theta: torch.Tensor) -> torch.Tensor:
+        """J(θ), a differentiable scalar (higher is better)."""
+        p = self.p
+        world_T_obj = self.pose(theta)
+        terms = []
+        for v, idx in enumerate(self.visible):
+            if len(idx) == 0:
+                continue
+            x_cam = transform_points(p.cam_T_world[v] @ world_T_obj, p.points[idx].double())
+            uv = project(p.K[v], x_cam)
+            grid = (uv / (p.r - 1) * 2 - 1).float()[None, None]  # (1, 1, n, 2)
+            s = Fnn.grid_sample(self.img[v : v + 1], grid, align_corners=True)[0, :, 0].T
+            q, lse, lg = s[:, : p.E], s[:, p.E], s[:, p.E + 1]
+            log_p = (q * p.keys[idx]).sum(-1) - lse
+            terms.append(log_p.mean() / math.log(p.N) + Fnn.logsigmoid(lg).mean() / math.log(2))
+        if not terms:
+            return torch.zeros((), dtype=torch.float64, device=theta.device)
+        return torch.stack(terms).mean().double()
+
+
+def refine_pose(
+    problem: Problem,
+    world_T_obj0: torch.Tensor,
+    max_iter: int = 40,
+    max_points_per_view: int = 1000,
+    generator: torch.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Refine one pose; returns the iterates' poses (I, 4, 4) and objectives (I,), start first."""
+    gen = generator or torch.Generator().manual_seed(0)
+    obj = RefineObjective(problem, world_T_obj0, max_points_per_view, gen)
+    dev = problem.device
+
+    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+        theta = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
+        J = obj.value(theta)
+        (grad,) = torch.autograd.grad(J, theta)
+        return -J.item(), -grad.cpu().numpy()
+
+    x0 = np.zeros(6)
+    thetas, values = [x0], [-fun(x0)[0]]
+
+    def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
+        thetas.append(np.array(intermediate_result.x))
+        values.append(-float(intermediate_result.fun))
+
+    scipy.optimize.minimize(
+        fun, x0, jac=True, method="BFGS", callback=callback, options={"maxiter": max_iter}
+    )
+    with torch.no_grad():
+        poses = np.stack(
+            [
+                obj.pose(torch.tensor(t, dtype=torch.float64, device=dev)).cpu().numpy()
+                for t in thetas
+            ]
+        )
+    return poses, np.asarray(values)

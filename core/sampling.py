@@ -1,0 +1,199 @@
+"""Stages 1-3: u1 from the masks, c from p(c | u1), u2 along the epipolar lines, triangulation.
+
+All draws use inverse-CDF sampling with uniforms drawn up front (``Uniforms``), so
+one draw can be recomputed on demand, alone, with exactly the run's results
+(:func:`compute_draw`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from core.geometry import (
+    LineRaster,
+    clip_lines_to_image,
+    epipolar_lines,
+    pixel_rays,
+    rasterize_lines,
+    triangulate_rays,
+)
+from core.problem import Problem
+
+
+@dataclass
+class Uniforms:
+    """Uniform random numbers of every draw of stages 2-3.
+
+    Attributes:
+        c: (M, C) for the C object points of each u1; ``u2``: (M, C, K) for the u2s.
+    """
+
+    c: torch.Tensor
+    u2: torch.Tensor
+
+    @staticmethod
+    def draw(M: int, C: int, K: int, generator: torch.Generator, device) -> Uniforms:
+        c = torch.rand(M, C, generator=generator, dtype=torch.float64)
+        u2 = torch.rand(M, C, K, generator=generator, dtype=torch.float64)
+        return Uniforms(c.to(device), u2.to(device))
+
+
+def sample_inverse_cdf(logits: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw indices from categorical distributions given by unnormalised log-probabilities.
+
+    Args:
+        logits: (B, n) log-probabilities up to a constant; -inf = excluded.
+        u: (B, k) uniforms in [0, 1).
+
+    Returns:
+        idx (B, k) int64 and valid (B,) bool (False where every entry is excluded).
+    """
+    m = logits.amax(dim=-1, keepdim=True)
+    valid = torch.isfinite(m[:, 0])
+    p = torch.exp(logits - torch.where(torch.isfinite(m), m, torch.zeros_like(m)))
+    cdf = torch.cumsum(p, dim=-1)
+    target = (u * cdf[:, -1:]).to(cdf.dtype)
+    idx = torch.searchsorted(cdf, target, right=True).clamp_max(logits.shape[-1] - 1)
+    return idx, valid
+
+
+def sample_u1(problem: Problem, n: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """Stage 1: ``n`` pixels over all views with probability ∝ sigmoid(mask logit).
+
+    Returns:
+        view (n,) int64 and pix (n, 2) int64 (x, y), on the problem's device.
+    """
+    probs = torch.sigmoid(problem.mask_logits).reshape(-1).to("cpu", torch.float64)
+    flat = torch.multinomial(probs, n, replacement=True, generator=generator)
+    r2 = problem.r * problem.r
+    view, rest = flat // r2, flat % r2
+    pix = torch.stack([rest % problem.r, rest // problem.r], dim=-1)
+    return view.to(problem.device), pix.to(problem.device)
+
+
+def c_logits(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """log p(c | u1) up to a constant for every surface sample: (B, N) = q_u1 · k."""
+    q = problem.queries[view, pix[:, 1] * problem.r + pix[:, 0]]
+    return q @ problem.keys.T
+
+
+def epipolar_raster(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> LineRaster:
+    """The epipolar lines of pixels ``uv`` (B, 2) of views ``view`` (B,) in every view.
+
+    Returns a raster of shape (B, V, L); the own view is marked invalid.
+    """
+    F = problem.F[view].to(torch.float64)  # (B, V, 3, 3)
+    lines = epipolar_lines(F, uv.to(torch.float64)[:, None, None, :].expand(-1, problem.V, 1, 2))
+    raster = rasterize_lines(lines[:, :, 0], problem.r, problem.r)
+    own = torch.arange(problem.V, device=problem.device)[None] == view[:, None]  # (B, V)
+    return raster._replace(valid=raster.valid & ~own[..., None])
+
+
+def u2_logits(problem: Problem, raster: LineRaster, c_idx: torch.Tensor) -> torch.Tensor:
+    """log p(u2 | u1, c) up to a constant along the lines: (B, C, V, L); -inf where excluded.
+
+    ``log sigmoid(mask(u2)) + q_u2 · k_c - logsumexp_j(q_u2 · k_j)``; raster pixels outside
+    the crop, on the own view, or below the mask floor get -inf.
+    """
+    B, V, L = raster.valid.shape
+    vidx = torch.arange(V, device=problem.device)[None, :, None].expand(B, V, L)
+    q = problem.queries[vidx, raster.flat]  # (B, V, L, E)
+    base = problem.u2_base[vidx, raster.flat]  # (B, V, L)
+    kc = problem.keys[c_idx]  # (B, C, E)
+    logits = base[:, None] + torch.einsum("bvle,bce->bcvl", q, kc)
+    return logits.masked_fill(~raster.valid[:, None], float("-inf"))
+
+
+@dataclass
+class DrawBatch:
+    """Stages 2-3 for B u1s (C object points each, K u2s per c).
+
+    Attributes:
+        view, pix: (B,), (B, 2) the u1s; ``c_idx``: (B, C).
+        view2: (B, C, K); ``uv2``: (B, C, K, 2) float crop pixels on the line.
+        x: (B, C, K, 3) float64 world mm; ``valid``: (B, C, K) bool.
+        o1, d1: (B, 3) ray of u1; ``o2``, ``d2``: (B, C, K, 3) rays of the u2s (world).
+        c_log: (B, N) log p(c|u1) (only with ``keep_full``); ``raster``, ``u2_log``:
+            (B, V, L) raster and (B, C, V, L) logits (only with ``keep_full``).
+    """
+
+    view: torch.Tensor
+    pix: torch.Tensor
+    c_idx: torch.Tensor
+    view2: torch.Tensor
+    uv2: torch.Tensor
+    x: torch.Tensor
+    valid: torch.Tensor
+    o1: torch.Tensor
+    d1: torch.Tensor
+    o2: torch.Tensor
+    d2: torch.Tensor
+    c_log: torch.Tensor | None = None
+    raster: LineRaster | None = None
+    u2_log: torch.Tensor | None = None
+
+
+def draw_batch(
+    problem: Problem,
+    view: torch.Tensor,
+    pix: torch.Tensor,
+    u_c: torch.Tensor,
+    u_u2: torch.Tensor,
+    keep_full: bool = False,
+) -> DrawBatch:
+    """Stages 2 and 3 for a batch of u1s with given uniforms (deterministic).
+
+    Args:
+        view: (B,) int64; pix: (B, 2) int64 (x, y) crop pixels of u1.
+        u_c: (B, C) and u_u2: (B, C, K) uniforms.
+        keep_full: keep the full distributions (for the trace and probes).
+    """
+    B, C, K = u_u2.shape
+    logits_c = c_logits(problem, view, pix)
+    c_idx, _ = sample_inverse_cdf(logits_c, u_c)
+    uv1 = pix.to(torch.float64)
+    raster = epipolar_raster(problem, view, uv1)
+    lg = u2_logits(problem, raster, c_idx)  # (B, C, V, L)
+    V, L = lg.shape[2], lg.shape[3]
+    flat_idx, ok = sample_inverse_cdf(lg.reshape(B * C, V * L), u_u2.reshape(B * C, K))
+    flat_idx = flat_idx.reshape(B, C, K)
+    view2 = flat_idx // L
+    li = flat_idx % L
+    bi = torch.arange(B, device=problem.device)[:, None, None].expand(B, C, K)
+    uv2 = raster.uv[bi, view2, li]  # (B, C, K, 2)
+    valid = ok.reshape(B, C, 1).expand(B, C, K) & raster.valid[bi, view2, li]
+
+    o1, d1 = pixel_rays(problem.K[view], problem.cam_T_world[view], uv1[:, None])
+    o1, d1 = o1[:, 0], d1[:, 0]
+    o2, d2 = pixel_rays(problem.K[view2], problem.cam_T_world[view2], uv2[..., None, :])
+    o2, d2 = o2[..., 0, :], d2[..., 0, :]
+    tri = triangulate_rays(o1[:, None, None].expand_as(o2), d1[:, None, None].expand_as(d2), o2, d2)
+    valid = valid & tri.valid & (tri.t1 > 0) & (tri.t2 > 0)
+    return DrawBatch(
+        view=view,
+        pix=pix,
+        c_idx=c_idx,
+        view2=view2,
+        uv2=uv2,
+        x=tri.x,
+        valid=valid,
+        o1=o1,
+        d1=d1,
+        o2=o2,
+        d2=d2,
+        c_log=logits_c if keep_full else None,
+        raster=raster if keep_full else None,
+        u2_log=lg if keep_full else None,
+    )
+
+
+def line_segments(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """End points (B, V, 2, 2) of the epipolar lines of u1s inside every crop (NaN if none)."""
+    F = problem.F[view].to(torch.float64)
+    lines = epipolar_lines(F, uv.to(torch.float64)[:, None, None, :].expand(-1, problem.V, 1, 2))
+    p0, p1, ok = clip_lines_to_image(lines[:, :, 0], problem.r, problem.r)
+    seg = torch.stack([p0, p1], dim=-2)
+    own = torch.arange(problem.V, device=problem.device)[None] == view[:, None]
+    return seg.masked_fill((~ok | own)[..., None, None], float("nan"))
