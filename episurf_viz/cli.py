@@ -82,6 +82,114 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_bar(desc: str):
+    """A tqdm bar that advances once per estimator stage name it is called with."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, desc=desc, unit="stage", bar_format="{desc}: {n} stages {elapsed}")
+
+    def say(stage: str) -> None:
+        bar.set_description(f"{desc}: {stage}")
+        bar.update(1)
+
+    return bar, say
+
+
+def summary_lines(sr) -> list[str]:
+    """What the run found, in a few lines (also printed by the viewers)."""
+    res = sr.run.result
+    c = sr.crops
+    lines = [
+        f"scene {sr.scene_id:06d} group {sr.group.group_id}: object {c.obj_id} (GT {c.gt_id}) "
+        f"in {len(c)} views {list(sr.instance.im_ids)}; model {sr.model.name}; {res.method}",
+    ]
+    if res.errors:
+        e = res.errors
+        lines.append(
+            f"error vs GT: MSSD {e['mssd_mm']:.2f} mm ({100 * e['mssd_mm'] / sr.diameter:.1f} % "
+            f"of {sr.diameter:.0f} mm), MSPD {e['mspd_px']:.2f} px, rotation {e['rot_deg']:.2f} "
+            f"deg, translation {e['trans_mm']:.2f} mm"
+        )
+    lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in res.timings.items()))
+    return lines
+
+
+def cmd_scene(args: argparse.Namespace) -> int:
+    """Run the estimator on one instance and record / serve every stage."""
+    import tempfile
+
+    from episurf_viz.scene_run import run_scene
+
+    if args.save is not None:
+        if args.save.suffix != ".rrd":
+            raise DataError(f"--save {args.save}: the recording file must end in .rrd")
+        if args.save.exists() and not args.force:
+            raise DataError(f"--save {args.save} exists; pass --force to overwrite it")
+        if not args.save.parent.is_dir():
+            raise DataError(f"--save {args.save}: folder {args.save.parent} does not exist")
+    bar, say = _stage_bar("estimating")
+    try:
+        sr = run_scene(
+            args.scene_id,
+            dataset=args.dataset,
+            group=args.group,
+            obj_id=args.obj_id,
+            instance=args.instance,
+            model=args.model,
+            seed=args.seed,
+            device=args.device,
+            draws=args.draws,
+            progress=say,
+        )
+    finally:
+        bar.close()
+    for line in summary_lines(sr):
+        print(line)
+
+    from episurf_viz.rerun_sink import serve_recording, write_recording
+
+    rrd = args.save
+    if rrd is None:
+        rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{sr.scene_id:06d}.rrd"
+    write_recording(sr, rrd, force=args.force)
+    print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+    if args.no_serve:
+        return 0
+
+    from episurf_viz.viser_app import ViserDebugger
+
+    viewer = serve_recording(rrd, port=args.rerun_port)
+    debugger = ViserDebugger(sr, port=args.port)
+    print(f"viser debugger:     {debugger.url}")
+    print(f"rerun web viewer:   {viewer.url}")
+    print("press Ctrl+C to stop")
+    try:
+        debugger.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        debugger.stop()
+        viewer.stop()
+    return 0
+
+
+def cmd_open(args: argparse.Namespace) -> int:
+    """Serve the rerun web viewer for a saved recording."""
+    from episurf_viz.rerun_sink import check_recording, serve_recording
+
+    check_recording(args.file)
+    viewer = serve_recording(args.file, port=args.port)
+    print(f"rerun web viewer: {viewer.url}")
+    print("press Ctrl+C to stop")
+    try:
+        viewer.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="episurf-viz",
@@ -103,6 +211,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", nargs="?", default=None, help="also list this scene's groups")
     p.add_argument("--views", type=int, default=4, help="views per group")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("scene", help="estimate one instance's pose and show every stage")
+    p.add_argument("scene_id", help="scene id, e.g. 000001")
+    _dataset_arg(p)
+    p.add_argument("--group", type=int, default=None, help="view group (default: first 4-view)")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--obj-id", type=int, default=None, help="first instance of this object")
+    who.add_argument("--instance", type=int, default=None, help="instance by GT index")
+    p.add_argument("--model", default="oracle", help="correspondence model: oracle or a path")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    p.add_argument("--draws", type=int, default=8, help="sample draws recorded in full")
+    p.add_argument("--save", type=Path, default=None, help="write the recording to FILE.rrd")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
+    p.add_argument("--no-serve", action="store_true", help="write the recording and exit")
+    p.add_argument("--port", type=int, default=8080, help="viser debugger port")
+    p.add_argument("--rerun-port", type=int, default=9090, help="rerun web viewer port")
+    p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
+    p.add_argument("file", type=Path, help="recording written by 'scene --save'")
+    p.add_argument("--port", type=int, default=9090, help="web viewer port")
+    p.set_defaults(func=cmd_open)
     return parser
 
 

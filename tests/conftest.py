@@ -21,3 +21,13 @@ def sample_dataset() -> BopDataset:
 def _isolated_cache(tmp_path_factory):
     """Keep derived-data caches of the test run out of the user's home."""
     os.environ["EPISURF_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+
+
+@pytest.fixture(scope="session")
+def scene_run_fast():
+    """A traced run on sample scene 000001 with reduced sample counts (fast), for viewer tests."""
+    from core.config import EstimatorConfig
+    from episurf_viz.scene_run import run_scene
+
+    cfg = EstimatorConfig(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
+    return run_scene(1, config=cfg, draws=4, command="episurf-viz scene 000001 (test)")

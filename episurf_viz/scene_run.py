@@ -1,0 +1,109 @@
+"""One debugger session's data: the selected instance's crops, the model, and a traced run.
+
+Data flows one way: dataset -> crops -> model -> estimator stages -> trace -> sinks
+(the rerun recording, the viser scene). Sinks read a :class:`SceneRun` and never
+call back into the estimator except for on-demand probes (``run.draw``).
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from core import __version__
+from core.bop import BopDataset
+from core.config import EstimatorConfig
+from core.crops import CropSet, make_crop_set, select_instance
+from core.errors import DataError
+from core.estimate import Run, estimate_pose
+from core.groups import LinkedInstance, ViewGroup
+from core.models.base import CorrespondenceModel
+from core.trace import MemoryTrace
+from episurf_viz.paths import sample_scenes_path
+
+
+@dataclass
+class SceneRun:
+    """Everything a viewer shows for one instance.
+
+    Attributes:
+        dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
+        crops: its linked crops; ``model``: the correspondence model; ``config``.
+        run: the estimator run (result, problem for probes); ``trace``: every artifact.
+        command: the command line that reproduces this run; ``version``: package version.
+    """
+
+    dataset: BopDataset
+    scene_id: int
+    group: ViewGroup
+    instance: LinkedInstance
+    crops: CropSet
+    model: CorrespondenceModel
+    config: EstimatorConfig
+    run: Run
+    trace: MemoryTrace
+    command: str
+    version: str = __version__
+
+    @property
+    def diameter(self) -> float:
+        return self.dataset.object(self.crops.obj_id).diameter
+
+
+def load_model(spec: str, dataset: BopDataset, seed: int = 0) -> CorrespondenceModel:
+    """A correspondence model from a ``--model`` value (``oracle`` for now)."""
+    if spec == "oracle":
+        from core.models.oracle import OracleConfig, OracleModel
+
+        return OracleModel(dataset, OracleConfig(seed=seed))
+    path = Path(spec)
+    if not path.exists():
+        raise DataError(f"--model {spec}: no such file (use 'oracle' or a checkpoint path)")
+    raise DataError(f"--model {spec}: learned checkpoints are not supported yet; use 'oracle'")
+
+
+def run_scene(
+    scene_id: int | str,
+    dataset: str | Path | None = None,
+    group: int | None = None,
+    obj_id: int | None = None,
+    instance: int | None = None,
+    model: str = "oracle",
+    seed: int = 0,
+    device: str = "cpu",
+    draws: int = 8,
+    config: EstimatorConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+    command: str | None = None,
+) -> SceneRun:
+    """Select an instance, build its crops, run the estimator with a full trace."""
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise DataError(f"--device {device}: CUDA is not available on this machine")
+    say = progress or (lambda _s: None)
+    ds = BopDataset(dataset or sample_scenes_path())
+    say("select instance")
+    grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
+    say("crops")
+    crops = make_crop_set(ds, inst)
+    mdl = load_model(model, ds, seed=seed)
+    cfg = config or EstimatorConfig(seed=seed)
+    trace = MemoryTrace(draws_wanted=draws)
+    run = estimate_pose(crops, mdl, ds, config=cfg, trace=trace, device=device, progress=say)
+    cmd = command or " ".join(shlex.quote(a) for a in ["episurf-viz", *sys.argv[1:]])
+    return SceneRun(
+        dataset=ds,
+        scene_id=int(scene_id),
+        group=grp,
+        instance=inst,
+        crops=crops,
+        model=mdl,
+        config=cfg,
+        run=run,
+        trace=trace,
+        command=cmd,
+    )
