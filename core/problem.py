@@ -12,6 +12,7 @@ from core.config import EstimatorConfig
 from core.crops import CropSet
 from core.geometry import fundamental_from_cameras, invert_pose
 from core.models.base import ModelOutput
+from core.numerics import logsumexp
 from core.surface import SurfaceSamples
 
 
@@ -82,7 +83,7 @@ def logsumexp_subset(
         keys, offset = keys[idx], math.log(N / n_keys)
     flat = q.reshape(-1, q.shape[-1])
     rows = max(1, chunk_elements // keys.shape[0])  # bounded memory, cache-friendly
-    out = torch.cat([torch.logsumexp(c @ keys.T, dim=-1) for c in flat.split(rows)])
+    out = torch.cat([logsumexp(c @ keys.T, dim=-1) for c in flat.split(rows)])
     return out.reshape(q.shape[:-1]) + offset
 
 

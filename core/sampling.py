@@ -19,6 +19,7 @@ from core.geometry import (
     rasterize_lines,
     triangulate_rays,
 )
+from core.numerics import exp_shifted
 from core.problem import Problem
 
 
@@ -50,9 +51,8 @@ def sample_inverse_cdf(logits: torch.Tensor, u: torch.Tensor) -> tuple[torch.Ten
     Returns:
         idx (B, k) int64 and valid (B,) bool (False where every entry is excluded).
     """
-    m = logits.amax(dim=-1, keepdim=True)
+    p, m = exp_shifted(logits, dim=-1)
     valid = torch.isfinite(m[:, 0])
-    p = torch.exp(logits - torch.where(torch.isfinite(m), m, torch.zeros_like(m)))
     cdf = torch.cumsum(p, dim=-1)
     target = (u * cdf[:, -1:]).to(cdf.dtype)
     idx = torch.searchsorted(cdf, target, right=True).clamp_max(logits.shape[-1] - 1)

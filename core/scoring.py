@@ -6,8 +6,8 @@ surface samples. With ``M̂`` the rendered mask and ``c_u`` the visible sample a
 pixel ``u``:
 
 - mask score ``s_M = mean over all pixels of log p(M̂_u | I)``;
-- correspondence score ``s_C = mean over u in M̂ of log p(c_u | u, I)``, where
-  the log-probability is max-pooled over the 3x3 neighbourhood of ``u``;
+- correspondence score ``s_C = mean over u in M̂ of log p(c_u | u, I)``, the
+  image of these log-probabilities max-pooled over 3x3 pixels first;
 - view score ``s = s_M / log 2 + s_C / log N``, averaged over views.
 """
 
@@ -31,17 +31,16 @@ class ScoreMaps:
     Attributes:
         K: (V, 3, 3) float32 intrinsics at low resolution; ``s``: low-res side.
         log_m, log_not_m: (V, s*s) max-pooled log sigmoid(±mask logit).
-        q_nb: (V, s*s, 9, E) pooled queries of each pixel's 3x3 neighbourhood.
-        lse_nb: (V, s*s, 9) their log-softmax denominators (+inf outside the image, so that
-            a missing neighbour never wins the max).
+        q: (V, s*s, E) average-pooled queries; ``lse``: (V, s*s) their log-softmax
+            denominators.
     """
 
     K: torch.Tensor
     s: int
     log_m: torch.Tensor
     log_not_m: torch.Tensor
-    q_nb: torch.Tensor
-    lse_nb: torch.Tensor
+    q: torch.Tensor
+    lse: torch.Tensor
 
 
 def score_maps(
@@ -59,22 +58,17 @@ def score_maps(
     log_not_m = Fnn.max_pool2d(Fnn.logsigmoid(-logits), **pool)[:, 0]
     s = log_m.shape[-1]
     q = problem.queries.reshape(V, r, r, E).permute(0, 3, 1, 2)
-    q_low = Fnn.avg_pool2d(q, **pool)  # (V, E, s, s)
-    q_pix = q_low.permute(0, 2, 3, 1)  # (V, s, s, E)
-    use = log_m >= math.log(mask_floor)
-    lse = torch.full((V, s, s), math.log(problem.N), device=problem.device)
-    lse[use] = logsumexp_subset(q_pix[use], problem.keys, lse_keys, generator)
-    q_nb = Fnn.unfold(q_low, 3, padding=1).reshape(V, E, 9, s * s).permute(0, 3, 2, 1)
-    pad_lse = Fnn.pad(lse[:, None], (1, 1, 1, 1), value=math.inf)
-    lse_nb = Fnn.unfold(pad_lse, 3).reshape(V, 9, s * s).permute(0, 2, 1)
-    K = scale_intrinsics(problem.K, 1.0 / d).float()
+    q_low = Fnn.avg_pool2d(q, **pool).permute(0, 2, 3, 1).reshape(V, s * s, E).contiguous()
+    use = log_m.reshape(V, -1) >= math.log(mask_floor)
+    lse = torch.full((V, s * s), math.log(problem.N), device=problem.device)
+    lse[use] = logsumexp_subset(q_low[use], problem.keys, lse_keys, generator)
     return ScoreMaps(
-        K=K,
+        K=scale_intrinsics(problem.K, 1.0 / d).float(),
         s=s,
         log_m=log_m.reshape(V, -1),
         log_not_m=log_not_m.reshape(V, -1),
-        q_nb=q_nb.contiguous(),
-        lse_nb=lse_nb.contiguous(),
+        q=q_low,
+        lse=lse,
     )
 
 
@@ -83,6 +77,10 @@ def score_poses(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mask and correspondence scores of pose hypotheses in every view.
 
+    The correspondence log-probability image of a hypothesis (``log p(c_u | u)`` at each
+    rendered pixel) is max-pooled over 3x3 pixels before averaging over the rendered mask,
+    which makes the score robust to sub-pixel misalignment at 1/3 resolution.
+
     Args:
         world_T_obj: (H, 4, 4) hypotheses.
 
@@ -90,8 +88,9 @@ def score_poses(
         mask_score (H, V) and corr_score (H, V) (``s_M``, ``s_C`` above).
     """
     H, V, s = world_T_obj.shape[0], problem.V, maps.s
-    mask_score = torch.empty(H, V, device=problem.device)
-    corr_score = torch.empty(H, V, device=problem.device)
+    dev = problem.device
+    mask_score = torch.empty(H, V, device=dev)
+    corr_score = torch.empty(H, V, device=dev)
     floor = -math.log(problem.N)  # a view where nothing renders scores like a uniform guess
     for v in range(V):
         cam_T_obj = (problem.cam_T_world[v] @ world_T_obj).float()
@@ -102,10 +101,14 @@ def score_poses(
             m = idx >= 0
             mask_score[sl, v] = torch.where(m, maps.log_m[v], maps.log_not_m[v]).mean(-1)
             b_i, p_i = m.nonzero(as_tuple=True)
-            k = problem.keys[idx[b_i, p_i]]  # (n, E)
-            lp = torch.einsum("ne,nje->nj", k, maps.q_nb[v, p_i]) - maps.lse_nb[v, p_i]
-            lp = lp.amax(dim=-1)
-            total = torch.zeros(m.shape[0], device=problem.device).index_add_(0, b_i, lp)
+            k = torch.index_select(problem.keys, 0, idx[b_i, p_i])  # (n, E)
+            lp = (k * torch.index_select(maps.q[v], 0, p_i)).sum(-1)
+            lp = lp - torch.index_select(maps.lse[v], 0, p_i)
+            img = torch.full(m.shape, -math.inf, device=dev)
+            img[b_i, p_i] = lp
+            img = Fnn.max_pool2d(img.reshape(-1, 1, s, s), 3, stride=1, padding=1)
+            img = img.reshape(m.shape)
+            total = torch.where(m, img, 0.0).sum(-1)
             count = m.sum(-1)
             corr_score[sl, v] = torch.where(count > 0, total / count.clamp_min(1), floor)
     return mask_score, corr_score

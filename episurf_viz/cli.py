@@ -34,6 +34,8 @@ def cmd_make_scenes(args: argparse.Namespace) -> int:
 
     from core.synth.scenes import make_dataset
 
+    if args.out.exists() and any(args.out.iterdir()) and not args.force:
+        raise DataError(f"--out {args.out} is not empty; pass --force to overwrite the dataset")
     with tqdm(total=args.scenes * args.views, unit="view", desc="rendering") as bar:
 
         def progress(done: int, total: int) -> None:
@@ -190,6 +192,24 @@ def cmd_open(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Time the estimator's stages on sample scene 000001 (paper defaults, null trace)."""
+    from episurf_viz.bench import format_report, run_bench, write_json
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    report = run_bench(
+        args.dataset, repeats=args.repeats, device=args.device, scaling=not args.no_scaling
+    )
+    print(format_report(report))
+    if args.json is not None:
+        write_json(report, args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="episurf-viz",
@@ -229,6 +249,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8080, help="viser debugger port")
     p.add_argument("--rerun-port", type=int, default=9090, help="rerun web viewer port")
     p.set_defaults(func=cmd_scene)
+
+    p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
+    _dataset_arg(p)
+    p.add_argument("--repeats", type=int, default=3, help="runs per setting (median)")
+    p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
+    p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
+    p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
     p.add_argument("file", type=Path, help="recording written by 'scene --save'")

@@ -1,0 +1,139 @@
+"""``episurf-viz bench``: per-stage timings of the estimator (reported, never asserted).
+
+Runs the estimator on sample scene 000001 (first 4-view group, first instance
+seen in >= 2 views) with the paper's defaults and the null trace, several
+times, and reports the median time of every stage, the peak resident memory,
+the overhead of a full in-memory trace, and how the time grows with the number
+of mask samples, views and surface samples.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from core.bop import BopDataset
+from core.config import EstimatorConfig
+from core.crops import CropSet, gt_crop_set
+from core.estimate import estimate_pose
+from core.models.oracle import OracleModel
+from core.trace import MemoryTrace, NullTrace
+from episurf_viz.paths import sample_scenes_path
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _time_runs(
+    crops: CropSet,
+    model,
+    ds: BopDataset,
+    cfg: EstimatorConfig,
+    repeats: int,
+    device: str,
+    trace_factory: Callable = NullTrace,
+) -> dict[str, float]:
+    """Median seconds per stage (and ``total_s`` without the model forward) over runs."""
+    per_stage: dict[str, list[float]] = {}
+    totals = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run = estimate_pose(crops, model, ds, config=cfg, trace=trace_factory(), device=device)
+        wall = time.perf_counter() - t0
+        for k, v in run.result.timings.items():
+            per_stage.setdefault(k, []).append(v)
+        totals.append(wall - run.result.timings.get("model", 0.0))
+    out = {k: statistics.median(v) for k, v in per_stage.items()}
+    out["total_s"] = statistics.median(totals)
+    return out
+
+
+def run_bench(
+    dataset: Path | None = None,
+    repeats: int = 3,
+    device: str = "cpu",
+    scaling: bool = True,
+    say: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Benchmark the estimator; returns the JSON-able report."""
+    ds = BopDataset(dataset or sample_scenes_path())
+    crops = gt_crop_set(ds, 1)
+    model = OracleModel(ds)
+    cfg = EstimatorConfig()
+    say(
+        f"scene 000001, object {crops.obj_id}, {len(crops)} views, crop {crops.res} px, "
+        f"device {device}, {torch.get_num_threads()} threads, {repeats} runs per setting"
+    )
+    estimate_pose(crops, model, ds, config=replace(cfg, n_mask_samples=500), device=device)
+    stages = _time_runs(crops, model, ds, cfg, repeats, device)
+    total = stages.pop("total_s")
+    traced = _time_runs(
+        crops,
+        model,
+        ds,
+        cfg,
+        max(1, repeats // 2),
+        device,
+        trace_factory=lambda: MemoryTrace(draws_wanted=8),
+    )
+    report: dict[str, Any] = {
+        "stages": stages,
+        "total_s": total,
+        "total_with_memory_trace_s": traced["total_s"],
+        "peak_rss_mb": _peak_rss_mb(),
+        "params": {
+            **cfg.to_dict(),
+            "views": len(crops),
+            "res": crops.res,
+            "device": device,
+            "threads": torch.get_num_threads(),
+        },
+    }
+    if scaling:
+        grow: dict[str, dict[str, float]] = {"n_mask_samples": {}, "views": {}, "n_surface": {}}
+        for n in (1000, 2500, 5000, 10000):
+            say(f"scaling: {n} mask samples")
+            grow["n_mask_samples"][str(n)] = _time_runs(
+                crops, model, ds, replace(cfg, n_mask_samples=n), 1, device
+            )["total_s"]
+        for v in range(2, len(crops) + 1):
+            say(f"scaling: {v} views")
+            sub = replace(crops, views=crops.views[:v])
+            grow["views"][str(v)] = _time_runs(sub, model, ds, cfg, 1, device)["total_s"]
+        for n in (10_000, 20_000, 40_000, 70_000):
+            say(f"scaling: {n} surface samples")
+            grow["n_surface"][str(n)] = _time_runs(
+                crops, model, ds, replace(cfg, n_surface=n), 1, device
+            )["total_s"]
+        report["scaling_total_s"] = grow
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The stage table as text."""
+    lines = [f"{'stage':<20}{'median s':>10}"]
+    for k, v in report["stages"].items():
+        lines.append(f"{k:<20}{v:>10.3f}")
+    lines.append(f"{'total (no model)':<20}{report['total_s']:>10.3f}")
+    over = report["total_with_memory_trace_s"] / report["total_s"] - 1
+    lines.append(
+        f"{'with memory trace':<20}{report['total_with_memory_trace_s']:>10.3f}"
+        f"   ({100 * over:+.1f} %)"
+    )
+    lines.append(f"peak RSS {report['peak_rss_mb']:.0f} MB")
+    for what, rows in report.get("scaling_total_s", {}).items():
+        lines.append(f"total s vs {what}: " + ", ".join(f"{k}: {v:.2f}" for k, v in rows.items()))
+    return "\n".join(lines)
+
+
+def write_json(report: dict[str, Any], path: Path) -> None:
+    path.write_text(json.dumps(report, indent=2))
