@@ -41,22 +41,39 @@ class Uniforms:
         return Uniforms(c.to(device), u2.to(device))
 
 
-def sample_inverse_cdf(logits: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_inverse_cdf(
+    logits: torch.Tensor, u: torch.Tensor, block: int = 128, finite: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw indices from categorical distributions given by unnormalised log-probabilities.
 
+    Inverse-CDF sampling in two levels (sums of blocks of ``block`` entries, then the
+    entries of the chosen block), which vectorises well and keeps cumulative sums short.
+
     Args:
-        logits: (B, n) log-probabilities up to a constant; -inf = excluded.
+        logits: (B, n) log-probabilities up to a constant; -inf = excluded (probability 0).
         u: (B, k) uniforms in [0, 1).
+        finite: the caller guarantees no -inf entries (skips the exact-zero pass).
 
     Returns:
         idx (B, k) int64 and valid (B,) bool (False where every entry is excluded).
     """
-    p, m = exp_shifted(logits, dim=-1)
+    B, n = logits.shape
+    k = u.shape[1]
+    p, m = exp_shifted(logits, dim=-1, exact_zeros=not finite)
     valid = torch.isfinite(m[:, 0])
-    cdf = torch.cumsum(p, dim=-1)
-    target = (u * cdf[:, -1:]).to(cdf.dtype)
-    idx = torch.searchsorted(cdf, target, right=True).clamp_max(logits.shape[-1] - 1)
-    return idx, valid
+    nb = -(-n // block)
+    if nb * block != n:
+        p = torch.nn.functional.pad(p, (0, nb * block - n))
+    pb = p.view(B, nb, block)
+    cb = torch.cumsum(pb.sum(-1), dim=-1)  # (B, nb)
+    target = (u * cb[:, -1:]).to(cb.dtype)
+    j = torch.searchsorted(cb, target, right=True).clamp_max(nb - 1)  # (B, k) block
+    before = torch.where(j > 0, torch.gather(cb, 1, (j - 1).clamp_min(0)), 0.0)
+    rest = (target - before)[..., None]  # (B, k, 1)
+    rows = torch.arange(B, device=p.device)[:, None].expand(B, k)
+    inner = torch.cumsum(pb[rows, j], dim=-1)  # (B, k, block)
+    i = torch.searchsorted(inner, rest, right=True)[..., 0].clamp_max(block - 1)
+    return (j * block + i).clamp_max(n - 1), valid
 
 
 def sample_u1(problem: Problem, n: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
@@ -152,7 +169,7 @@ def draw_batch(
     """
     B, C, K = u_u2.shape
     logits_c = c_logits(problem, view, pix)
-    c_idx, _ = sample_inverse_cdf(logits_c, u_c)
+    c_idx, _ = sample_inverse_cdf(logits_c, u_c, finite=True)
     uv1 = pix.to(torch.float64)
     raster = epipolar_raster(problem, view, uv1)
     lg = u2_logits(problem, raster, c_idx)  # (B, C, V, L)

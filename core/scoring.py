@@ -72,6 +72,17 @@ def score_maps(
     )
 
 
+def max_pool3x3(img: torch.Tensor) -> torch.Tensor:
+    """3x3 max filter (stride 1, same size) of images (B, H, W), separable; -inf pads."""
+    out = img.clone()
+    out[:, :, 1:] = torch.maximum(out[:, :, 1:], img[:, :, :-1])
+    out[:, :, :-1] = torch.maximum(out[:, :, :-1], img[:, :, 1:])
+    rows = out.clone()
+    out[:, 1:] = torch.maximum(out[:, 1:], rows[:, :-1])
+    out[:, :-1] = torch.maximum(out[:, :-1], rows[:, 1:])
+    return out
+
+
 def score_poses(
     problem: Problem, maps: ScoreMaps, world_T_obj: torch.Tensor, chunk: int = 100
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -106,8 +117,7 @@ def score_poses(
             lp = lp - torch.index_select(maps.lse[v], 0, p_i)
             img = torch.full(m.shape, -math.inf, device=dev)
             img[b_i, p_i] = lp
-            img = Fnn.max_pool2d(img.reshape(-1, 1, s, s), 3, stride=1, padding=1)
-            img = img.reshape(m.shape)
+            img = max_pool3x3(img.reshape(-1, s, s)).reshape(m.shape)
             total = torch.where(m, img, 0.0).sum(-1)
             count = m.sum(-1)
             corr_score[sl, v] = torch.where(count > 0, total / count.clamp_min(1), floor)

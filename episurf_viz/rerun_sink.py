@@ -58,15 +58,16 @@ is named):
     ``info/summary``                   TextDocument (markdown): command, errors, timings
     ``info/config``                    TextDocument (markdown): the estimator config
     ``info/hypothesis``                TextLog [hypothesis]: one line per hypothesis
-    recording properties               ``episurf`` (command, seed, version, config JSON,
-                                       complete), ``errors``, ``timings`` (numbers)
+    recording properties               ``episurf`` (command, seed, version, config JSON),
+                                       ``errors``, ``timings`` (numbers), ``write``
+                                       (complete: bool, stages: the stages written)
 
 x_err colours: green (0) -> yellow (``ERR_FRACTION`` = 5 % of the diameter) -> red
 (twice that and more); grey where no GT is known.
 
 The file is written under a temporary name in the target folder and renamed when done.
 On Ctrl+C the partial recording is still finalised (footer written, property
-``episurf.complete = false``), renamed to the target and the interrupt re-raised.
+``write.complete = false``), renamed to the target and the interrupt re-raised.
 Content is deterministic: a fixed recording id derived from the command, seed and
 config; no wall-clock columns and no start-time property. The chunk and row ids rerun
 assigns still differ between writes, so the bytes differ; the decoded content does not.
@@ -270,7 +271,6 @@ def _log_info(rec: rr.RecordingStream, ctx: _Ctx) -> None:
             seed=int(sr.config.seed),
             version=str(sr.version),
             config=json.dumps(cfg, sort_keys=True),
-            complete=True,
         ),
     )
     summary = rr.TextDocument(_summary_markdown(sr), media_type="text/markdown")
@@ -777,29 +777,31 @@ def write_recording(sr, path: Path, force: bool = False) -> None:
     os.close(fd)
     tmp = Path(tmp_name)
     rec = _open_stream(sr)
+    written: list[str] = []
     done = interrupted = False
     try:
         rec.save(tmp, default_blueprint=build_blueprint(sr))
         for stage in STAGES:
             stage(rec, ctx)
+            written.append(stage.__name__.removeprefix("_log_"))
         done = True
     except KeyboardInterrupt:
         interrupted = True
         raise
     finally:
         with _sigint_ignored():
-            _finish(rec, sr, tmp, path, keep=done or interrupted, complete=done)
+            _finish(rec, tmp, path, keep=done or interrupted, complete=done, written=written)
 
 
-def _finish(rec: rr.RecordingStream, sr, tmp: Path, path: Path, keep: bool, complete: bool):
+def _finish(
+    rec: rr.RecordingStream, tmp: Path, path: Path, keep: bool, complete: bool, written: list
+) -> None:
     """Flush and close the stream (footer), then rename or remove the temporary file."""
     try:
-        if keep and not complete:
+        if keep:
             rec.reset_time()
-            rec.send_property(
-                "episurf",
-                rr.AnyValues(command=sr.command, seed=int(sr.config.seed), complete=False),
-            )
+            status = rr.AnyValues(complete=complete, stages=",".join(written))
+            rec.send_property("write", status)
         rec.flush()
     finally:
         rec.disconnect()

@@ -80,6 +80,14 @@ _EST_COLOR = (70, 130, 255)
 _GHOST_COLOR = (255, 150, 30)
 _FRUSTUM_COLOR = (40, 40, 40)
 _ACTIVE_COLOR = (230, 30, 30)
+#: scene layers with a Layers checkbox: label and the stages that show them.
+LAYERS = {
+    "gt_mesh": ("GT mesh", ("masks", "triplets", "hypotheses", "refinement", "result")),
+    "est_mesh": ("Estimate mesh", ("masks", "refinement", "result")),
+    "cloud": ("Triangulated points (all x)", ("result",)),
+    "grid": ("Table grid", STAGES),
+    "world": ("World frame", STAGES),
+}
 
 
 def unique_path(path: Path) -> Path:
@@ -129,7 +137,7 @@ class ViserDebugger:
         sr: SceneRun,
         port: int = 8080,
         host: str = "127.0.0.1",
-        image_plane: float = 0.45,
+        image_plane: float = 0.7,
         save_dir: str | Path | None = None,
         play_interval: float = 0.7,
         verbose: bool = False,
@@ -272,12 +280,11 @@ class ViserDebugger:
         h = self.handles
         sc.set_up_direction("+z")
         cams = np.array([v.world_T_cam[:3, 3] for v in self.views])
-        away = cams.mean(axis=0) - self.centre
-        away /= max(np.linalg.norm(away), 1e-9)
         dist = float(np.linalg.norm(cams - self.centre, axis=1).max())
+        (pos, at), _ = self._camera_views()
         ic = self.server.initial_camera
-        ic.position = tuple(self.centre + away * dist * 1.45)
-        ic.look_at = tuple(self.centre)
+        ic.position = tuple(pos)
+        ic.look_at = tuple(at)
         ic.up = (0.0, 0.0, 1.0)
         ic.near = max(1.0, 0.01 * self.diam)
         ic.far = 100.0 * dist
@@ -419,7 +426,9 @@ class ViserDebugger:
             g["stage"] = gui.add_dropdown("Stage", STAGES, initial_value=self.stage)
             g["stage"].on_update(self._locked(lambda: self._set_stage(g["stage"].value)))
             g["stage_info"] = gui.add_markdown("")
-        with gui.add_folder("Draw (u1 → c → u2 → x)"):
+        tabs = gui.add_tab_group()
+        g["tabs"] = tabs
+        with tabs.add_tab("Draw", icon=viser.Icon.LIST_NUMBERS):
             n = max(len(self.draws), 1)
             g["draw_slider"] = gui.add_slider(
                 "Draw", 0, max(n - 1, 1), 1, 0, disabled=len(self.draws) < 2
@@ -436,7 +445,7 @@ class ViserDebugger:
             )
             g["draw_c"].on_update(self._locked(self._refresh_draw))
             g["draw_info"] = gui.add_markdown("")
-        with gui.add_folder("Probe a pixel (live)"):
+        with tabs.add_tab("Probe", icon=viser.Icon.CROSSHAIR):
             g["probe_view"] = gui.add_dropdown(
                 "Probe view",
                 [f"view {i} (im {v.im_id})" for i, v in enumerate(self.views)],
@@ -453,7 +462,7 @@ class ViserDebugger:
                 "Click a camera image to probe", True, hint="click inside a frustum's image"
             )
             g["probe_info"] = gui.add_markdown("")
-        with gui.add_folder("Triplet", expand_by_default=False):
+        with tabs.add_tab("Triplet", icon=viser.Icon.TRIANGLE):
             T = len(self.triplets.snr) if self.triplets is not None else 1
             g["triplet_slider"] = gui.add_slider(
                 "Triplet", 0, max(T - 1, 1), 1, 0, disabled=self.triplets is None
@@ -466,7 +475,7 @@ class ViserDebugger:
             )
             g["triplet_next"].on_click(self._locked(lambda: self._step_slider("triplet_slider", 1)))
             g["triplet_info"] = gui.add_markdown("")
-        with gui.add_folder("Hypothesis", expand_by_default=False):
+        with tabs.add_tab("Hypothesis", icon=viser.Icon.SORT_DESCENDING):
             H = len(self.hyps.total) if self.hyps is not None else 1
             g["hyp_slider"] = gui.add_slider(
                 "Hypothesis rank", 0, max(H - 1, 1), 1, 0, disabled=self.hyps is None
@@ -477,7 +486,7 @@ class ViserDebugger:
             g["hyp_prev"].on_click(self._locked(lambda: self._step_slider("hyp_slider", -1)))
             g["hyp_next"].on_click(self._locked(lambda: self._step_slider("hyp_slider", 1)))
             g["hyp_info"] = gui.add_markdown("")
-        with gui.add_folder("Refinement", expand_by_default=False):
+        with tabs.add_tab("Refinement", icon=viser.Icon.TRENDING_UP):
             n_it = len(self.refine.poses) if self.refine is not None else 1
             g["refine_slider"] = gui.add_slider(
                 "Refinement iterate",
@@ -491,15 +500,14 @@ class ViserDebugger:
             g["refine_play"] = gui.add_checkbox("Play refinement", False)
             g["refine_info"] = gui.add_markdown("")
         with gui.add_folder("Layers", expand_by_default=False):
-            for key, label, node in (
-                ("show_gt", "GT mesh", "gt_mesh"),
-                ("show_est", "Estimate mesh", "est_mesh"),
-                ("show_cloud", "Triangulated points", "cloud"),
-                ("show_grid", "Table grid", "grid"),
-                ("show_world", "World frame", "world"),
-            ):
+            for node, (label, _stages) in LAYERS.items():
+                key = f"show_{node}"
                 g[key] = gui.add_checkbox(label, True, disabled=node not in self.handles)
-                g[key].on_update(self._locked(self._toggle_cb(key, node)))
+                g[key].on_update(self._locked(self._apply_layers))
+            g["view_object"] = gui.add_button("Look at the object", icon=viser.Icon.FOCUS_2)
+            g["view_object"].on_click(self._locked(lambda: self.look(close=True)))
+            g["view_all"] = gui.add_button("Show all cameras", icon=viser.Icon.CAMERA)
+            g["view_all"].on_click(self._locked(lambda: self.look(close=False)))
         with gui.add_folder("Errors and timings"):
             g["errors"] = gui.add_markdown(self._errors_md())
         self._build_rerun_gui()
@@ -564,12 +572,34 @@ class ViserDebugger:
         handle.wxyz = kw["wxyz"]
         handle.position = kw["position"]
 
-    def _toggle_cb(self, key: str, node: str) -> Callable[[], None]:
-        def fn() -> None:
+    def _apply_layers(self) -> None:
+        """Show each layer where its checkbox is on and the current stage uses it."""
+        for node, (_label, stages) in LAYERS.items():
             if node in self.handles:
-                self.handles[node].visible = bool(self.gui[key].value)
+                on = self.gui[f"show_{node}"].value if f"show_{node}" in self.gui else True
+                self.handles[node].visible = bool(on) and self.stage in stages
 
-        return fn
+    def _camera_views(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """(position, look_at) of the overview (every camera) and of a close view."""
+        cams = np.array([v.world_T_cam[:3, 3] for v in self.views])
+        away = cams.mean(axis=0) - self.centre
+        away /= max(np.linalg.norm(away), 1e-9)
+        dist = float(np.linalg.norm(cams - self.centre, axis=1).max())
+        far = (self.centre + away * dist * 1.3, self.centre)
+        # close: from the mean camera direction, far enough to see the image planes nearby
+        near_d = max(4.0 * self.diam, 0.6 * (1 - self.image_plane) * dist)
+        near = (self.centre + away * near_d, self.centre)
+        return far, near
+
+    def look(self, close: bool = True) -> None:
+        """Move every connected browser's camera to the close view or the overview."""
+        far, near = self._camera_views()
+        pos, at = near if close else far
+        for client in self.server.get_clients().values():
+            with client.atomic():
+                client.camera.up_direction = (0.0, 0.0, 1.0)
+                client.camera.position = tuple(pos)
+                client.camera.look_at = tuple(at)
 
     def _step_slider(self, name: str, step: int) -> None:
         s = self.gui[name]
@@ -619,6 +649,7 @@ class ViserDebugger:
             active = stage == "draws" and self.current_draw is not None
             hit = active and self.current_draw.view == g.index
             self.handles[f"frustum_{g.index}"].color = _ACTIVE_COLOR if hit else _FRUSTUM_COLOR
+        self._apply_layers()
         if stage == "refinement" and self.refine is not None:
             self._show_refine(int(self.gui["refine_slider"].value))
         elif prev == "refinement":
@@ -751,7 +782,7 @@ class ViserDebugger:
             if np.isfinite(line.segment).all():
                 segs.append(g.plane_points(line.segment))
             if len(line.pix):
-                dens_pts.append(g.plane_points(line.pix))
+                dens_pts.append(g.plane_points(line.pix, lift=0.99))
                 dens_val.append(line.log_p_u2)
         self._set_lines(h["epi"], np.array(segs).reshape(-1, 2, 3), (255, 255, 255))
         if dens_pts:
@@ -765,7 +796,9 @@ class ViserDebugger:
                 val = peak.max(axis=0)
             else:
                 val = p[min(int(choice[1:]), C - 1)]
-            self._set_points(h["u2_density"], np.concatenate(dens_pts), heat_colors(val))
+            keep = val >= 1e-3 * max(float(val.max()), 1e-300)  # the heat map's 3 decades
+            pts = np.concatenate(dens_pts)
+            self._set_points(h["u2_density"], pts[keep], heat_colors(val)[keep])
         else:
             self._set_points(h["u2_density"], np.zeros((0, 3)), np.zeros((0, 3)))
         # drawn u2s, their rays, triangulated x's (one colour per c)

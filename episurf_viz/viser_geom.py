@@ -48,17 +48,20 @@ PALETTE = np.array(
 )
 
 
-def heat_colors(values: np.ndarray, gamma: float = 0.5) -> np.ndarray:
-    """(N, 3) uint8 heat-map colours of non-negative ``values`` (N,), scaled by their maximum.
+def heat_colors(values: np.ndarray, decades: float = 3.0) -> np.ndarray:
+    """(N, 3) uint8 heat-map colours of non-negative ``values`` (N,) on a log scale.
 
-    ``gamma`` < 1 lifts the tails so that a peaked distribution still shows its spread.
+    The maximum is the hottest colour and ``decades`` orders of magnitude below it (or
+    zero) the coldest, so that a peaked distribution still shows its spread.
     """
     v = np.nan_to_num(np.asarray(values, dtype=np.float64), nan=0.0, posinf=0.0)
     v = np.clip(v, 0.0, None)
     top = v.max() if v.size else 0.0
     if top <= 0:
         return np.repeat(HEAT_LUT[:1], len(v), axis=0)
-    idx = np.clip(((v / top) ** gamma * 255).astype(np.int64), 0, 255)
+    with np.errstate(divide="ignore"):
+        t = 1.0 + np.log10(v / top) / decades
+    idx = np.clip((np.nan_to_num(t, neginf=0.0) * 255).astype(np.int64), 0, 255)
     return HEAT_LUT[idx]
 
 

@@ -177,3 +177,16 @@ def test_cli_help_and_errors(capsys, tmp_path):
     assert main(["info", "1"]) == 0
     out = capsys.readouterr().out
     assert "scene 000001 group 0" in out and "GT " in out
+
+
+def test_make_scenes_command_writes_a_dataset_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "gen"
+    assert (
+        main(["make-scenes", "--out", str(out), "--seed", "5", "--scenes", "1", "--views", "2"])
+        == 0
+    )
+    ds = BopDataset(out)
+    assert ds.scene_ids == [1] and len(ds.scene(1).image_ids) == 2
+    assert len(ds.objects) >= 5
+    assert main(["make-scenes", "--out", str(out), "--scenes", "1", "--views", "2"]) == 2
+    assert "pass --force" in capsys.readouterr().err
