@@ -190,3 +190,13 @@ def test_make_scenes_command_writes_a_dataset_and_refuses_to_overwrite(tmp_path,
     assert len(ds.objects) >= 5
     assert main(["make-scenes", "--out", str(out), "--scenes", "1", "--views", "2"]) == 2
     assert "pass --force" in capsys.readouterr().err
+
+
+def test_tless_folder_names_are_found(tmp_path):
+    src = sample_scenes_path()
+    (tmp_path / "models_cad").symlink_to(src / "models")
+    (tmp_path / "test_primesense").symlink_to(src / "test")
+    ds = BopDataset(tmp_path)
+    assert ds.models_path.name == "models_cad" and ds.split_path.name == "test_primesense"
+    assert ds.scene_ids == BopDataset(src).scene_ids
+    assert ds.scene(1).gt(0)[0].obj_id == BopDataset(src).scene(1).gt(0)[0].obj_id

@@ -215,3 +215,20 @@ def test_end_to_end_four_views_paper_defaults(sample_dataset, oracle):
     rel = np.array(rel)
     assert len(rel) >= 8
     assert np.mean(rel < 0.05) >= 0.9, rel
+
+
+def test_gt_correspondences_lie_on_the_epipolar_lines(sample_dataset, crops, oracle):
+    """The GT pixel of u1's surface point in another view is on the line F u1 (< 0.5 px)."""
+    from core.geometry import epipolar_lines
+
+    problem = _problem(sample_dataset, crops, oracle)
+    v0, v1 = crops.views[0], crops.views[1]
+    ys, xs = np.nonzero(v0.mask_visib)
+    pick = np.random.default_rng(0).choice(len(ys), 200)
+    uv1 = torch.tensor(np.stack([xs[pick], ys[pick]], 1), dtype=torch.float64)
+    pts = v0.obj_coords[ys[pick], xs[pick]].astype(np.float64)
+    cam = pts @ v1.cam_T_obj[:3, :3].T + v1.cam_T_obj[:3, 3]
+    uv2 = (cam @ v1.K_crop.T)[:, :2] / cam[:, 2:]
+    lines = epipolar_lines(problem.F[0, 1], uv1)
+    dist = (lines[:, :2] * torch.tensor(uv2)).sum(-1) + lines[:, 2]
+    assert dist.abs().max() < 0.5
