@@ -410,7 +410,15 @@ def estimate_pose(
         world_T_obj = torch.tensor(traj[-1], dtype=torch.float64, device=dev)
 
     run.result = _result(
-        problem, crops, world_T_obj, score, timings, "multi_view", syms, np.asarray(mesh.vertices)
+        problem,
+        crops,
+        world_T_obj,
+        poses[best],
+        score,
+        timings,
+        "multi_view",
+        syms,
+        np.asarray(mesh.vertices),
     )
     if trace.active:
         trace.emit(run.result)
@@ -421,6 +429,7 @@ def _result(
     problem: Problem,
     crops: CropSet,
     world_T_obj: torch.Tensor,
+    unrefined: torch.Tensor,
     score: float,
     timings: dict[str, float],
     method: str,
@@ -428,16 +437,19 @@ def _result(
     vertices: np.ndarray,
 ) -> Result:
     cam_T_obj = problem.cam_T_world @ world_T_obj
-    errors = None
+    errors = errors_unrefined = None
     if crops.world_T_obj is not None:
         errors = pose_errors(crops, _np(world_T_obj), syms, vertices)
+        errors_unrefined = pose_errors(crops, _np(unrefined), syms, vertices)
     return Result(
         world_T_obj=_np(world_T_obj),
         cam_T_obj=_np(cam_T_obj),
         score=score,
         timings=dict(timings),
         method=method,
+        world_T_obj_unrefined=_np(unrefined),
         errors=errors,
+        errors_unrefined=errors_unrefined,
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from core.geometry import project, rotation_angle_between, transform_points
@@ -68,3 +69,60 @@ def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_i
     rot = rotation_angle_between(T_est[:, :3, :3], G[:, :3, :3])
     trans = (T_est[:, :3, 3] - G[:, :3, 3]).norm(dim=-1)
     return rot, trans
+
+
+# --------------------------------------------------------------------------- VSD
+
+
+def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Convert a depth image (H, W) (z, mm) to distances along the pixel rays (mm)."""
+    h, w = depth.shape
+    xs = (np.arange(w) - K[0, 2]) / K[0, 0]
+    ys = (np.arange(h) - K[1, 2]) / K[1, 1]
+    return depth * np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2 + 1.0)
+
+
+def _visible(dist_test: np.ndarray, dist_model: np.ndarray, delta: float) -> np.ndarray:
+    """BOP'19 visibility: model pixels not behind the test surface (or without test depth)."""
+    return (dist_model > 0) & ((dist_model - dist_test <= delta) | (dist_test == 0))
+
+
+def vsd(
+    depth_est: np.ndarray,
+    depth_gt: np.ndarray,
+    depth_test: np.ndarray,
+    K: np.ndarray,
+    delta: float,
+    taus: np.ndarray,
+    diameter: float | None = None,
+) -> np.ndarray:
+    """Visible surface discrepancy (BOP'19), one error per tau.
+
+    Args:
+        depth_est, depth_gt: (H, W) depth renders of the model at the estimated / GT pose
+            (mm, 0 = background).
+        depth_test: (H, W) the test image's depth, mm (0 = missing).
+        K: (3, 3) intrinsics of the image.
+        delta: visibility tolerance, mm (T-LESS: 15).
+        taus: (T,) misalignment tolerances (relative to ``diameter`` when given, else mm).
+        diameter: object diameter, mm, to normalise distances by (BOP'19 does).
+
+    Returns:
+        (T,) errors in [0, 1].
+    """
+    d_test = depth_to_distance(depth_test, K)
+    d_gt = depth_to_distance(depth_gt, K)
+    d_est = depth_to_distance(depth_est, K)
+    visib_gt = _visible(d_test, d_gt, delta)
+    visib_est = _visible(d_test, d_est, delta) | (visib_gt & (d_est > 0))
+    inter = visib_gt & visib_est
+    union = int((visib_gt | visib_est).sum())
+    taus = np.asarray(taus, dtype=np.float64)
+    if union == 0:
+        return np.ones(len(taus))
+    dists = np.abs(d_gt[inter] - d_est[inter])
+    if diameter is not None:
+        dists = dists / diameter
+    outside = union - int(inter.sum())
+    costs = (dists[None, :] >= taus[:, None]).sum(axis=1)
+    return (costs + outside) / union

@@ -119,7 +119,9 @@ def estimate_single_view(
             err = gt.pose_err(torch.tensor(traj, device=dev)) if gt is not None else None
             trace.emit(Refinement(poses=traj, objective=obj, pose_err=err))
         world_T_obj = torch.tensor(traj[-1], dtype=torch.float64, device=dev)
-    result = _result(problem, crops, world_T_obj, score, timings, "single_view", syms, vertices)
+    result = _result(
+        problem, crops, world_T_obj, poses[0], score, timings, "single_view", syms, vertices
+    )
     if trace.active:
         trace.emit(result)
     return Run(result=result, trace=trace, problem=problem, config=cfg, surface=surface, gt=gt)

@@ -190,7 +190,9 @@ class Result:
     Attributes:
         world_T_obj: (4, 4); ``cam_T_obj``: (V, 4, 4); ``score``: the winner's total score.
         timings: seconds per stage; ``method``: "multi_view" or "single_view".
-        errors: errors against GT (mssd_mm, mssd_rel, mspd_px, rot_deg, trans_mm), or None.
+        world_T_obj_unrefined: (4, 4) the best-scoring hypothesis before refinement.
+        errors: errors against GT (mssd_mm, mspd_px, rot_deg, trans_mm), or None;
+            ``errors_unrefined``: the same for the unrefined pose.
     """
 
     world_T_obj: np.ndarray
@@ -198,7 +200,9 @@ class Result:
     score: float
     timings: dict[str, float]
     method: str
+    world_T_obj_unrefined: np.ndarray | None = None
     errors: dict[str, float] | None = None
+    errors_unrefined: dict[str, float] | None = None
 
 
 # --------------------------------------------------------------------------- traces

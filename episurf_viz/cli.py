@@ -210,6 +210,52 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    """BOP metrics over every multi-view group; the paper's table and the worst cases."""
+    import json
+
+    from tqdm import tqdm
+
+    from episurf_viz.evaluate import EvalSettings, format_summary, run_eval
+
+    ds_path = str((args.dataset or sample_scenes_path()).resolve())
+    settings = EvalSettings(
+        dataset=ds_path,
+        split=args.split,
+        model=args.model,
+        views=args.views,
+        seed=args.seed,
+        diagnostics=not args.no_diagnostics,
+    )
+    if (
+        args.out.exists()
+        and not args.force
+        and not args.out.with_name(args.out.name + ".partial.jsonl").exists()
+    ):
+        raise DataError(f"--out {args.out} exists; pass --force to overwrite it")
+    with tqdm(desc="instance sets", unit="set") as bar:
+
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        summary = run_eval(
+            settings,
+            args.scenes,
+            args.out,
+            workers=args.workers,
+            limit=args.limit,
+            progress=progress,
+        )
+    print(format_summary(summary))
+    print(f"wrote {args.out} (and the single-view / multi-view variants beside it)")
+    if args.json is not None:
+        args.json.write_text(json.dumps(summary, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="episurf-viz",
@@ -258,6 +304,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("eval", help="BOP metrics (AR) on every multi-view group, worst cases")
+    _dataset_arg(p)
+    p.add_argument("--scenes", type=int, nargs="*", default=None, help="scene ids (default all)")
+    p.add_argument("--model", default="oracle", help="correspondence model: oracle or a path")
+    p.add_argument("--views", type=int, default=4, help="views per group")
+    p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    p.add_argument("--out", type=Path, default=Path("results.csv"), help="BOP results CSV")
+    p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--limit", type=int, default=None, help="only the first N instance sets")
+    p.add_argument("--no-diagnostics", action="store_true", help="skip the stage diagnostics")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
     p.add_argument("file", type=Path, help="recording written by 'scene --save'")

@@ -281,7 +281,7 @@ class ViserDebugger:
         sc.set_up_direction("+z")
         cams = np.array([v.world_T_cam[:3, 3] for v in self.views])
         dist = float(np.linalg.norm(cams - self.centre, axis=1).max())
-        (pos, at), _ = self._camera_views()
+        pos, at = self.camera_view("planes")
         ic = self.server.initial_camera
         ic.position = tuple(pos)
         ic.look_at = tuple(at)
@@ -504,10 +504,13 @@ class ViserDebugger:
                 key = f"show_{node}"
                 g[key] = gui.add_checkbox(label, True, disabled=node not in self.handles)
                 g[key].on_update(self._locked(self._apply_layers))
-            g["view_object"] = gui.add_button("Look at the object", icon=viser.Icon.FOCUS_2)
-            g["view_object"].on_click(self._locked(lambda: self.look(close=True)))
-            g["view_all"] = gui.add_button("Show all cameras", icon=viser.Icon.CAMERA)
-            g["view_all"].on_click(self._locked(lambda: self.look(close=False)))
+            for which, label, icon in (
+                ("object", "View: the object", viser.Icon.FOCUS_2),
+                ("planes", "View: object and images", viser.Icon.PHOTO),
+                ("all", "View: all cameras", viser.Icon.CAMERA),
+            ):
+                g[f"view_{which}"] = gui.add_button(label, icon=icon)
+                g[f"view_{which}"].on_click(self._locked(lambda w=which: self.look(w)))
         with gui.add_folder("Errors and timings"):
             g["errors"] = gui.add_markdown(self._errors_md())
         self._build_rerun_gui()
@@ -579,22 +582,26 @@ class ViserDebugger:
                 on = self.gui[f"show_{node}"].value if f"show_{node}" in self.gui else True
                 self.handles[node].visible = bool(on) and self.stage in stages
 
-    def _camera_views(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-        """(position, look_at) of the overview (every camera) and of a close view."""
+    def camera_view(self, which: str = "planes") -> tuple[np.ndarray, np.ndarray]:
+        """(position, look_at) of a browser camera view, from the cameras' mean direction.
+
+        ``which``: "object" (close to the object), "planes" (the object and the frustums'
+        image planes; the initial view) or "all" (every camera).
+        """
         cams = np.array([v.world_T_cam[:3, 3] for v in self.views])
         away = cams.mean(axis=0) - self.centre
         away /= max(np.linalg.norm(away), 1e-9)
         dist = float(np.linalg.norm(cams - self.centre, axis=1).max())
-        far = (self.centre + away * dist * 1.3, self.centre)
-        # close: from the mean camera direction, far enough to see the image planes nearby
-        near_d = max(4.0 * self.diam, 0.6 * (1 - self.image_plane) * dist)
-        near = (self.centre + away * near_d, self.centre)
-        return far, near
+        d = {
+            "object": 3.0 * self.diam,
+            "planes": max(4.0 * self.diam, 0.6 * (1 - self.image_plane) * dist),
+            "all": 1.3 * dist,
+        }[which]
+        return self.centre + away * d, self.centre.copy()
 
-    def look(self, close: bool = True) -> None:
-        """Move every connected browser's camera to the close view or the overview."""
-        far, near = self._camera_views()
-        pos, at = near if close else far
+    def look(self, which: str = "planes") -> None:
+        """Move every connected browser's camera to a view (see :meth:`camera_view`)."""
+        pos, at = self.camera_view(which)
         for client in self.server.get_clients().values():
             with client.atomic():
                 client.camera.up_direction = (0.0, 0.0, 1.0)
@@ -700,7 +707,14 @@ class ViserDebugger:
 
     def _probe_from_gui(self) -> None:
         v = int(self.gui["probe_view"].value.split()[1])
-        self.probe(v, (int(self.gui["probe_x"].value), int(self.gui["probe_y"].value)))
+        self._probe_safe(v, (int(self.gui["probe_x"].value), int(self.gui["probe_y"].value)))
+
+    def _probe_safe(self, view: int, pix: tuple[int, int]) -> None:
+        """A probe from the GUI: an estimator error is shown in the Probe tab, not raised."""
+        try:
+            self.probe(view, pix)
+        except Exception as e:  # e.g. a run whose problem cannot be probed
+            self.gui["probe_info"].content = f"probe failed: `{type(e).__name__}: {e}`"
 
     def _frustum_click_cb(self, view: int) -> Callable[[Any], None]:
         def cb(event: Any) -> None:
@@ -711,7 +725,7 @@ class ViserDebugger:
                 return
             x, y = (int(round(float(t))) for t in uv)
             if 0 <= x < self.res and 0 <= y < self.res:
-                self.probe(view, (x, y))
+                self._probe_safe(view, (x, y))
 
         return cb
 
@@ -919,15 +933,24 @@ class ViserDebugger:
         res = self.sr.run.result
         out = [f"method **{res.method}**, score {res.score:.3f}"]
         e = res.errors
+        u = getattr(res, "errors_unrefined", None)  # newer traces: the pose before refinement
         if e is not None:
-            rel = 100 * e["mssd_mm"] / self.diam
+
+            def row(name: str, key: str, unit: str) -> str:
+                cells = [_fmt(e.get(key), unit)]
+                if key == "mssd_mm":
+                    cells[0] += f" ({100 * e[key] / self.diam:.2f} % of diam.)"
+                if u is not None:
+                    cells.append(_fmt(u.get(key), unit))
+                return f"| {name} | " + " | ".join(cells) + " |"
+
+            head = "| error | refined | unrefined |" if u is not None else "| error | value |"
+            out += [head, "|---" * (3 if u is not None else 2) + "|"]
             out += [
-                "| error | value |",
-                "|---|---|",
-                f"| MSSD | {_fmt(e.get('mssd_mm'), ' mm')} ({rel:.2f} % of diam.) |",
-                f"| MSPD | {_fmt(e.get('mspd_px'), ' px')} |",
-                f"| rotation | {_fmt(e.get('rot_deg'), '°')} |",
-                f"| translation | {_fmt(e.get('trans_mm'), ' mm')} |",
+                row("MSSD", "mssd_mm", " mm"),
+                row("MSPD", "mspd_px", " px"),
+                row("rotation", "rot_deg", "°"),
+                row("translation", "trans_mm", " mm"),
             ]
         else:
             out.append("no GT: errors unknown")
@@ -1013,7 +1036,7 @@ class ViserDebugger:
                 draws=max(len(sr.trace.draws), 1),
                 config=cfg,
                 progress=say,
-                command=f"{sr.command} (re-run from the viser GUI, seed {cfg.seed})",
+                command=f"{sr.command.split(' (re-run')[0]} (re-run from the viser GUI)",
                 **kw,
             )
         except Exception as e:  # shown in the GUI; the old scene stays

@@ -1,0 +1,434 @@
+"""``episurf-viz eval``: BOP metrics on every multi-view group, the paper's table, diagnostics.
+
+Every linked instance set of every view group (sets of 1 to V GT crops, the
+paper's protocol) is estimated once with the multi-view method (sets of one
+crop fall back to the single-view method, as in the paper) and, for the
+single-view comparison, once per crop from that crop alone. Each estimate
+gives one BOP result row per view (``cam_T_obj = cam_T_world @ world_T_obj``).
+Variants: ``single_view``, ``multi_view`` (best hypothesis before refinement),
+``multi_view_refined``.
+
+Finished sets are appended to ``<out>.partial.jsonl`` (keyed by the run's
+settings), so an interrupted run resumes where it stopped; sets run in
+parallel worker processes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shlex
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from core.bop import BopDataset
+from core.config import EstimatorConfig
+from core.crops import CropSet, make_crop_set
+from core.errors import DataError
+from core.estimate import estimate_pose
+from core.groups import LinkedInstance, dataset_groups, linked_instances
+from core.metrics import mspd, mssd, vsd
+from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
+from core.results_csv import ResultRow, write_results
+from core.symmetry import symmetric_point_distance, symmetry_transforms
+from core.trace import Correspondences, Hypotheses, MaskSamples, MemoryTrace, Triplets
+
+VARIANTS = ("single_view", "multi_view", "multi_view_refined")
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What determines an evaluation's results (the resume key)."""
+
+    dataset: str
+    split: str | None
+    model: str
+    views: int
+    seed: int
+    diagnostics: bool
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def list_sets(ds: BopDataset, scenes: list[int] | None, views: int) -> list[LinkedInstance]:
+    """Every linked instance set of every view group of the chosen scenes."""
+    if scenes:
+        missing = sorted(set(scenes) - set(ds.scene_ids))
+        if missing:
+            raise DataError(f"--scenes: no scene {missing[0]:06d} in {ds.split_path}")
+    out = []
+    for g in dataset_groups(ds, n_views=views):
+        if scenes and g.scene_id not in scenes:
+            continue
+        out.extend(linked_instances(ds, g))
+    return out
+
+
+def set_id(inst: LinkedInstance) -> str:
+    return f"{inst.scene_id:06d}-{inst.group_id}-{inst.gt_id}"
+
+
+# --------------------------------------------------------------------------- one set
+
+
+class SetEvaluator:
+    """Estimates and scores instance sets (one per worker process)."""
+
+    def __init__(self, settings: EvalSettings):
+        from episurf_viz.scene_run import load_model
+
+        self.s = settings
+        self.ds = BopDataset(settings.dataset, split=settings.split)
+        self.model = load_model(settings.model, self.ds, seed=settings.seed)
+        self.cfg = EstimatorConfig(seed=settings.seed)
+        self._renderers: dict[tuple[int, int], Any] = {}
+
+    def _renderer(self, w: int, h: int):
+        from core.render_gl import GLRenderer
+
+        if (w, h) not in self._renderers:
+            self._renderers[(w, h)] = GLRenderer(w, h)
+        return self._renderers[(w, h)]
+
+    def run(self, inst: LinkedInstance) -> dict[str, Any]:
+        """Rows, errors and diagnostics of one set (JSON-able)."""
+        crops = make_crop_set(self.ds, inst)
+        out: dict[str, Any] = {
+            "set": set_id(inst),
+            "scene_id": inst.scene_id,
+            "group_id": inst.group_id,
+            "gt_id": inst.gt_id,
+            "obj_id": inst.obj_id,
+            "im_ids": list(inst.im_ids),
+        }
+        trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
+        t0 = time.perf_counter()
+        run = estimate_pose(crops, self.model, self.ds, config=self.cfg, trace=trace)
+        t_multi = time.perf_counter() - t0
+        res = run.result
+        out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
+        out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
+        out["time_multi_s"] = t_multi
+        if len(crops) == 1:
+            out["single_view"] = out["multi_view_refined"]
+        else:
+            out["single_view"] = []
+            for v in crops.views:
+                one = CropSet(
+                    crops.scene_id,
+                    crops.group_id,
+                    crops.gt_id,
+                    crops.obj_id,
+                    [v],
+                    crops.world_T_obj,
+                )
+                t0 = time.perf_counter()
+                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg).result
+                out["single_view"] += self._rows(
+                    one, r1.world_T_obj, r1.score, time.perf_counter() - t0
+                )
+        if trace is not None:
+            out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
+        return out
+
+    def _rows(self, crops: CropSet, world_T_obj: np.ndarray, score: float, t: float) -> list:
+        """One row per view, with its errors against every GT of the object in that image."""
+        rows = []
+        scene = self.ds.scene(crops.scene_id)
+        info = self.ds.object(crops.obj_id)
+        mesh = self.ds.mesh(crops.obj_id)
+        pts = torch.tensor(np.asarray(mesh.vertices), dtype=torch.float64)
+        syms = torch.tensor(symmetry_transforms(info))
+        for v in crops.views:
+            cam_T_obj = v.cam_T_world @ world_T_obj
+            gts = [g for g in scene.gt(v.im_id) if g.obj_id == crops.obj_id]
+            T = torch.tensor(cam_T_obj)[None]
+            e_mssd, e_mspd, e_vsd = [], [], []
+            w, h = v.image_size
+            ren = self._renderer(w, h)
+            depth_test = scene.depth(v.im_id)
+            d_est = ren.depth_only([mesh], [cam_T_obj], v.K)
+            for g in gts:
+                G = torch.tensor(g.cam_T_obj)
+                e_mssd.append(float(mssd(T, G, pts, syms)[0][0]) / info.diameter)
+                e_mspd.append(float(mspd(T, G, torch.tensor(v.K), pts, syms, w)[0]))
+                d_gt = ren.depth_only([mesh], [g.cam_T_obj], v.K)
+                e_vsd.append(
+                    vsd(
+                        d_est, d_gt, depth_test, v.K, VSD_DELTA_TLESS, VSD_TAUS, info.diameter
+                    ).tolist()
+                )
+            rows.append(
+                {
+                    "im_id": v.im_id,
+                    "obj_id": crops.obj_id,
+                    "score": float(score),
+                    "cam_T_obj": cam_T_obj.tolist(),
+                    "time": float(t),
+                    "gt_ids": [g.gt_id for g in gts],
+                    "is_target": [g.gt_id == crops.gt_id for g in gts],
+                    "mssd": e_mssd,
+                    "mspd": e_mspd,
+                    "vsd": e_vsd,
+                }
+            )
+        return rows
+
+
+def stage_diagnostics(crops: CropSet, trace: MemoryTrace, res, ds: BopDataset) -> dict:
+    """Where errors come from: shares of good samples at each stage (5 % of the diameter)."""
+    info = ds.object(crops.obj_id)
+    tol = 0.05 * info.diameter
+    syms = torch.tensor(symmetry_transforms(info))
+    corr = trace.one(Correspondences)
+    ms = trace.one(MaskSamples)
+    r = crops.res
+    coords = np.stack([v.obj_coords.reshape(r * r, 3) for v in crops.views])
+    has = np.stack([v.mask_full.reshape(r * r) for v in crops.views])
+    flat = ms.pix[:, 1] * r + ms.pix[:, 0]
+    true_c = coords[ms.view, flat][corr.draw]  # (M, 3) true surface point of each u1
+    ok = has[ms.view, flat][corr.draw]
+    c_err = symmetric_point_distance(
+        torch.tensor(corr.c[ok]).double(), torch.tensor(true_c[ok]).double(), syms
+    ).numpy()
+    W = crops.world_T_obj
+    true_x = true_c @ W[:3, :3].T + W[:3, 3]
+    x_err = np.linalg.norm(corr.x - true_x, axis=1)[ok & corr.valid]
+    good_corr = corr.x_err < tol
+    tri = trace.one(Triplets)
+    hyp = trace.one(Hypotheses)
+    order = np.argsort(hyp.pose_err, kind="stable")
+    return {
+        "c_good": float(np.mean(c_err < tol)),
+        "x_good": float(np.mean(x_err < tol)),
+        "corr_good": float(np.mean(good_corr[corr.valid])),
+        "triplets_all_good": float(np.mean(good_corr[tri.idx].all(axis=1))),
+        "winner_rank_by_error": int(np.nonzero(order == hyp.best)[0][0]),
+        "best_hypothesis_err_rel": float(hyp.pose_err.min() / info.diameter),
+        "mssd_rel_before_refine": res.errors_unrefined["mssd_mm"] / info.diameter,
+        "mssd_rel_after_refine": res.errors["mssd_mm"] / info.diameter,
+    }
+
+
+_WORKER: SetEvaluator | None = None
+
+
+def _init_worker(settings: EvalSettings) -> None:
+    global _WORKER
+    torch.set_num_threads(1)
+    _WORKER = SetEvaluator(settings)
+
+
+def _work(inst: LinkedInstance) -> dict:
+    return _WORKER.run(inst)
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _load_partial(path: Path, key: str) -> dict[str, dict]:
+    done: dict[str, dict] = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by an interruption
+            if rec.get("settings") == key:
+                done[rec["result"]["set"]] = rec["result"]
+    return done
+
+
+def run_eval(
+    settings: EvalSettings,
+    scenes: list[int] | None,
+    out_csv: Path,
+    workers: int = 1,
+    limit: int | None = None,
+    progress=None,
+) -> dict[str, Any]:
+    """Evaluate; returns the summary (also what ``--json`` writes)."""
+    ds = BopDataset(settings.dataset, split=settings.split)
+    sets = list_sets(ds, scenes, settings.views)[: limit or None]
+    if not sets:
+        raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
+    partial = out_csv.with_name(out_csv.name + ".partial.jsonl")
+    key = settings.key()
+    done = _load_partial(partial, key)
+    todo = [s for s in sets if set_id(s) not in done]
+    if progress:
+        progress(len(sets) - len(todo), len(sets))
+    with open(partial, "a") as f:
+
+        def keep(result: dict) -> None:
+            done[result["set"]] = result
+            f.write(json.dumps({"settings": key, "result": result}) + "\n")
+            f.flush()
+            if progress:
+                progress(len([s for s in sets if set_id(s) in done]), len(sets))
+
+        if workers <= 1 or len(todo) <= 1:
+            _init_worker(settings)
+            for s in todo:
+                keep(_work(s))
+        else:
+            ctx = mp.get_context("spawn")
+            with ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=_init_worker, initargs=(settings,)
+            ) as pool:
+                for fut in as_completed([pool.submit(_work, s) for s in todo]):
+                    keep(fut.result())
+    results = [done[set_id(s)] for s in sets]
+    summary = summarize(results, settings)
+    write_variant_csvs(results, out_csv)
+    return summary
+
+
+def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
+    by_key: dict[tuple[int, int, int], list[dict]] = {}
+    for r in results:
+        for row in r[variant]:
+            by_key.setdefault((r["scene_id"], row["im_id"], row["obj_id"]), []).append(row)
+    items = []
+    for k, rows in by_key.items():
+        gt_ids = rows[0]["gt_ids"]
+        items.append(
+            ImageObjectErrors(
+                key=k,
+                scores=np.array([x["score"] for x in rows]),
+                gt_ids=np.array(gt_ids),
+                is_target=np.any([x["is_target"] for x in rows], axis=0),
+                mssd=np.array([x["mssd"] for x in rows]),
+                mspd=np.array([x["mspd"] for x in rows]),
+                vsd=np.array([x["vsd"] for x in rows]),
+            )
+        )
+    return items
+
+
+def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
+    """Average recalls per variant and object, timings, diagnostics and the worst sets."""
+    summary: dict[str, Any] = {"variants": {}, "per_object": {}, "settings": asdict(settings)}
+    for variant in VARIANTS:
+        rec = recalls(_items(results, variant))
+        summary["variants"][variant] = {
+            k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")
+        }
+    for obj in sorted({r["obj_id"] for r in results}):
+        sub = [r for r in results if r["obj_id"] == obj]
+        summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in VARIANTS}
+    summary["sets"] = len(results)
+    summary["mean_time_multi_view_s"] = float(np.mean([r["time_multi_s"] for r in results]))
+    diags = [r["diagnostics"] for r in results if "diagnostics" in r]
+    if diags:
+        summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
+    worst = sorted(
+        results,
+        key=lambda r: (
+            -max(row["mssd"][row["is_target"].index(True)] for row in r["multi_view_refined"])
+        ),
+    )
+    dataset_arg = (
+        ""
+        if settings.dataset == _default_dataset()
+        else f" --dataset {shlex.quote(settings.dataset)}"
+    )
+    summary["worst"] = [
+        {
+            "set": r["set"],
+            "obj_id": r["obj_id"],
+            "views": len(r["im_ids"]),
+            "mssd_rel": max(
+                row["mssd"][row["is_target"].index(True)] for row in r["multi_view_refined"]
+            ),
+            "command": (
+                f"episurf-viz scene {r['scene_id']:06d}{dataset_arg} --group {r['group_id']} "
+                f"--instance {r['gt_id']} --seed {settings.seed} --model {settings.model}"
+            ),
+        }
+        for r in worst[:10]
+    ]
+    return summary
+
+
+def _default_dataset() -> str:
+    from episurf_viz.paths import sample_scenes_path
+
+    return str(sample_scenes_path())
+
+
+def write_variant_csvs(results: list[dict], out_csv: Path) -> list[Path]:
+    """The refined multi-view rows to ``out_csv``; the other variants beside it."""
+    paths = []
+    for variant in VARIANTS:
+        path = (
+            out_csv
+            if variant == "multi_view_refined"
+            else out_csv.with_name(f"{out_csv.stem}.{variant.replace('_', '-')}{out_csv.suffix}")
+        )
+        rows = [
+            ResultRow(
+                r["scene_id"],
+                row["im_id"],
+                row["obj_id"],
+                row["score"],
+                np.array(row["cam_T_obj"]),
+                row["time"],
+            )
+            for r in results
+            for row in r[variant]
+        ]
+        write_results(path, rows)
+        paths.append(path)
+    return paths
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The paper-like table, per-object AR, timings, diagnostics and the worst sets."""
+    names = {
+        "single_view": "single-view (1 crop)",
+        "multi_view": "multi-view hypotheses",
+        "multi_view_refined": "+ multi-view refinement",
+    }
+    lines = [f"{'':<26}{'AR_VSD':>8}{'AR_MSSD':>9}{'AR_MSPD':>9}{'AR':>7}{'1-AR':>7}{'n':>6}"]
+    for v, row in summary["variants"].items():
+        lines.append(
+            f"{names[v]:<26}{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}"
+            f"{row['AR_MSPD']:>9.3f}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}{row['n']:>6}"
+        )
+    lines.append(
+        "AR per object (single / multi / refined): "
+        + "; ".join(
+            f"{o}: {a['single_view']:.2f}/{a['multi_view']:.2f}/{a['multi_view_refined']:.2f}"
+            for o, a in summary["per_object"].items()
+        )
+    )
+    lines.append(
+        f"{summary['sets']} sets; multi-view estimate "
+        f"{summary['mean_time_multi_view_s']:.1f} s on average"
+    )
+    if "diagnostics_mean" in summary:
+        lines.append(
+            "stage diagnostics (mean over multi-view sets): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in summary["diagnostics_mean"].items())
+        )
+    lines.append("worst sets (open one in the debugger with its command):")
+    for w in summary["worst"]:
+        lines.append(
+            f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
+            f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
+        )
+    return "\n".join(lines)
+
+
+def default_workers() -> int:
+    return max(1, min(4, (os.cpu_count() or 1)))
