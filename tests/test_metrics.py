@@ -1,0 +1,124 @@
+"""BOP pose errors, recalls and the results CSV: hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from core.errors import DataError
+from core.metrics import mspd, mssd, vsd
+from core.recall import ImageObjectErrors, match_count, recalls
+from core.results_csv import HEADER, ResultRow, bop_file_name, read_results, write_results
+from core.symmetry import rotation_about_axis, symmetry_transforms
+
+PTS = torch.tensor([[50.0, 0, 0], [-50, 0, 0], [0, 30, 0], [0, -30, 0], [0, 0, 20], [0, 0, -20]])
+K = torch.tensor([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
+
+
+def _pose(R=None, t=(0, 0, 500.0)) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = torch.as_tensor(np.eye(3) if R is None else R)
+    T[:3, 3] = torch.as_tensor(t)
+    return T
+
+
+def test_identical_poses_and_known_translation():
+    I = torch.eye(4, dtype=torch.float64)[None]
+    G = _pose()
+    assert float(mssd(G[None], G, PTS, I)[0][0]) == 0
+    assert float(mspd(G[None], G, K, PTS, I, 640)[0]) == 0
+    shifted = _pose(t=(3.0, 4.0, 500.0))
+    assert float(mssd(shifted[None], G, PTS, I)[0][0]) == pytest.approx(5.0)
+    # a lateral shift of 3 mm moves a projection by 600 * 3 / z px in x, most for the nearest
+    # point (z = 480 mm); the image is 1280 px wide, so MSPD reports half of that at 640 px
+    lateral = _pose(t=(3.0, 0.0, 500.0))
+    assert float(mspd(lateral[None], G, K, PTS, I, 1280)[0]) == pytest.approx(0.5 * 600 * 3 / 480)
+
+
+def test_symmetry_gives_zero_and_a_non_symmetry_does_not():
+    from core.bop import ObjectInfo
+
+    flip = np.eye(4)
+    flip[:3, :3] = rotation_about_axis(np.array([0, 0, 1.0]), np.pi)
+    info = ObjectInfo(1, 100.0, np.zeros(3), np.zeros(3), flip[None])
+    syms = torch.tensor(symmetry_transforms(info))
+    G = _pose()
+    est = G @ torch.tensor(flip)
+    assert float(mssd(est[None], G, PTS, syms)[0][0]) < 1e-9
+    assert float(mspd(est[None], G, K, PTS, syms, 640)[0]) < 1e-6
+    quarter = G.clone()
+    quarter[:3, :3] = torch.tensor(rotation_about_axis(np.array([0, 0, 1.0]), np.pi / 2))
+    assert float(mssd(quarter[None], G, PTS, syms)[0][0]) == pytest.approx(np.hypot(50, 50))
+
+
+def test_vsd_on_rendered_depth(sample_dataset):
+    from core.render_gl import GLRenderer
+
+    scene = sample_dataset.scene(1)
+    g = scene.gt(0)[0]
+    cam = scene.camera(0)
+    mesh = sample_dataset.mesh(g.obj_id)
+    d = sample_dataset.object(g.obj_id).diameter
+    taus = np.arange(0.05, 0.51, 0.05)
+    h, w = scene.depth(0).shape
+    with GLRenderer(w, h) as ren:
+        d_gt = ren.depth_only([mesh], [g.cam_T_obj], cam.K)
+        errs = []
+        for shift in (0.0, 5.0, 20.0):
+            T = g.cam_T_obj.copy()
+            T[0, 3] += shift
+            d_est = ren.depth_only([mesh], [T], cam.K)
+            errs.append(vsd(d_est, d_gt, scene.depth(0), cam.K, 15.0, taus, d))
+    assert np.all(errs[0] < 1e-6)
+    assert errs[1].mean() > 0.02 and np.all(errs[2] >= errs[1]) and errs[2].mean() > 0.1
+    empty = np.zeros((h, w), np.float32)
+    assert np.all(vsd(empty, empty, scene.depth(0), cam.K, 15.0, taus, d) == 1.0)
+
+
+def test_greedy_matching_and_average_recall():
+    # two GT instances of one object; the higher-scored estimate takes the GT it fits best
+    err = np.array([[0.02, 0.30], [0.04, 0.08]])
+    scores = np.array([0.9, 0.5])
+    target = np.array([True, True])
+    assert match_count(scores, err, target, 0.05) == 1  # est 0 takes GT 0; est 1 misses GT 1
+    assert match_count(scores, err, target, 0.10) == 2
+    assert match_count(scores, err, target, 0.01) == 0
+    assert match_count(scores, err, np.array([True, False]), 0.10) == 1  # non-targets don't count
+    item = ImageObjectErrors(
+        key=(1, 0, 1),
+        scores=np.array([1.0]),
+        gt_ids=np.array([0]),
+        is_target=np.array([True]),
+        mssd=np.array([[0.12]]),
+        mspd=np.array([[12.0]]),
+        vsd=np.full((1, 1, 10), 0.2),
+    )
+    r = recalls([item], n_targets=2)  # one more target that got no estimate
+    # MSSD: correct for thresholds 0.15..0.5 (8 of 10); MSPD: 15..50 (8 of 10);
+    # VSD: error 0.2 < thresholds 0.25..0.5 (6 of 10) for every tau; each recall halved
+    assert r["AR_MSSD"] == pytest.approx(0.4)
+    assert r["AR_MSPD"] == pytest.approx(0.4)
+    assert r["AR_VSD"] == pytest.approx(0.3)
+    assert r["AR"] == pytest.approx((0.4 + 0.4 + 0.3) / 3)
+
+
+def test_results_csv_round_trip(tmp_path):
+    T = np.eye(4)
+    T[:3, :3] = rotation_about_axis(np.array([1.0, 2, 3]), 0.4)
+    T[:3, 3] = [10.5, -3.25, 700.0]
+    rows = [ResultRow(1, 5, 3, 0.75, T, 1.5), ResultRow(1, 5, 4, 0.5, np.eye(4), 2.0)]
+    name = bop_file_name("episurf_viz", "tless")
+    assert name == "episurf-viz_tless-test.csv"
+    path = tmp_path / name
+    write_results(path, rows)
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(HEADER)
+    fields = lines[1].split(",")
+    assert len(fields) == 7 and len(fields[4].split()) == 9 and len(fields[5].split()) == 3
+    back = read_results(path)
+    np.testing.assert_allclose(back[0].cam_T_obj, T, atol=1e-6)
+    assert back[0].time == back[1].time == 2.0  # one time per image
+    path.write_text(lines[0] + "\n1,5,3,0.7,1 2 3,4 5 6,1\n")
+    with pytest.raises(DataError, match="line 2"):
+        read_results(path)
