@@ -18,9 +18,6 @@ Typical use::
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,77 +27,26 @@ from core.bop import BopDataset
 from core.config import EstimatorConfig
 from core.crops import CropSet
 from core.geometry import transform_points
-from core.metrics import mspd, mssd, rt_errors
 from core.models.base import CorrespondenceModel
 from core.problem import Problem, prepare_problem
-from core.refine import refine_pose
 from core.sampling import DrawBatch, Uniforms, draw_batch, line_segments, sample_u1
-from core.scoring import combine_scores, score_maps, score_poses
+from core.single_view import estimate_single_view
+from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
 from core.surface import SurfaceSamples, sample_surface
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import (
     Correspondences,
     Draw,
     EpipolarLine,
-    Hypotheses,
     Inputs,
     Masks,
     MaskSamples,
     NullTrace,
-    Refinement,
     Result,
     Trace,
     Triplets,
 )
 from core.triplets import best_triplets
-
-Progress = Callable[[str], None]
-
-
-def _np(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().numpy()
-
-
-@dataclass
-class GroundTruth:
-    """GT used for diagnostics only (never by the estimator itself).
-
-    Attributes:
-        world_T_obj: (4, 4); ``syms``: (S, 4, 4) symmetry transforms, identity first.
-        coords: (V, r*r, 3) GT object coordinates per crop pixel; ``has``: (V, r*r) bool.
-        eval_points: (P, 3) model points for pose errors (a subset of the mesh vertices).
-    """
-
-    world_T_obj: torch.Tensor
-    syms: torch.Tensor
-    coords: torch.Tensor
-    has: torch.Tensor
-    eval_points: torch.Tensor
-
-    @staticmethod
-    def from_crops(crops: CropSet, syms: np.ndarray, vertices: np.ndarray, device) -> GroundTruth:
-        v0 = crops.views[0]
-        if crops.world_T_obj is None or v0.obj_coords is None:
-            return None
-        r = crops.res
-        coords = np.stack([v.obj_coords.reshape(r * r, 3) for v in crops.views])
-        has = np.stack([v.mask_full.reshape(r * r) for v in crops.views])
-        step = max(1, len(vertices) // 400)
-        return GroundTruth(
-            world_T_obj=torch.tensor(crops.world_T_obj, dtype=torch.float64, device=device),
-            syms=torch.tensor(syms, dtype=torch.float64, device=device),
-            coords=torch.tensor(coords, device=device),
-            has=torch.tensor(has, device=device),
-            eval_points=torch.tensor(vertices[::step], dtype=torch.float64, device=device),
-        )
-
-    def pose_err(self, world_T_obj: torch.Tensor, chunk: int = 100) -> np.ndarray:
-        """MSSD (mm) of poses (H, 4, 4) on the subset of model points."""
-        errs = [
-            mssd(T, self.world_T_obj, self.eval_points, self.syms)[0]
-            for T in world_T_obj.split(chunk)
-        ]
-        return _np(torch.cat(errs))
 
 
 @dataclass
@@ -156,15 +102,6 @@ class Run:
         return _draw_artifact(self.problem, batch, 0, -1 if index is None else index, self.gt)
 
 
-@contextmanager
-def _timed(timings: dict[str, float], name: str, device: torch.device):
-    t0 = time.perf_counter()
-    yield
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
-
-
 def _draw_artifact(
     problem: Problem, b: DrawBatch, i: int, index: int, gt: GroundTruth | None
 ) -> Draw:
@@ -179,9 +116,9 @@ def _draw_artifact(
         lines.append(
             EpipolarLine(
                 view=w,
-                segment=_np(seg[w]).astype(np.float32),
-                pix=_np(b.raster.uv[i, w][ok]).astype(np.float32),
-                log_p_u2=_np(b.u2_log[i, :, w][:, ok]).astype(np.float32),
+                segment=to_np(seg[w]).astype(np.float32),
+                pix=to_np(b.raster.uv[i, w][ok]).astype(np.float32),
+                log_p_u2=to_np(b.u2_log[i, :, w][:, ok]).astype(np.float32),
             )
         )
     c = problem.points[b.c_idx[i]]
@@ -191,24 +128,24 @@ def _draw_artifact(
         v = int(b.view[i])
         if bool(gt.has[v, flat]):
             true_c = gt.coords[v, flat].to(c)
-            c_err = _np(symmetric_point_distance(c, true_c.expand_as(c), gt.syms))
+            c_err = to_np(symmetric_point_distance(c, true_c.expand_as(c), gt.syms))
             true_x = transform_points(gt.world_T_obj, true_c.double()[None])[0]
-            x_err = _np((b.x[i] - true_x).norm(dim=-1))
+            x_err = to_np((b.x[i] - true_x).norm(dim=-1))
     return Draw(
         index=index,
         view=int(b.view[i]),
-        pix=_np(b.pix[i]).astype(np.float32),
-        p_c=_np(p_c).astype(np.float32),
-        c_idx=_np(b.c_idx[i]),
-        c=_np(c),
+        pix=to_np(b.pix[i]).astype(np.float32),
+        p_c=to_np(p_c).astype(np.float32),
+        c_idx=to_np(b.c_idx[i]),
+        c=to_np(c),
         lines=lines,
-        u2_view=_np(b.view2[i]),
-        u2_pix=_np(b.uv2[i]).astype(np.float32),
-        x=_np(b.x[i]).astype(np.float32),
-        ray1_origin=_np(b.o1[i]),
-        ray1_dir=_np(b.d1[i]),
-        ray2_origin=_np(b.o2[i]),
-        ray2_dir=_np(b.d2[i]),
+        u2_view=to_np(b.view2[i]),
+        u2_pix=to_np(b.uv2[i]).astype(np.float32),
+        x=to_np(b.x[i]).astype(np.float32),
+        ray1_origin=to_np(b.o1[i]),
+        ray1_dir=to_np(b.d1[i]),
+        ray2_origin=to_np(b.o2[i]),
+        ray2_dir=to_np(b.d2[i]),
         c_err=c_err,
         x_err=x_err,
     )
@@ -246,10 +183,10 @@ def estimate_pose(
     surface = sample_surface(mesh, cfg.n_surface)
 
     say("model")
-    with _timed(timings, "model", dev):
+    with timed(timings, "model", dev):
         out = model.infer(crops.views, obj_id)
         keys = model.keys(obj_id, torch.as_tensor(surface.points, device=dev))
-    with _timed(timings, "prepare", dev):
+    with timed(timings, "prepare", dev):
         problem = prepare_problem(crops, out, keys, surface, info.diameter, cfg, gen, dev)
     syms = symmetry_transforms(info)
     gt = (
@@ -263,45 +200,34 @@ def estimate_pose(
                 obj_id=obj_id,
                 n_views=problem.V,
                 res=problem.r,
-                K_crops=_np(problem.K),
-                cam_T_world=_np(problem.cam_T_world),
+                K_crops=to_np(problem.K),
+                cam_T_world=to_np(problem.cam_T_world),
                 surface_points=surface.points,
                 surface_normals=surface.normals,
                 world_T_obj_gt=crops.world_T_obj,
                 config=cfg.to_dict(),
             )
         )
-        trace.emit(Masks(probs=_np(torch.sigmoid(problem.mask_logits))))
+        trace.emit(Masks(probs=to_np(torch.sigmoid(problem.mask_logits))))
     if problem.V == 1:
-        from core.single_view import estimate_single_view
-
-        return estimate_single_view(
-            problem,
-            crops,
-            cfg,
-            trace,
-            gt,
-            surface,
-            timings,
-            gen,
-            say,
-            syms,
-            np.asarray(mesh.vertices),
+        result = estimate_single_view(
+            problem, crops, cfg, trace, gt, timings, gen, say, syms, np.asarray(mesh.vertices)
         )
+        return Run(result=result, trace=trace, problem=problem, config=cfg, surface=surface, gt=gt)
 
     # ---- stage 1: u1 from the masks
     say("sample u1")
     C, Kc = cfg.n_c_per_u1, cfg.n_u2_per_c
-    with _timed(timings, "sample_u1", dev):
+    with timed(timings, "sample_u1", dev):
         u1_view, u1_pix = sample_u1(problem, cfg.n_mask_samples, gen)
         uni = Uniforms.draw(cfg.n_mask_samples, C, Kc, gen, dev)
     if trace.active:
-        trace.emit(MaskSamples(view=_np(u1_view), pix=_np(u1_pix)))
+        trace.emit(MaskSamples(view=to_np(u1_view), pix=to_np(u1_pix)))
 
     # ---- stages 2-3: c from p(c|u1), u2 along the epipolar lines, triangulation
     say("sample correspondences")
     xs, cidx, valid, view2, uv2 = [], [], [], [], []
-    with _timed(timings, "sample_c_u2", dev):
+    with timed(timings, "sample_c_u2", dev):
         for s in range(0, cfg.n_mask_samples, cfg.batch_u1):
             sl = slice(s, s + cfg.batch_u1)
             b = draw_batch(problem, u1_view[sl], u1_pix[sl], uni.c[sl], uni.u2[sl])
@@ -330,7 +256,7 @@ def estimate_pose(
         x_err = None
         if gt is not None:
             x_obj = transform_points(torch.linalg.inv(gt.world_T_obj), x_all)
-            x_err = _np(
+            x_err = to_np(
                 torch.cat(
                     [
                         symmetric_point_distance(a, b.double(), gt.syms)
@@ -340,13 +266,13 @@ def estimate_pose(
             )
         trace.emit(
             Correspondences(
-                x=_np(x_all).astype(np.float32),
-                c=_np(c_all),
-                c_idx=_np(c_idx_all),
+                x=to_np(x_all).astype(np.float32),
+                c=to_np(c_all),
+                c_idx=to_np(c_idx_all),
                 draw=np.repeat(np.arange(cfg.n_mask_samples), C * Kc),
-                view2=_np(torch.cat(view2)),
-                u2_pix=_np(torch.cat(uv2)).astype(np.float32),
-                valid=_np(valid_all),
+                view2=to_np(torch.cat(view2)),
+                u2_pix=to_np(torch.cat(uv2)).astype(np.float32),
+                valid=to_np(valid_all),
                 x_err=x_err,
             )
         )
@@ -359,62 +285,30 @@ def estimate_pose(
             "fewer than 3 valid 3D-3D correspondences: the masks or the "
             "epipolar geometry give nothing to triangulate"
         )
-    with _timed(timings, "triplets_kabsch", dev):
+    with timed(timings, "triplets_kabsch", dev):
         tri_idx, snr, poses = best_triplets(
             x_all[ok], c_all[ok], cfg.n_triplets, cfg.n_hypotheses, gen
         )
-    pose_err = gt.pose_err(poses) if gt is not None else None
     if trace.active:
         trace.emit(
             Triplets(
-                idx=_np(ok[tri_idx]),
-                snr=_np(snr),
-                poses=_np(poses),
+                idx=to_np(ok[tri_idx]),
+                snr=to_np(snr),
+                poses=to_np(poses),
                 n_drawn=cfg.n_triplets,
-                pose_err=pose_err,
+                pose_err=gt.pose_err(poses) if gt is not None else None,
             )
         )
 
-    # ---- stage 5: scoring
-    say("score hypotheses")
-    with _timed(timings, "score", dev):
-        maps = score_maps(problem, cfg.score_downsample, cfg.score_lse_keys, cfg.mask_floor, gen)
-        ms, cs = score_poses(problem, maps, poses, cfg.score_chunk)
-        per_view, total = combine_scores(problem, ms, cs)
-        best = int(total.argmax())
-    if trace.active:
-        trace.emit(
-            Hypotheses(
-                poses=_np(poses),
-                mask_score=_np(ms.mean(-1)),
-                corr_score=_np(cs.mean(-1)),
-                total=_np(total),
-                per_view_total=_np(per_view),
-                best=best,
-                pose_err=pose_err,
-            )
-        )
-    world_T_obj = poses[best]
-    score = float(total[best])
-
-    # ---- stage 6: refinement
-    if cfg.refine:
-        say("refine")
-        with _timed(timings, "refine", dev):
-            traj, obj = refine_pose(
-                problem, world_T_obj, cfg.refine_max_iter, cfg.refine_points, generator=gen
-            )
-        if trace.active:
-            err = gt.pose_err(torch.tensor(traj, device=dev)) if gt is not None else None
-            trace.emit(Refinement(poses=traj, objective=obj, pose_err=err))
-        world_T_obj = torch.tensor(traj[-1], dtype=torch.float64, device=dev)
-
-    run.result = _result(
+    # ---- stages 5 and 6: scoring and refinement
+    poses, total, best = score_stage(problem, poses, cfg, trace, gt, timings, gen, say)
+    world_T_obj = refine_stage(problem, poses[best], cfg, trace, gt, timings, gen, say)
+    run.result = make_result(
         problem,
         crops,
         world_T_obj,
         poses[best],
-        score,
+        float(total[best]),
         timings,
         "multi_view",
         syms,
@@ -423,56 +317,3 @@ def estimate_pose(
     if trace.active:
         trace.emit(run.result)
     return run
-
-
-def _result(
-    problem: Problem,
-    crops: CropSet,
-    world_T_obj: torch.Tensor,
-    unrefined: torch.Tensor,
-    score: float,
-    timings: dict[str, float],
-    method: str,
-    syms: np.ndarray,
-    vertices: np.ndarray,
-) -> Result:
-    cam_T_obj = problem.cam_T_world @ world_T_obj
-    errors = errors_unrefined = None
-    if crops.world_T_obj is not None:
-        errors = pose_errors(crops, _np(world_T_obj), syms, vertices)
-        errors_unrefined = pose_errors(crops, _np(unrefined), syms, vertices)
-    return Result(
-        world_T_obj=_np(world_T_obj),
-        cam_T_obj=_np(cam_T_obj),
-        score=score,
-        timings=dict(timings),
-        method=method,
-        world_T_obj_unrefined=_np(unrefined),
-        errors=errors,
-        errors_unrefined=errors_unrefined,
-    )
-
-
-def pose_errors(
-    crops: CropSet, world_T_obj: np.ndarray, syms: np.ndarray, vertices: np.ndarray
-) -> dict[str, float]:
-    """Errors of a world_T_obj against the crops' GT: MSSD (mm), the worst view's MSPD (px),
-    rotation (deg) and translation (mm) against the nearest symmetric GT pose."""
-    T = torch.tensor(world_T_obj, dtype=torch.float64)[None]
-    G = torch.tensor(crops.world_T_obj, dtype=torch.float64)
-    pts = torch.tensor(vertices, dtype=torch.float64)
-    syms = torch.tensor(syms, dtype=torch.float64)
-    e, arg = mssd(T, G, pts, syms)
-    rot, trans = rt_errors(T, G, syms, arg)
-    mspds = []
-    for v in crops.views:
-        cam = torch.tensor(v.cam_T_world, dtype=torch.float64)
-        mspds.append(
-            float(mspd(cam @ T, cam @ G, torch.tensor(v.K), pts, syms, v.image_size[0])[0])
-        )
-    return {
-        "mssd_mm": float(e[0]),
-        "mspd_px": max(mspds),
-        "rot_deg": float(rot[0]),
-        "trans_mm": float(trans[0]),
-    }

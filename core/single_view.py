@@ -2,7 +2,7 @@
 
 2D-3D correspondences are drawn from the mask and p(c | u); random triplets of them
 give P3P hypotheses (up to 4 each); hypotheses are pruned by how many of a fixed
-set of drawn correspondences they reproject within ``inlier_px``; the best
+set of drawn correspondences they reproject within 3 % of the crop; the best
 ``sv_n_scored`` are scored with SurfEmb's score and the winner is refined.
 """
 
@@ -16,10 +16,9 @@ from core.crops import CropSet
 from core.geometry import pixel_rays, project, transform_points
 from core.p3p import p3p
 from core.problem import Problem
-from core.refine import refine_pose
 from core.sampling import c_logits, sample_inverse_cdf, sample_u1
-from core.scoring import combine_scores, score_maps, score_poses
-from core.trace import Hypotheses, MaskSamples, Refinement, Trace
+from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
+from core.trace import MaskSamples, Result, Trace
 
 
 def single_view_hypotheses(
@@ -67,61 +66,35 @@ def estimate_single_view(
     crops: CropSet,
     cfg: EstimatorConfig,
     trace: Trace,
-    gt,
-    surface,
-    timings: dict,
+    gt: GroundTruth | None,
+    timings: dict[str, float],
     gen: torch.Generator,
-    say,
+    say: Progress,
     syms: np.ndarray,
     vertices: np.ndarray,
-):
-    """Single-view SurfEmb on a one-crop set; returns a :class:`core.estimate.Run`."""
-    from core.estimate import Run, _np, _result, _timed  # the orchestrator owns these helpers
-
-    dev = problem.device
+) -> Result:
+    """Single-view SurfEmb on a one-crop set (hypotheses, scoring, refinement)."""
     say("single-view hypotheses")
-    with _timed(timings, "pnp_hypotheses", dev):
+    with timed(timings, "pnp_hypotheses", problem.device):
         poses, inl, view, pix = single_view_hypotheses(problem, cfg.sv_n_hypotheses, gen)
-        keep = torch.topk(inl, min(cfg.sv_n_scored, len(inl))).indices
-        poses = poses[keep]
+        poses = poses[torch.topk(inl, min(cfg.sv_n_scored, len(inl))).indices]
     if len(poses) == 0:
         raise RuntimeError("single view: no valid P3P hypothesis (check the mask and model)")
     if trace.active:
-        trace.emit(MaskSamples(view=_np(view), pix=_np(pix)))
-    say("score hypotheses")
-    with _timed(timings, "score", dev):
-        maps = score_maps(problem, cfg.score_downsample, cfg.score_lse_keys, cfg.mask_floor, gen)
-        ms, cs = score_poses(problem, maps, poses, cfg.score_chunk)
-        per_view, total = combine_scores(problem, ms, cs)
-        order = torch.argsort(total, descending=True)
-        poses, ms, cs, per_view, total = (t[order] for t in (poses, ms, cs, per_view, total))
-    pose_err = gt.pose_err(poses) if gt is not None else None
-    if trace.active:
-        trace.emit(
-            Hypotheses(
-                poses=_np(poses),
-                mask_score=_np(ms.mean(-1)),
-                corr_score=_np(cs.mean(-1)),
-                total=_np(total),
-                per_view_total=_np(per_view),
-                best=0,
-                pose_err=pose_err,
-            )
-        )
-    world_T_obj, score = poses[0], float(total[0])
-    if cfg.refine:
-        say("refine")
-        with _timed(timings, "refine", dev):
-            traj, obj = refine_pose(
-                problem, world_T_obj, cfg.refine_max_iter, cfg.refine_points, generator=gen
-            )
-        if trace.active:
-            err = gt.pose_err(torch.tensor(traj, device=dev)) if gt is not None else None
-            trace.emit(Refinement(poses=traj, objective=obj, pose_err=err))
-        world_T_obj = torch.tensor(traj[-1], dtype=torch.float64, device=dev)
-    result = _result(
-        problem, crops, world_T_obj, poses[0], score, timings, "single_view", syms, vertices
+        trace.emit(MaskSamples(view=to_np(view), pix=to_np(pix)))
+    poses, total, best = score_stage(problem, poses, cfg, trace, gt, timings, gen, say, sort=True)
+    world_T_obj = refine_stage(problem, poses[best], cfg, trace, gt, timings, gen, say)
+    result = make_result(
+        problem,
+        crops,
+        world_T_obj,
+        poses[best],
+        float(total[best]),
+        timings,
+        "single_view",
+        syms,
+        vertices,
     )
     if trace.active:
         trace.emit(result)
-    return Run(result=result, trace=trace, problem=problem, config=cfg, surface=surface, gt=gt)
+    return result
