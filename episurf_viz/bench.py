@@ -57,11 +57,30 @@ def _time_runs(
     return out
 
 
+def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, float]:
+    """Latency of stepping a draw and of a live probe in the viser debugger (server side)."""
+    import socket
+
+    from episurf_viz.scene_run import run_scene
+    from episurf_viz.viser_app import ViserDebugger
+
+    sr = run_scene(1, dataset=dataset, device=device, command="episurf-viz bench")
+    with socket.socket() as s:  # a free port for the throwaway server
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dbg = ViserDebugger(sr, port=port)
+    try:
+        return dbg.time_step(n)
+    finally:
+        dbg.stop()
+
+
 def run_bench(
     dataset: Path | None = None,
     repeats: int = 3,
     device: str = "cpu",
     scaling: bool = True,
+    viewer: bool = True,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Benchmark the estimator; returns the JSON-able report."""
@@ -98,6 +117,9 @@ def run_bench(
             "threads": torch.get_num_threads(),
         },
     }
+    if viewer:
+        say("viewer latency")
+        report["viewer_ms"] = viewer_latency(dataset, device)
     if scaling:
         grow: dict[str, dict[str, float]] = {"n_mask_samples": {}, "views": {}, "n_surface": {}}
         for n in (1000, 2500, 5000, 10000):
@@ -130,6 +152,12 @@ def format_report(report: dict[str, Any]) -> str:
         f"   ({100 * over:+.1f} %)"
     )
     lines.append(f"peak RSS {report['peak_rss_mb']:.0f} MB")
+    if "viewer_ms" in report:
+        v = report["viewer_ms"]
+        lines.append(
+            f"viser debugger: step a draw {v['step_ms']:.1f} ms, probe a pixel "
+            f"{v['probe_ms']:.1f} ms (mean of {v['n']})"
+        )
     for what, rows in report.get("scaling_total_s", {}).items():
         lines.append(f"total s vs {what}: " + ", ".join(f"{k}: {v:.2f}" for k, v in rows.items()))
     return "\n".join(lines)

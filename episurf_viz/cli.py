@@ -201,7 +201,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     report = run_bench(
-        args.dataset, repeats=args.repeats, device=args.device, scaling=not args.no_scaling
+        args.dataset,
+        repeats=args.repeats,
+        device=args.device,
+        scaling=not args.no_scaling,
+        viewer=not args.no_viewer,
     )
     print(format_report(report))
     if args.json is not None:
@@ -302,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
+    p.add_argument("--no-viewer", action="store_true", help="skip the viewer latency runs")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
     p.set_defaults(func=cmd_bench)
 

@@ -38,6 +38,7 @@ is named):
     ``world/draw/surface``             Transform3D: GT pose if known, else the estimate
     ``world/draw/surface/p_c``         Points3D [draw]: surface samples (object frame)
                                        coloured by p(c | u1), log scale over 3 decades
+                                       (likelier samples also drawn larger)
     ``world/draw/surface/c``           Points3D [draw]: the drawn c's
     ``world/draw/ray1``                LineStrips3D [draw]: ray of u1
     ``world/draw/ray2``                LineStrips3D [draw]: rays of the u2s, to x
@@ -124,8 +125,8 @@ GHOST_COLOR = (120, 170, 255)
 REFINE_COLOR = (200, 120, 255)
 U1_COLOR = (255, 60, 60)
 RAY1_COLOR = (255, 90, 90)
-RAY2_COLOR = (90, 200, 255)
-LINE_COLOR = (255, 230, 60)
+RAY2_COLOR = (120, 140, 255)
+LINE_COLOR = (0, 230, 255)
 UNKNOWN_COLOR = (170, 170, 170)
 
 # ------------------------------------------------------------------------------ helpers
@@ -365,7 +366,7 @@ def _log_masks(rec: rr.RecordingStream, ctx: _Ctx) -> None:
             rgba = np.concatenate(
                 [
                     heat_colors(p.ravel()).reshape(*p.shape, 3),
-                    (p * 110).astype(np.uint8)[..., None],
+                    (p * 80).astype(np.uint8)[..., None],
                 ],
                 axis=-1,
             )
@@ -374,7 +375,7 @@ def _log_masks(rec: rr.RecordingStream, ctx: _Ctx) -> None:
             pix = samples.pix[samples.view == i]
             rec.log(
                 f"{base}/u1_all",
-                rr.Points2D(_rr_px(pix), radii=0.6, colors=(230, 230, 230, 110), draw_order=10.0),
+                rr.Points2D(_rr_px(pix), radii=0.5, colors=(255, 255, 255), draw_order=10.0),
                 static=True,
             )
 
@@ -486,7 +487,9 @@ def _log_draw_3d(rec: rr.RecordingStream, ctx: _Ctx, d: Draw) -> None:
     p = np.asarray(d.p_c, dtype=np.float64)
     pmax = max(float(p.max()), 1e-30) if p.size else 1.0
     t = 1.0 + np.log10(np.maximum(p / pmax, 1e-12)) / 3.0
-    rec.log("world/draw/surface/p_c", rr.Points3D.from_fields(colors=heat_colors(t)))
+    t = np.clip(t, 0.0, 1.0)
+    radii = (ctx.radius * (0.7 + 2.3 * t**2)).astype(np.float32)  # peaks stand out
+    rec.log("world/draw/surface/p_c", rr.Points3D.from_fields(colors=heat_colors(t), radii=radii))
     c_labels = [
         f"c{k}" + (f" err {d.c_err[k]:.1f} mm" if d.c_err is not None else "")
         for k in range(len(d.c))
@@ -495,7 +498,7 @@ def _log_draw_3d(rec: rr.RecordingStream, ctx: _Ctx, d: Draw) -> None:
         "world/draw/surface/c",
         rr.Points3D(
             d.c,
-            radii=2.5 * ctx.radius,
+            radii=5.0 * ctx.radius,
             colors=err_colors(d.c_err, ctx.err_threshold, len(d.c)),
             labels=c_labels,
             show_labels=False,
@@ -541,7 +544,7 @@ def _log_correspondences(rec: rr.RecordingStream, ctx: _Ctx) -> None:
     rec.log(
         "world/corr",
         rr.Points3D(
-            corr.x[ok], radii=0.6 * ctx.radius, colors=err_colors(err, ctx.err_threshold, ok.sum())
+            corr.x[ok], radii=0.4 * ctx.radius, colors=err_colors(err, ctx.err_threshold, ok.sum())
         ),
         static=True,
     )
@@ -677,15 +680,23 @@ STAGES: tuple[Callable[[rr.RecordingStream, _Ctx], None], ...] = (
 # ------------------------------------------------------------------------------ blueprint
 
 
+def _oblique(away: np.ndarray) -> np.ndarray:
+    """Unit direction 40 degrees above the table, on the side of ``away`` (world z up)."""
+    flat = np.array([away[0], away[1], 0.0])
+    if np.linalg.norm(flat) < 1e-6:
+        flat = np.array([1.0, 0.0, 0.0])
+    flat /= np.linalg.norm(flat)
+    el = np.deg2rad(40.0)
+    return np.cos(el) * flat + np.array([0.0, 0.0, np.sin(el)])
+
+
 def build_blueprint(sr) -> rrb.Blueprint:
     """The default layout: big 3D world view, plots and text on the right, crops below."""
     n = len(sr.crops)
     ref = sr.crops.world_T_obj if sr.crops.world_T_obj is not None else sr.run.result.world_T_obj
     target = np.asarray(ref, dtype=np.float64)[:3, 3]
     cams = np.stack([v.world_T_cam[:3, 3] for v in sr.crops.views])
-    away = cams.mean(axis=0) - target
-    away = away / max(float(np.linalg.norm(away)), 1e-9)
-    eye = target + 4.0 * sr.diameter * away + np.array([0.0, 0.0, sr.diameter])
+    eye = target + 2.5 * sr.diameter * _oblique(cams.mean(axis=0) - target)
     hidden = [f"- world/cams/v{i}/full/**" for i in range(n)]
     world = rrb.Spatial3DView(
         origin="world",
@@ -693,13 +704,19 @@ def build_blueprint(sr) -> rrb.Blueprint:
         contents=["+ $origin/**", *hidden],
         eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0, 0, 1]),
     )
+    surface = rrb.Spatial3DView(
+        origin="world/draw/surface", name="p(c|u1) on the surface (object frame)"
+    )
     plots = rrb.Tabs(
+        surface,
         rrb.BarChartView(origin="plots/draw/p_u2", name="p(u2|u1,c0)"),
+        rrb.TimeSeriesView(origin="plots/triplet/snr", name="triplet SNR"),
+        rrb.TimeSeriesView(origin="plots/triplet/pose_err_mm", name="triplet error"),
         rrb.TimeSeriesView(origin="plots/hypothesis/score", name="hypothesis scores"),
         rrb.TimeSeriesView(origin="plots/hypothesis/pose_err_mm", name="hypothesis error"),
-        rrb.TimeSeriesView(origin="plots/refine", name="refinement"),
-        rrb.TimeSeriesView(origin="plots/triplet", name="triplets"),
         rrb.TextLogView(origin="info/hypothesis", name="hypotheses"),
+        rrb.TimeSeriesView(origin="plots/refine/objective", name="refine objective"),
+        rrb.TimeSeriesView(origin="plots/refine/pose_err_mm", name="refine error"),
     )
     side = rrb.Vertical(
         rrb.Tabs(
