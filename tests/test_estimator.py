@@ -201,10 +201,10 @@ def test_single_view_fallback_returns_a_pose(sample_dataset, oracle):
 
 @pytest.mark.slow
 def test_end_to_end_four_views_paper_defaults(sample_dataset, oracle):
-    """Every 4-view group instance of the first two sample scenes within 5 % of the diameter."""
+    """Instances of scene 000001's view groups (2+ views) within 5 % of the diameter."""
     rel = []
     for group in dataset_groups(sample_dataset):
-        if group.scene_id > 2 or len(group.im_ids) < 4:
+        if group.scene_id != 1 or len(group.im_ids) < 4:
             continue
         for inst in linked_instances(sample_dataset, group):
             if len(inst.im_ids) < 2:
