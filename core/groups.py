@@ -74,6 +74,7 @@ def dataset_groups(dataset: BopDataset, n_views: int = 4, seed: int = 0) -> list
 
 def scene_groups(dataset: BopDataset, scene_id: int, n_views: int = 4, seed: int = 0):
     """The view groups of one scene (same grouping as over the whole dataset)."""
+    dataset.scene(scene_id)  # a clear error for a scene that does not exist
     groups = [g for g in dataset_groups(dataset, n_views, seed) if g.scene_id == int(scene_id)]
     if not groups:
         raise DataError(f"scene {int(scene_id):06d} of {dataset.root} has no images with GT")

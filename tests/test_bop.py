@@ -200,3 +200,22 @@ def test_tless_folder_names_are_found(tmp_path):
     assert ds.models_path.name == "models_cad" and ds.split_path.name == "test_primesense"
     assert ds.scene_ids == BopDataset(src).scene_ids
     assert ds.scene(1).gt(0)[0].obj_id == BopDataset(src).scene(1).gt(0)[0].obj_id
+
+
+def test_scene_command_rejects_bad_input_with_one_line(tmp_path, capsys):
+    existing = tmp_path / "old.rrd"
+    existing.write_bytes(b"user data")
+    cases = [
+        (["scene", "000099", "--no-serve"], "no scene"),
+        (["scene", "1", "--no-serve", "--save", str(existing)], "pass --force"),
+        (["scene", "1", "--no-serve", "--save", str(tmp_path / "x.txt")], "must end in .rrd"),
+        (["scene", "1", "--no-serve", "--obj-id", "77"], "unknown object id 77"),
+        (["scene", "1", "--no-serve", "--model", str(tmp_path / "none.pt")], "no such file"),
+        (["open", str(tmp_path / "missing.rrd")], "missing.rrd"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        errors = [x for x in err.splitlines() if x.startswith("episurf-viz: error:")]
+        assert len(errors) == 1 and message in errors[0] and "Traceback" not in err, (argv, err)
+    assert existing.read_bytes() == b"user data"
