@@ -327,6 +327,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     p.set_defaults(func=cmd_eval)
 
+    from episurf_viz.train import add_train_arguments, train_command
+
+    p = sub.add_parser("train", help="train the compact correspondence model on synthetic renders")
+    add_train_arguments(p)
+    p.set_defaults(func=train_command)
+
     p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
     p.add_argument("file", type=Path, help="recording written by 'scene --save'")
     p.add_argument("--port", type=int, default=9090, help="web viewer port")

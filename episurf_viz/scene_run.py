@@ -55,16 +55,24 @@ class SceneRun:
         return self.dataset.object(self.crops.obj_id).diameter
 
 
-def load_model(spec: str, dataset: BopDataset, seed: int = 0) -> CorrespondenceModel:
-    """A correspondence model from a ``--model`` value (``oracle`` for now)."""
+def load_model(
+    spec: str, dataset: BopDataset, seed: int = 0, device: str = "cpu"
+) -> CorrespondenceModel:
+    """A correspondence model from a ``--model`` value: ``oracle`` or a weights file.
+
+    Files: a SurfEmb / EpiSurfEmb Lightning checkpoint or a compact model written by
+    ``episurf-viz train`` (loaded weights-only; objects mapped by the dataset's models).
+    """
     if spec == "oracle":
         from core.models.oracle import OracleConfig, OracleModel
 
         return OracleModel(dataset, OracleConfig(seed=seed))
     path = Path(spec)
-    if not path.exists():
+    if not path.is_file():
         raise DataError(f"--model {spec}: no such file (use 'oracle' or a checkpoint path)")
-    raise DataError(f"--model {spec}: learned checkpoints are not supported yet; use 'oracle'")
+    from core.models.checkpoint import load_model_file
+
+    return load_model_file(path, dataset, device=device)
 
 
 def run_scene(
@@ -90,7 +98,7 @@ def run_scene(
     grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
     say("crops")
     crops = make_crop_set(ds, inst)
-    mdl = load_model(model, ds, seed=seed)
+    mdl = load_model(model, ds, seed=seed, device=device)
     cfg = config or EstimatorConfig(seed=seed)
     trace = MemoryTrace(draws_wanted=draws)
     run = estimate_pose(crops, mdl, ds, config=cfg, trace=trace, device=device, progress=say)

@@ -1,0 +1,260 @@
+"""A compact correspondence model that trains and runs on a few CPU cores.
+
+Same interface as SurfEmb (:class:`core.models.base.CorrespondenceModel`):
+
+- query network (:class:`CompactQueryNet`): a small U-Net on ``res x res``
+  crops (default 96; any crop size is area-resized to it and the outputs are
+  resized back to the crop's ``r x r`` bilinearly): a stride-2 encoder of four
+  stages (``widths``, at 1/2 .. 1/16 of ``res``), a decoder of three stages
+  back to 1/2 with skip connections, FiLM conditioning of the bottleneck and
+  every decoder stage on the object (learned per-object scale and shift), and a
+  per-object 1x1 output head with ``1 + emb_dim`` channels (channel 0 = mask
+  logits, 1..E = queries; optionally 3 more that regress symmetry-canonical object
+  coordinates, an auxiliary training target that speeds up learning), upsampled
+  bilinearly to ``res``;
+- key model: one small SIREN per object (:class:`core.models.surfemb.Siren`)
+  on surface points normalised by the mesh's bounding sphere.
+
+Input normalisation as SurfEmb (ImageNet mean / std of RGB in [0, 1]). The
+4-rotation ensemble is available (``rot_ensemble``) but off by default: the
+model is trained on upright cameras (small roll), as the scenes it serves.
+
+Files (:meth:`CompactModel.to_dict` / :func:`compact_from_dict`): a dict of
+plain types and tensors only (format tag, hyper-parameters, the dataset's object
+ids with their bounding spheres, the state dict), loadable with
+``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from core.crops import CropView
+from core.errors import DataError
+from core.models.base import ModelOutput
+from core.models.surfemb import (
+    ObjectMap,
+    Siren,
+    crops_to_tensor,
+    imagenet_normalise,
+    resize_images,
+    resize_maps,
+    rotation_ensemble,
+)
+
+FORMAT = "episurf-viz-compact"
+VERSION = 1
+
+
+@dataclass
+class CompactConfig:
+    """Hyper-parameters of the compact model."""
+
+    n_objs: int
+    emb_dim: int = 12
+    res: int = 96
+    widths: tuple[int, ...] = (32, 48, 96, 160)
+    dec_widths: tuple[int, ...] = (96, 64, 48)
+    mlp_hidden_features: int = 128
+    mlp_hidden_layers: int = 2
+    rot_ensemble: bool = False
+    aux_coords: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CompactConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise DataError(f"unknown compact-model hyper-parameters: {', '.join(sorted(unknown))}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def _cbr(n_in: int, n_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(n_in, n_out, 3, stride, 1, bias=False), nn.BatchNorm2d(n_out), nn.ReLU(True)
+    )
+
+
+class _FiLM(nn.Module):
+    """Per-object channel scale and shift ``x * (1 + g[o]) + b[o]`` (zero-initialised)."""
+
+    def __init__(self, n_objs: int, channels: int):
+        super().__init__()
+        self.gamma = nn.Parameter(torch.zeros(n_objs, channels))
+        self.beta = nn.Parameter(torch.zeros(n_objs, channels))
+
+    def forward(self, x: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        g = self.gamma[obj][:, :, None, None]
+        b = self.beta[obj][:, :, None, None]
+        return x * (1 + g) + b
+
+
+class CompactQueryNet(nn.Module):
+    """Small object-conditioned U-Net: (B, 3, R, R) normalised RGB -> (B, 1 + E (+ 3), R, R).
+
+    With ``aux_coords`` three more channels regress the pixel's symmetry-canonical object
+    coordinates (normalised by the bounding sphere): a training aid, unused at inference.
+    """
+
+    def __init__(self, cfg: CompactConfig):
+        super().__init__()
+        w, d = cfg.widths, cfg.dec_widths
+        if len(w) != 4 or len(d) != 3:
+            raise DataError("compact model: widths needs 4 entries and dec_widths 3")
+        if cfg.res % 16:
+            raise DataError(f"compact model: res must be a multiple of 16, got {cfg.res}")
+        self.cfg = cfg
+        self.enc = nn.ModuleList(
+            [
+                nn.Sequential(_cbr(3, w[0], 2), _cbr(w[0], w[0])),
+                nn.Sequential(_cbr(w[0], w[1], 2), _cbr(w[1], w[1])),
+                nn.Sequential(_cbr(w[1], w[2], 2), _cbr(w[2], w[2])),
+                nn.Sequential(_cbr(w[2], w[3], 2), _cbr(w[3], w[3])),
+            ]
+        )
+        self.film_mid = _FiLM(cfg.n_objs, w[3])
+        ins = [w[3] + w[2], d[0] + w[1], d[1] + w[0]]
+        self.dec = nn.ModuleList([_cbr(i, o) for i, o in zip(ins, d, strict=True)])
+        self.film_dec = nn.ModuleList([_FiLM(cfg.n_objs, o) for o in d])
+        n_out = 1 + cfg.emb_dim + (3 if cfg.aux_coords else 0)
+        self.head_weight = nn.Parameter(torch.randn(cfg.n_objs, n_out, d[2]) / d[2] ** 0.5)
+        self.head_bias = nn.Parameter(torch.zeros(cfg.n_objs, n_out))
+
+    def forward(self, x: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
+        """x: (B, 3, R, R) ImageNet-normalised; obj: (B,) object indices."""
+        size = x.shape[-1]
+        skips = []
+        for stage in self.enc:
+            x = stage(x)
+            skips.append(x)
+        x = self.film_mid(skips[-1], obj)
+        for i, (conv, film) in enumerate(zip(self.dec, self.film_dec, strict=True)):
+            skip = skips[2 - i]
+            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            x = film(conv(torch.cat([x, skip], dim=1)), obj)
+        out = torch.einsum("bchw,boc->bohw", x, self.head_weight[obj])
+        out = out + self.head_bias[obj][:, :, None, None]
+        return F.interpolate(out, size=(size, size), mode="bilinear", align_corners=False)
+
+
+class CompactModel(nn.Module):
+    """The compact correspondence model (a :class:`CorrespondenceModel`).
+
+    Args:
+        cfg: hyper-parameters.
+        objects: object ids (network index ``i`` = ``objects.obj_ids[i]``) and bounding spheres.
+    """
+
+    name = "compact"
+
+    def __init__(self, cfg: CompactConfig, objects: ObjectMap):
+        super().__init__()
+        if len(objects.obj_ids) != cfg.n_objs:
+            raise DataError(
+                f"compact model: {cfg.n_objs} objects configured but {len(objects.obj_ids)} ids"
+            )
+        self.cfg = cfg
+        self.emb_dim = cfg.emb_dim
+        self.objects = objects
+        self.cnn = CompactQueryNet(cfg)
+        self.mlps = nn.ModuleList(
+            [
+                Siren(3, cfg.mlp_hidden_features, cfg.mlp_hidden_layers, cfg.emb_dim)
+                for _ in range(cfg.n_objs)
+            ]
+        )
+        self.eval()
+
+    @property
+    def device(self) -> torch.device:
+        return self.cnn.head_bias.device
+
+    # ------------------------------------------------------------ training-time API
+
+    def forward_images(self, rgb: torch.Tensor, obj_index: torch.Tensor) -> torch.Tensor:
+        """(B, 3, R, R) RGB in [0, 1] at the network resolution -> (B, C, R, R): channel 0 mask
+        logits, 1..E queries, then (``aux_coords``) 3 canonical-coordinate channels."""
+        return self.cnn(imagenet_normalise(rgb), obj_index)
+
+    def keys_index(self, i: int, points_obj: torch.Tensor) -> torch.Tensor:
+        """Keys (N, E) of object index ``i`` for points (N, 3) mm (differentiable)."""
+        return self.mlps[i](self.objects.normalise(i, points_obj))
+
+    # ------------------------------------------------------------ CorrespondenceModel
+
+    @torch.no_grad()
+    def infer(self, views: list[CropView], obj_id: int) -> ModelOutput:
+        """Mask logits (V, r, r) and queries (V, r, r, E) for crops of ``obj_id``."""
+        i = self.objects.index(obj_id)
+        rgb = crops_to_tensor(views).to(self.device)
+        r = rgb.shape[-1]
+        x = imagenet_normalise(resize_images(rgb, self.cfg.res))
+        obj = torch.full((len(views),), i, dtype=torch.int64, device=self.device)
+        if self.cfg.rot_ensemble:
+            out = rotation_ensemble(lambda t: self.cnn(t, obj)[:, : 1 + self.emb_dim], x)
+        else:
+            out = self.cnn(x, obj)[:, : 1 + self.emb_dim]
+        out = resize_maps(out, r).float()
+        return ModelOutput(
+            mask_logits=out[:, 0].contiguous(), queries=out[:, 1:].permute(0, 2, 3, 1).contiguous()
+        )
+
+    @torch.no_grad()
+    def keys(self, obj_id: int, points_obj: torch.Tensor) -> torch.Tensor:
+        """Keys (N, E) float32 for surface points (N, 3) of ``obj_id``, object frame, mm."""
+        i = self.objects.index(obj_id)
+        out = [
+            self.keys_index(i, p.to(self.device)) for p in torch.as_tensor(points_obj).split(65536)
+        ]
+        return torch.cat(out).float()
+
+    # ------------------------------------------------------------ files
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types and tensors only (weights-only loadable)."""
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "hyper_parameters": self.cfg.to_dict(),
+            "obj_ids": list(self.objects.obj_ids),
+            "sphere_centres": self.objects.centres.clone(),
+            "sphere_radii": self.objects.radii.clone(),
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+        }
+
+
+def is_compact_dict(d: Any) -> bool:
+    return isinstance(d, dict) and d.get("format") == FORMAT
+
+
+def build_compact(dataset, cfg: CompactConfig | None = None, seed: int = 0, obj_ids=None):
+    """A freshly initialised compact model for a dataset's objects (deterministic by seed)."""
+    objects = ObjectMap.from_dataset(dataset, obj_ids)
+    cfg = cfg or CompactConfig(n_objs=len(objects.obj_ids))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return CompactModel(cfg, objects)
+
+
+def compact_from_dict(d: dict[str, Any], device: torch.device | str = "cpu") -> CompactModel:
+    """Rebuild a compact model from :meth:`CompactModel.to_dict` (strict state-dict check)."""
+    from core.models.checkpoint import load_state_strict
+
+    if not is_compact_dict(d):
+        raise DataError("not a compact-model file (missing format tag)")
+    if int(d.get("version", 0)) > VERSION:
+        raise DataError(f"compact-model file version {d.get('version')} is newer than {VERSION}")
+    cfg = CompactConfig.from_dict(dict(d["hyper_parameters"]))
+    objects = ObjectMap(list(d["obj_ids"]), d["sphere_centres"], d["sphere_radii"])
+    model = CompactModel(cfg, objects)
+    load_state_strict(model, d["state_dict"], what="compact model")
+    return model.to(device).eval()

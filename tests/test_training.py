@@ -1,0 +1,154 @@
+"""Training: synthetic renders, the SurfEmb loss going down, resumable checkpoints, and the
+committed compact model's correspondences on a committed sample scene."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from core.bop import BopDataset
+from core.models.checkpoint import load_model_file
+from core.training import TrainConfig, checkpoint_path, train
+from episurf_viz.paths import sample_scenes_path
+
+WEIGHTS = sample_scenes_path() / "correspondence_model.pt"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: small training steps run faster than with threads competing."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory) -> BopDataset:
+    from core.synth.scenes import make_dataset
+
+    root = tmp_path_factory.mktemp("tiny")
+    make_dataset(root, seed=5, n_scenes=1, n_views=1, width=64, height=48)
+    return BopDataset(root)
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = dict(
+        res=32,
+        batch_size=4,
+        pool_size=4,
+        render_per_step=1,
+        steps=8,
+        lr=3e-3,
+        warmup=1,
+        val_every=4,
+        val_size=4,
+        save_every=4,
+        n_pixels=128,
+        n_negatives=128,
+        n_surface=512,
+        seed=3,
+        n_environments=1,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_renders_have_amodal_targets(tiny_dataset):
+    from core.training import TrainingRenderer
+
+    cfg = _cfg(res=48)
+    r = TrainingRenderer(tiny_dataset, cfg, n_environments=1)
+    try:
+        a = r.sample(cfg.seed, 0, 5)
+        b = r.sample(cfg.seed, 0, 5)
+        c = r.sample(cfg.seed, 0, 6)
+    finally:
+        r.close()
+    assert a.rgb.shape == (48, 48, 3) and a.mask.shape == (48, 48)
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.coords, b.coords)  # deterministic
+    assert not np.array_equal(a.rgb, c.rgb)
+    # coordinate targets are points of the target's own surface, inside the mask only
+    mesh = tiny_dataset.mesh(tiny_dataset.obj_ids[a.obj_index])
+    pts = a.coords[a.mask]
+    _, dist, _ = mesh.nearest.on_surface(pts[:: max(1, len(pts) // 200)])
+    assert dist.max() < 0.05
+    assert np.all(a.coords[~a.mask] == 0)
+    assert a.mask.sum() > 0.1 * a.mask.size  # the object fills the crop
+
+
+def test_short_training_lowers_the_loss(tiny_dataset, tmp_path):
+    # a fixed pool of 4 crops (no new renders): the loss on it must go down
+    cfg = _cfg(steps=40, pool_size=4, render_per_step=0, val_every=20, save_every=20)
+    losses = []
+    out = tmp_path / "m.pt"
+    state = train(
+        tiny_dataset,
+        out,
+        cfg,
+        progress=lambda e: losses.append(e.stats["loss"]) if e.kind == "step" else None,
+    )
+    assert len(losses) == 40 and state["step"] == 40
+    first, last = np.mean(losses[:5]), np.mean(losses[-5:])
+    assert last < first - 0.5, (first, last)
+    assert [v["step"] for v in state["val"]] == [20, 40]
+    assert all(np.isfinite(v["ll"]) for v in state["val"])
+    model = load_model_file(out, tiny_dataset)
+    assert model.name == "compact" and model.objects.obj_ids == tiny_dataset.obj_ids
+    ckpt = torch.load(checkpoint_path(out), weights_only=True)
+    assert ckpt["step"] == 40 and ckpt["val"] == state["val"]
+
+
+def test_resume_continues_and_matches_an_uninterrupted_run(tiny_dataset, tmp_path):
+    cfg = _cfg(steps=8)
+    straight = train(tiny_dataset, tmp_path / "a.pt", cfg)
+    part = train(tiny_dataset, tmp_path / "b.pt", _cfg(steps=8), stop_after=5)
+    assert part["step"] == 5
+    assert torch.load(checkpoint_path(tmp_path / "b.pt"), weights_only=True)["step"] == 5
+    events = []
+    resumed = train(
+        tiny_dataset, tmp_path / "b.pt", _cfg(steps=8), resume=True, progress=events.append
+    )
+    steps = [e.step for e in events if e.kind == "step"]
+    assert steps == [6, 7, 8] and resumed["step"] == 8
+    assert [v["step"] for v in resumed["val"]] == [4, 8]
+    a, b = straight["model"]["state_dict"], resumed["model"]["state_dict"]
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
+
+
+@pytest.mark.skipif(not WEIGHTS.is_file(), reason="no committed correspondence_model.pt yet")
+def test_committed_model_modes_near_gt(sample_dataset):
+    from core.crops import gt_crop_set
+    from core.surface import sample_surface
+    from core.symmetry import symmetric_point_distance, symmetry_transforms
+
+    model = load_model_file(WEIGHTS, sample_dataset)
+    assert WEIGHTS.stat().st_size <= 10e6
+    crops = gt_crop_set(sample_dataset, 1)
+    obj = crops.obj_id
+    info = sample_dataset.object(obj)
+    surf = torch.from_numpy(sample_surface(sample_dataset.mesh(obj), 4096).points)
+    syms = torch.from_numpy(symmetry_transforms(info))
+    out = model.infer(crops.views, obj)
+    keys = model.keys(obj, surf)
+    errs, ious = [], []
+    for v, lg, q in zip(crops.views, out.mask_logits, out.queries, strict=True):
+        m = torch.from_numpy(v.mask_visib)
+        mode = surf[(q[m] @ keys.T).argmax(dim=1)]
+        true = torch.from_numpy(v.obj_coords[v.mask_visib])
+        errs.append(symmetric_point_distance(mode.double(), true.double(), syms) / info.diameter)
+        full = torch.from_numpy(v.mask_full)
+        pred = lg > 0
+        ious.append(float((pred & full).sum() / (pred | full).sum()))
+    err = torch.cat(errs)
+    assert float(err.median()) < MODE_MEDIAN_MAX, float(err.median())
+    assert float((err < 0.1).double().mean()) > WITHIN_10PCT_MIN
+    assert min(ious) > MASK_IOU_MIN, ious
+
+
+# thresholds measured on the committed model (with margin), see the test above
+MODE_MEDIAN_MAX = 0.10
+WITHIN_10PCT_MIN = 0.5
+MASK_IOU_MIN = 0.7
