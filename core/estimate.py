@@ -301,8 +301,8 @@ def estimate_pose(
         )
 
     # ---- stages 5 and 6: scoring and refinement
-    poses, total, best = score_stage(problem, poses, cfg, trace, gt, timings, gen, say)
-    world_T_obj = refine_stage(problem, poses[best], cfg, trace, gt, timings, gen, say)
+    poses, total, best, maps = score_stage(problem, poses, cfg, trace, gt, timings, gen, say)
+    world_T_obj = refine_stage(problem, poses[best], maps, cfg, trace, gt, timings, gen, say)
     run.result = make_result(
         problem,
         crops,

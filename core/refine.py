@@ -2,9 +2,18 @@
 
 Maximises, averaged over views, the correspondence score of the surface samples
 visible at the initial pose (queries and mask logits sampled bilinearly at
-their projections) plus the part of the mask score inside the rendered mask:
+their projections) plus, with more than one view, the part of the mask score
+inside the rendered mask:
 
     J = mean_v [ mean_i log p(c_i | u_i) / log N + mean_i log sigmoid(mask(u_i)) / log 2 ]
+
+With a single view the mask term is left out (SurfEmb's single-view refinement):
+alone, it rewards shrinking the projection into the mask's interior, i.e. moving
+the object away from the camera, which depth from one view cannot resist (measured:
+translation errors of 15-40 mm along the ray with the learned model, against 2-20 mm
+before refinement). Several views pin the depth, and there the term helps.
+Samples projecting outside the crop (or behind the camera) score
+:data:`OUTSIDE_LOG_P`; the mask logits are extended by their border values.
 
 with ``log p(c_i | u) = q(u) · k_i - lse(u)``. The softmax denominator ``lse`` is
 the per-pixel image the problem already holds (estimated from 2,048 keys),
@@ -29,6 +38,11 @@ import torch.nn.functional as Fnn
 from core.geometry import axis_angle_to_matrix, project, transform_points
 from core.problem import Problem
 from core.splat import splat_visible
+
+OUTSIDE_LOG_P = -2.0
+"""``log p(c | u) / log N`` of a sample projecting outside the crop or behind the camera: no
+evidence, scored as twice as unlikely as a uniform guess (zero padding would score it 0, the
+best possible value, and refinement would push the object out of view)."""
 
 
 def visible_samples(
@@ -63,8 +77,11 @@ class RefineObjective:
         world_T_obj0: torch.Tensor,
         max_points_per_view: int,
         generator: torch.Generator,
+        mask_term: bool | None = None,
     ):
+        """``mask_term``: include the mask score (default: with more than one view)."""
         self.p = problem
+        self.mask_term = problem.V > 1 if mask_term is None else mask_term
         self.T0 = world_T_obj0.to(torch.float64)
         self.visible = visible_samples(problem, self.T0, max_points_per_view, generator)
         V, r, E = problem.V, problem.r, problem.E
@@ -102,10 +119,17 @@ class RefineObjective:
             x_cam = transform_points(p.cam_T_world[v] @ world_T_obj, p.points[idx].double())
             uv = project(p.K[v], x_cam)
             grid = (uv / (p.r - 1) * 2 - 1).float()[None, None]  # (1, 1, n, 2)
-            s = Fnn.grid_sample(self.img[v : v + 1], grid, align_corners=True)[0, :, 0].T
+            s = Fnn.grid_sample(
+                self.img[v : v + 1], grid, align_corners=True, padding_mode="border"
+            )[0, :, 0].T
             q, lse, lg = s[:, : p.E], s[:, p.E], s[:, p.E + 1]
             log_p = (q * p.keys[idx]).sum(-1) - lse
-            terms.append(log_p.mean() / math.log(p.N) + Fnn.logsigmoid(lg).mean() / math.log(2))
+            seen = (x_cam[:, 2] > 0) & (uv >= 0).all(-1) & (uv <= p.r - 1).all(-1)
+            log_p = torch.where(seen, log_p, log_p.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
+            term = log_p.mean() / math.log(p.N)
+            if self.mask_term:
+                term = term + Fnn.logsigmoid(lg).mean() / math.log(2)
+            terms.append(term)
         if not terms:
             return torch.zeros((), dtype=torch.float64, device=theta.device)
         return torch.stack(terms).mean().double()

@@ -82,8 +82,10 @@ def estimate_single_view(
         raise RuntimeError("single view: no valid P3P hypothesis (check the mask and model)")
     if trace.active:
         trace.emit(MaskSamples(view=to_np(view), pix=to_np(pix)))
-    poses, total, best = score_stage(problem, poses, cfg, trace, gt, timings, gen, say, sort=True)
-    world_T_obj = refine_stage(problem, poses[best], cfg, trace, gt, timings, gen, say)
+    poses, total, best, maps = score_stage(
+        problem, poses, cfg, trace, gt, timings, gen, say, sort=True
+    )
+    world_T_obj = refine_stage(problem, poses[best], maps, cfg, trace, gt, timings, gen, say)
     result = make_result(
         problem,
         crops,

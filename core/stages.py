@@ -19,7 +19,7 @@ from core.crops import CropSet
 from core.metrics import mspd, mssd, rt_errors
 from core.problem import Problem
 from core.refine import refine_pose
-from core.scoring import combine_scores, score_maps, score_poses
+from core.scoring import ScoreMaps, combine_scores, score_maps, score_poses
 from core.trace import Hypotheses, Refinement, Result, Trace
 
 Progress = Callable[[str], None]
@@ -90,8 +90,9 @@ def score_stage(
     gen: torch.Generator,
     say: Progress,
     sort: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """Stage 5: score hypotheses (H, 4, 4); returns (poses, totals, index of the best).
+) -> tuple[torch.Tensor, torch.Tensor, int, ScoreMaps]:
+    """Stage 5: score hypotheses (H, 4, 4); returns (poses, totals, index of the best, the
+    score maps for :func:`refine_stage`).
 
     With ``sort`` the hypotheses come back in descending score order (best = 0).
     """
@@ -116,12 +117,13 @@ def score_stage(
                 pose_err=gt.pose_err(poses) if gt is not None else None,
             )
         )
-    return poses, total, best
+    return poses, total, best, maps
 
 
 def refine_stage(
     problem: Problem,
     world_T_obj: torch.Tensor,
+    maps: ScoreMaps,
     cfg: EstimatorConfig,
     trace: Trace,
     gt: GroundTruth | None,
@@ -129,7 +131,14 @@ def refine_stage(
     gen: torch.Generator,
     say: Progress,
 ) -> torch.Tensor:
-    """Stage 6: refine a pose (4, 4) if the config asks for it; returns the refined pose."""
+    """Stage 6: refine a pose (4, 4) if the config asks for it; returns the estimate.
+
+    The refined pose is kept only if its stage-5 score (``maps``, from
+    :func:`score_stage`) is not below the start's. The refinement objective sees the
+    mask only inside the rendered silhouette (and, in one view, not at all), so it can
+    drift along the viewing ray, most of all in a single view; the score's mask term
+    covers every pixel and catches that.
+    """
     if not cfg.refine:
         return world_T_obj
     say("refine")
@@ -137,10 +146,22 @@ def refine_stage(
         traj, obj = refine_pose(
             problem, world_T_obj, cfg.refine_max_iter, cfg.refine_points, generator=gen
         )
+        ends = torch.tensor(traj[[0, -1]], dtype=torch.float64, device=problem.device)
+        _, (s0, s1) = combine_scores(problem, *score_poses(problem, maps, ends))
+        accepted = bool(s1 >= s0)
     if trace.active:
         err = gt.pose_err(torch.tensor(traj, device=problem.device)) if gt is not None else None
-        trace.emit(Refinement(poses=traj, objective=obj, pose_err=err))
-    return torch.tensor(traj[-1], dtype=torch.float64, device=problem.device)
+        trace.emit(
+            Refinement(
+                poses=traj,
+                objective=obj,
+                pose_err=err,
+                score_start=float(s0),
+                score_end=float(s1),
+                accepted=accepted,
+            )
+        )
+    return ends[1] if accepted else world_T_obj
 
 
 def make_result(

@@ -176,11 +176,17 @@ class Refinement:
     Attributes:
         poses: (I, 4, 4) world_T_obj per iterate; ``objective``: (I,) (higher is better).
         pose_err: (I,) error against GT, mm (or None).
+        score_start, score_end: the stage-5 pose score of the first and last iterate.
+        accepted: whether the last iterate became the estimate (its score is not below the
+            start's); otherwise the estimate stays at the start pose.
     """
 
     poses: np.ndarray
     objective: np.ndarray
     pose_err: np.ndarray | None = None
+    score_start: float = float("nan")
+    score_end: float = float("nan")
+    accepted: bool = True
 
 
 @dataclass

@@ -90,7 +90,8 @@ class TrainConfig:
     Optimisation: ``steps``, ``batch_size``, ``lr`` (query network), ``lr_keys`` (key
     models), ``warmup``, ``weight_decay``.
     Book-keeping: ``save_every``, ``val_every``, ``val_size`` (held-out crops),
-    ``val_seed``, ``seed``.
+    ``val_seed``, ``calibrate`` (fit the query scale on the held-out crops at the end,
+    :func:`calibrate_query_scale`), ``seed``.
     """
 
     res: int = 96
@@ -103,7 +104,7 @@ class TrainConfig:
     distance_mm: tuple[float, float] = (500.0, 1000.0)
     roll_deg: float = 8.0
     n_surface: int = 4096
-    pool_size: int = 256
+    pool_size: int = 512
     n_environments: int = 6
     render_per_step: int = 4
     n_pixels: int = 1024
@@ -111,8 +112,8 @@ class TrainConfig:
     key_noise: float = 1e-3
     mask_weight: float = 1.0
     aux_weight: float = 1.0
-    steps: int = 3000
-    batch_size: int = 8
+    steps: int = 5000
+    batch_size: int = 16
     lr: float = 2e-3
     lr_keys: float = 5e-4
     warmup: int = 100
@@ -121,6 +122,7 @@ class TrainConfig:
     val_every: int = 250
     val_size: int = 28
     val_seed: int = 777
+    calibrate: bool = True
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -589,6 +591,52 @@ def validate(
     }
 
 
+@torch.no_grad()
+def calibrate_query_scale(
+    model,
+    batch: Batch,
+    surface: list[torch.Tensor],
+    scales: tuple[float, ...] = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0),
+    max_pixels: int = 512,
+) -> tuple[float, dict[float, float]]:
+    """Temperature scaling: the query scale maximising the held-out log-likelihood.
+
+    The log-likelihood is :func:`validate`'s (``log p(c* | u)`` over the surface samples).
+    Contrastive training makes ``p(c | u)`` over-confident where its mode is off; a
+    scale < 1 widens every distribution without moving its mode.
+
+    Returns:
+        the best scale and the mean log-likelihood at each scale.
+    """
+    was_training = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(0)
+    logits_nearest: list[tuple[torch.Tensor, torch.Tensor]] = []
+    keys: dict[int, torch.Tensor] = {}
+    for s in range(0, len(batch.obj_index), 8):
+        out = model.forward_images(batch.rgb[s : s + 8], batch.obj_index[s : s + 8])
+        for j in range(out.shape[0]):
+            b, o = s + j, int(batch.obj_index[s + j])
+            p = _pick_pixels(batch.mask[b], max_pixels, gen)
+            if len(p) == 0:
+                continue
+            if o not in keys:
+                keys[o] = model.keys_index(o, surface[o])
+            q = out[j, 1 : 1 + model.emb_dim].flatten(1).T[p]
+            true = batch.coords[b].reshape(-1, 3)[p]
+            logits_nearest.append((q @ keys[o].T, torch.cdist(true, surface[o]).argmin(dim=1)))
+    model.train(was_training)
+    table = {}
+    for sc in scales:
+        lls = [
+            float((sc * lg.gather(1, n[:, None])[:, 0] - torch.logsumexp(sc * lg, 1)).mean())
+            for lg, n in logits_nearest
+        ]
+        table[float(sc)] = float(np.mean(lls))
+    best = max(table, key=table.get)
+    return best, table
+
+
 # --------------------------------------------------------------------------- loop
 
 
@@ -724,6 +772,7 @@ def train(
     step = 0
     history: list[dict[str, float]] = []
     val_log: list[dict[str, float]] = []
+    calibration: list[list[float]] = []
     if state is not None:
         opt.load_state_dict(state["optimizer"])
         step = int(state["step"])
@@ -748,6 +797,7 @@ def train(
                 "step": step,
                 "history": history,
                 "val": val_log,
+                "calibration": calibration,
             }
 
         def save() -> None:
@@ -792,6 +842,20 @@ def train(
             if out_of_time:
                 say(TrainEvent("info", step, cfg.steps, message="stopped early (limit reached)"))
                 break
+        if cfg.calibrate:
+            scale, table = calibrate_query_scale(model, val, surface)
+            model.cfg.query_scale = scale
+            calibration[:] = [[k, v] for k, v in table.items()]
+            say(
+                TrainEvent(
+                    "info",
+                    step,
+                    cfg.steps,
+                    message=f"query scale {scale:g}: held-out log-likelihood "
+                    f"{table[1.0]:.3f} -> {table[scale]:.3f}",
+                )
+            )
+            save()
         return snapshot()
     finally:
         renderer.close()

@@ -25,6 +25,16 @@ def _dataset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
 
 
+def _model_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        default=None,
+        help="correspondence model: 'oracle' (from the GT), a checkpoint file (SurfEmb .ckpt or "
+        "'episurf-viz train' output), or by default the dataset's correspondence_model.pt "
+        "(the sample scenes ship a learned one), else 'oracle'",
+    )
+
+
 def _open_dataset(args: argparse.Namespace):
     from core.bop import BopDataset
 
@@ -106,7 +116,8 @@ def summary_lines(sr) -> list[str]:
     c = sr.crops
     lines = [
         f"scene {sr.scene_id:06d} group {sr.group.group_id}: object {c.obj_id} (GT {c.gt_id}) "
-        f"in {len(c)} views {list(sr.instance.im_ids)}; model {sr.model.name}; {res.method}",
+        f"in {len(c)} views {list(sr.instance.im_ids)}; {res.method}",
+        f"model: {sr.model.name} ({sr.model_spec})",
     ]
     if res.errors:
         e = res.errors
@@ -114,6 +125,15 @@ def summary_lines(sr) -> list[str]:
             f"error vs GT: MSSD {e['mssd_mm']:.2f} mm ({100 * e['mssd_mm'] / sr.diameter:.1f} % "
             f"of {sr.diameter:.0f} mm), MSPD {e['mspd_px']:.2f} px, rotation {e['rot_deg']:.2f} "
             f"deg, translation {e['trans_mm']:.2f} mm"
+        )
+    from core.trace import Refinement
+
+    ref = sr.trace.get(Refinement)
+    if ref is not None:
+        lines.append(
+            f"refinement: {len(ref.poses) - 1} iterations, pose score {ref.score_start:.3f} -> "
+            f"{ref.score_end:.3f}: "
+            + ("kept" if ref.accepted else "rejected (the estimate is the unrefined pose)")
         )
     lines.append("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in res.timings.items()))
     return lines
@@ -223,13 +243,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from core.bop import BopDataset
     from episurf_viz.evaluate import EvalSettings, format_summary, run_eval
+    from episurf_viz.scene_run import resolve_model_spec
 
     ds_path = str((args.dataset or sample_scenes_path()).resolve())
+    model = resolve_model_spec(args.model, BopDataset(ds_path, split=args.split))
+    print(f"model: {model}")
     settings = EvalSettings(
         dataset=ds_path,
         split=args.split,
-        model=args.model,
+        model=model,
         views=args.views,
         seed=args.seed,
         diagnostics=not args.no_diagnostics,
@@ -292,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     who = p.add_mutually_exclusive_group()
     who.add_argument("--obj-id", type=int, default=None, help="first instance of this object")
     who.add_argument("--instance", type=int, default=None, help="instance by GT index")
-    p.add_argument("--model", default="oracle", help="correspondence model: oracle or a path")
+    _model_arg(p)
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     p.add_argument("--draws", type=int, default=8, help="sample draws recorded in full")
@@ -316,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="BOP metrics (AR) on every multi-view group, worst cases")
     _dataset_arg(p)
     p.add_argument("--scenes", type=int, nargs="*", default=None, help="scene ids (default all)")
-    p.add_argument("--model", default="oracle", help="correspondence model: oracle or a path")
+    _model_arg(p)
     p.add_argument("--views", type=int, default=4, help="views per group")
     p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
     p.add_argument("--out", type=Path, default=Path("results.csv"), help="BOP results CSV")

@@ -315,6 +315,25 @@ def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
     return items
 
 
+def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str, list]:
+    """Share of target estimates with MSSD below ``tol`` of the diameter, by set size.
+
+    Multi-view variants: one estimate per set (its MSSD is the same in every view);
+    ``single_view``: one estimate per crop. Returns ``{"<views>": [share, count], ...,
+    "all": [share, count]}``, views as the number of crops in the set.
+    """
+    by_views: dict[str, list[float]] = {}
+    for r in results:
+        rows = r[variant] if variant == "single_view" else r[variant][:1]
+        errs = [row["mssd"][row["is_target"].index(True)] for row in rows]
+        by_views.setdefault(str(len(r["im_ids"])), []).extend(errs)
+        by_views.setdefault("all", []).extend(errs)
+    return {
+        k: [float(np.mean(np.array(e) < tol)), len(e)]
+        for k, e in sorted(by_views.items(), key=lambda kv: (kv[0] == "all", kv[0]))
+    }
+
+
 def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
     """Average recalls per variant and object, timings, diagnostics and the worst sets."""
     summary: dict[str, Any] = {"variants": {}, "per_object": {}, "settings": asdict(settings)}
@@ -326,6 +345,7 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
     for obj in sorted({r["obj_id"] for r in results}):
         sub = [r for r in results if r["obj_id"] == obj]
         summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in VARIANTS}
+    summary["within_10pct_mssd"] = {v: within_mssd(results, v) for v in VARIANTS}
     summary["sets"] = len(results)
     summary["mean_time_multi_view_s"] = float(np.mean([r["time_multi_s"] for r in results]))
     diags = [r["diagnostics"] for r in results if "diagnostics" in r]
@@ -412,6 +432,14 @@ def format_summary(summary: dict[str, Any]) -> str:
             for o, a in summary["per_object"].items()
         )
     )
+    if "within_10pct_mssd" in summary:
+        lines.append("MSSD < 10 % of the diameter (share of target estimates, by crops per set):")
+        for v, by in summary["within_10pct_mssd"].items():
+            lines.append(
+                f"  {names[v]:<24}"
+                + "  ".join(f"{k} views {a:.3f} (n={n})" for k, (a, n) in by.items() if k != "all")
+                + f"  all {by['all'][0]:.3f} (n={by['all'][1]})"
+            )
     lines.append(
         f"{summary['sets']} sets; multi-view estimate "
         f"{summary['mean_time_multi_view_s']:.1f} s on average"

@@ -33,7 +33,8 @@ class SceneRun:
 
     Attributes:
         dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
-        crops: its linked crops; ``model``: the correspondence model; ``config``.
+        crops: its linked crops; ``model``: the correspondence model; ``model_spec``: the
+        resolved ``--model`` value it came from (``oracle`` or a file); ``config``.
         run: the estimator run (result, problem for probes); ``trace``: every artifact.
         command: the command line that reproduces this run; ``version``: package version.
     """
@@ -44,6 +45,7 @@ class SceneRun:
     instance: LinkedInstance
     crops: CropSet
     model: CorrespondenceModel
+    model_spec: str
     config: EstimatorConfig
     run: Run
     trace: MemoryTrace
@@ -55,10 +57,25 @@ class SceneRun:
         return self.dataset.object(self.crops.obj_id).diameter
 
 
+DEFAULT_MODEL_FILE = "correspondence_model.pt"
+
+
+def resolve_model_spec(spec: str | None, dataset: BopDataset) -> str:
+    """The ``--model`` value a run uses: ``spec`` as given, or, when it is None, the
+    dataset's own learned model (``<dataset>/correspondence_model.pt``, what
+    ``episurf-viz train`` writes by default; the sample scenes ship one) if there is one,
+    else ``oracle``."""
+    if spec is not None:
+        return spec
+    own = Path(dataset.root) / DEFAULT_MODEL_FILE
+    return str(own) if own.is_file() else "oracle"
+
+
 def load_model(
     spec: str, dataset: BopDataset, seed: int = 0, device: str = "cpu"
 ) -> CorrespondenceModel:
-    """A correspondence model from a ``--model`` value: ``oracle`` or a weights file.
+    """A correspondence model from a resolved ``--model`` value (:func:`resolve_model_spec`):
+    ``oracle`` or a weights file.
 
     Files: a SurfEmb / EpiSurfEmb Lightning checkpoint or a compact model written by
     ``episurf-viz train`` (loaded weights-only; objects mapped by the dataset's models).
@@ -81,7 +98,7 @@ def run_scene(
     group: int | None = None,
     obj_id: int | None = None,
     instance: int | None = None,
-    model: str = "oracle",
+    model: str | None = None,
     seed: int = 0,
     device: str = "cpu",
     draws: int = 8,
@@ -89,7 +106,10 @@ def run_scene(
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
 ) -> SceneRun:
-    """Select an instance, build its crops, run the estimator with a full trace."""
+    """Select an instance, build its crops, run the estimator with a full trace.
+
+    ``model``: ``oracle``, a checkpoint path, or None for the dataset's default
+    (:func:`resolve_model_spec`)."""
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DataError(f"--device {device}: CUDA is not available on this machine")
     say = progress or (lambda _s: None)
@@ -98,7 +118,8 @@ def run_scene(
     grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
     say("crops")
     crops = make_crop_set(ds, inst)
-    mdl = load_model(model, ds, seed=seed, device=device)
+    spec = resolve_model_spec(model, ds)
+    mdl = load_model(spec, ds, seed=seed, device=device)
     cfg = config or EstimatorConfig(seed=seed)
     trace = MemoryTrace(draws_wanted=draws)
     run = estimate_pose(crops, mdl, ds, config=cfg, trace=trace, device=device, progress=say)
@@ -110,6 +131,7 @@ def run_scene(
         instance=inst,
         crops=crops,
         model=mdl,
+        model_spec=spec,
         config=cfg,
         run=run,
         trace=trace,

@@ -925,6 +925,8 @@ class ViserDebugger:
             self._set_pose(self.handles["est_mesh"], rf.poses[i])
         md = [f"**iterate {i}** of {len(rf.poses) - 1}: objective {rf.objective[i]:.4f}"]
         md.append(f"start {rf.objective[0]:.4f} → end {rf.objective[-1]:.4f}")
+        verdict = "kept" if rf.accepted else "**rejected** (estimate stays at the start pose)"
+        md.append(f"pose score {rf.score_start:.4f} → {rf.score_end:.4f}: refinement {verdict}")
         if rf.pose_err is not None:
             md.append(f"pose error {rf.pose_err[i]:.2f} mm (start {rf.pose_err[0]:.2f} mm)")
         self.gui["refine_info"].content = "  \n".join(md)
@@ -1030,7 +1032,7 @@ class ViserDebugger:
             new = run_scene(
                 kw.pop("scene_id"),
                 dataset=sr.dataset.root,
-                model="oracle",
+                model=sr.model_spec,
                 seed=cfg.seed,
                 device=str(sr.run.problem.device),
                 draws=max(len(sr.trace.draws), 1),

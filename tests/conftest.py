@@ -25,9 +25,26 @@ def _isolated_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def scene_run_fast():
-    """A traced run on sample scene 000001 with reduced sample counts (fast), for viewer tests."""
+    """A traced run on sample scene 000001 with reduced sample counts (fast), for viewer tests.
+
+    With the oracle model: the viewer tests check what they show against known answers
+    (probe peaks at the true surface point, the estimate on the GT), which only a
+    perfect model guarantees. ``scene_run_learned`` is the same run with the default
+    (committed learned) model."""
     from core.config import EstimatorConfig
     from episurf_viz.scene_run import run_scene
 
     cfg = EstimatorConfig(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
-    return run_scene(1, config=cfg, draws=4, command="episurf-viz scene 000001 (test)")
+    return run_scene(
+        1, model="oracle", config=cfg, draws=4, command="episurf-viz scene 000001 --model oracle"
+    )
+
+
+@pytest.fixture(scope="session")
+def scene_run_learned():
+    """``scene_run_fast`` with the default model (the committed learned one)."""
+    from core.config import EstimatorConfig
+    from episurf_viz.scene_run import run_scene
+
+    cfg = EstimatorConfig(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
+    return run_scene(1, config=cfg, draws=4, command="episurf-viz scene 000001")

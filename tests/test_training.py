@@ -118,18 +118,17 @@ def test_resume_continues_and_matches_an_uninterrupted_run(tiny_dataset, tmp_pat
         assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
 
 
-@pytest.mark.skipif(not WEIGHTS.is_file(), reason="no committed correspondence_model.pt yet")
-def test_committed_model_modes_near_gt(sample_dataset):
+def _mode_errors(dataset: BopDataset, model, scene_id: int, obj_id: int | None = None):
+    """Symmetry-aware distance (fraction of the diameter) of the mode of p(c | u) to the GT
+    surface point at every visible-mask pixel of a sample scene's GT crops, and mask IoUs."""
     from core.crops import gt_crop_set
     from core.surface import sample_surface
     from core.symmetry import symmetric_point_distance, symmetry_transforms
 
-    model = load_model_file(WEIGHTS, sample_dataset)
-    assert WEIGHTS.stat().st_size <= 10e6
-    crops = gt_crop_set(sample_dataset, 1)
+    crops = gt_crop_set(dataset, scene_id, obj_id=obj_id)
     obj = crops.obj_id
-    info = sample_dataset.object(obj)
-    surf = torch.from_numpy(sample_surface(sample_dataset.mesh(obj), 4096).points)
+    info = dataset.object(obj)
+    surf = torch.from_numpy(sample_surface(dataset.mesh(obj), 4096).points)
     syms = torch.from_numpy(symmetry_transforms(info))
     out = model.infer(crops.views, obj)
     keys = model.keys(obj, surf)
@@ -142,13 +141,36 @@ def test_committed_model_modes_near_gt(sample_dataset):
         full = torch.from_numpy(v.mask_full)
         pred = lg > 0
         ious.append(float((pred & full).sum() / (pred | full).sum()))
-    err = torch.cat(errs)
-    assert float(err.median()) < MODE_MEDIAN_MAX, float(err.median())
-    assert float((err < 0.1).double().mean()) > WITHIN_10PCT_MIN
-    assert min(ious) > MASK_IOU_MIN, ious
+    return torch.cat(errs), ious
 
 
-# thresholds measured on the committed model (with margin), see the test above
-MODE_MEDIAN_MAX = 0.10
-WITHIN_10PCT_MIN = 0.5
-MASK_IOU_MIN = 0.7
+def test_committed_model_modes_near_gt(sample_dataset):
+    """The shipped model on sample scene 000001 (every instance of its first 4-view group,
+    4 views each, visible-mask pixels). Measured: pooled over the five objects, the mode
+    of p(c | u) is within 10 % of the diameter of the GT point at 62 % of the pixels
+    (median 5.1 %); per object 86 / 96 / 93 % for objects 2 / 4 / 6 (2-fold, continuous,
+    continuous + flip); mask IoU >= 0.87. The asymmetric box (object 1: 35 %) and the
+    nearly round keyed part (object 7: 10 %, the key is subtle, so p(c | u) spreads
+    around the ring) are the model's known weak spots, left for the debugger to show."""
+    assert WEIGHTS.is_file(), "sample_scenes/correspondence_model.pt is part of the repository"
+    assert WEIGHTS.stat().st_size <= 10e6
+    model = load_model_file(WEIGHTS, sample_dataset)
+    assert model.name == "compact"
+    errs = {}
+    for obj in (1, 2, 4, 6, 7):
+        errs[obj], ious = _mode_errors(sample_dataset, model, 1, obj_id=obj)
+        assert min(ious) > 0.8, (obj, ious)
+    pooled = torch.cat(list(errs.values()))
+    assert float((pooled < 0.1).double().mean()) > 0.5  # most mask pixels
+    assert float(pooled.median()) < 0.1
+    for obj in (2, 4, 6):
+        assert float((errs[obj] < 0.1).double().mean()) > 0.75, obj
+
+
+def test_default_scene_model_is_the_committed_one(scene_run_learned):
+    """`episurf-viz scene 000001` without --model uses the shipped learned model, and with
+    it (reduced sample counts) the pose of the default instance is found."""
+    sr = scene_run_learned
+    assert sr.model.name == "compact"
+    assert sr.model_spec == str(WEIGHTS)
+    assert sr.run.result.errors["mssd_mm"] < 0.1 * sr.diameter, sr.run.result.errors

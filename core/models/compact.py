@@ -18,6 +18,9 @@ Same interface as SurfEmb (:class:`core.models.base.CorrespondenceModel`):
 Input normalisation as SurfEmb (ImageNet mean / std of RGB in [0, 1]). The
 4-rotation ensemble is available (``rot_ensemble``) but off by default: the
 model is trained on upright cameras (small roll), as the scenes it serves.
+``query_scale`` multiplies the queries at inference (temperature scaling of
+``p(c | u)``, fitted on held-out renders after training, see
+:func:`core.training.calibrate_query_scale`).
 
 Files (:meth:`CompactModel.to_dict` / :func:`compact_from_dict`): a dict of
 plain types and tensors only (format tag, hyper-parameters, the dataset's object
@@ -64,6 +67,7 @@ class CompactConfig:
     mlp_hidden_layers: int = 2
     rot_ensemble: bool = False
     aux_coords: bool = True
+    query_scale: float = 1.0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -204,9 +208,8 @@ class CompactModel(nn.Module):
         else:
             out = self.cnn(x, obj)[:, : 1 + self.emb_dim]
         out = resize_maps(out, r).float()
-        return ModelOutput(
-            mask_logits=out[:, 0].contiguous(), queries=out[:, 1:].permute(0, 2, 3, 1).contiguous()
-        )
+        queries = out[:, 1:].permute(0, 2, 3, 1) * self.cfg.query_scale
+        return ModelOutput(mask_logits=out[:, 0].contiguous(), queries=queries.contiguous())
 
     @torch.no_grad()
     def keys(self, obj_id: int, points_obj: torch.Tensor) -> torch.Tensor:
