@@ -26,7 +26,7 @@ from episurf_viz.paths import sample_scenes_path
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
-    from core.training import TrainConfig
+    from core.train_config import TrainConfig
 
     d = TrainConfig()
     p.add_argument("--dataset", type=Path, default=None, help="BOP dataset (default: samples)")
