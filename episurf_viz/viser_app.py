@@ -238,6 +238,11 @@ class ViserDebugger:
         self.masks = tr.get(Masks)
         self.mask_samples = tr.get(MaskSamples)
         self.draws: list[Draw] = tr.draws
+        # every draw of the run can be stepped through: traced ones come from the trace,
+        # the others are recomputed exactly on demand (``Run.draw(index=)``, ~10 ms)
+        self._traced_draws = {d.index: d for d in self.draws}
+        u1 = sr.run.u1_view
+        self.n_draws = len(u1) if u1 is not None else len(self.draws)
         self.corr: Correspondences | None = tr.get(Correspondences)
         self.triplets: Triplets | None = tr.get(Triplets)
         self.hyps: Hypotheses | None = tr.get(Hypotheses)
@@ -266,8 +271,8 @@ class ViserDebugger:
             self._build_scene()
             self._build_gui()
             self._set_stage(self.stage)
-            if self.draws:
-                self._show_draw(self.draws[0])
+            if self.n_draws:
+                self._show_draw(self.draw_at(0))
             if self.triplets is not None:
                 self._show_triplet(0)
             if self.hyps is not None:
@@ -429,9 +434,9 @@ class ViserDebugger:
         tabs = gui.add_tab_group()
         g["tabs"] = tabs
         with tabs.add_tab("Draw", icon=viser.Icon.LIST_NUMBERS):
-            n = max(len(self.draws), 1)
+            n = max(self.n_draws, 1)
             g["draw_slider"] = gui.add_slider(
-                "Draw", 0, max(n - 1, 1), 1, 0, disabled=len(self.draws) < 2
+                "Draw", 0, max(n - 1, 1), 1, 0, disabled=self.n_draws < 2
             )
             g["draw_slider"].on_update(self._locked(self._on_draw_slider))
             g["draw_prev"] = gui.add_button("Previous draw", icon=viser.Icon.ARROW_LEFT)
@@ -694,11 +699,18 @@ class ViserDebugger:
 
     # ------------------------------------------------------------------ draws / probe
 
+    def draw_at(self, k: int) -> Draw:
+        """Draw ``k`` of the run (0 <= k < ``n_draws``): from the trace if it was recorded,
+        else recomputed exactly from the run's stored uniforms."""
+        if k in self._traced_draws:
+            return self._traced_draws[k]
+        return self.sr.run.draw(index=k)
+
     def _on_draw_slider(self) -> None:
-        if not self.draws:
+        if self.n_draws == 0:
             return
-        k = int(np.clip(self.gui["draw_slider"].value, 0, len(self.draws) - 1))
-        self._show_draw(self.draws[k])
+        k = int(np.clip(self.gui["draw_slider"].value, 0, self.n_draws - 1))
+        self._show_draw(self.draw_at(k))
         self._enter("draws")
 
     def _refresh_draw(self) -> None:
@@ -1091,12 +1103,12 @@ class ViserDebugger:
         """Mean latency (ms) of stepping the draw slider and of a live probe, ``n`` of each.
 
         Returns ``{"step_ms", "probe_ms", "step_max_ms", "probe_max_ms", "n"}`` (step values
-        are NaN when the run has fewer than 2 trace draws).
+        are NaN when the run has fewer than 2 draws).
         """
         rng = np.random.default_rng(0)
         steps, probes = [], []
         for _ in range(n):
-            if len(self.draws) >= 2:
+            if self.n_draws >= 2:
                 t0 = time.perf_counter()
                 self._locked(lambda: self._step_slider("draw_slider", 1))()
                 steps.append(time.perf_counter() - t0)

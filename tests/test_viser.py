@@ -101,6 +101,31 @@ def test_draw_slider_moves_u1_and_heat(dbg):
     assert int(s.value) == 0
 
 
+def test_draw_slider_covers_every_draw_of_the_run(dbg, scene_run_fast):
+    """Beyond the traced draws, the slider recomputes draws exactly from the run."""
+    from core.trace import MaskSamples
+
+    s = dbg.gui["draw_slider"]
+    n = scene_run_fast.config.n_mask_samples
+    assert dbg.n_draws == n and int(s.max) == n - 1
+    traced = dbg.draws[1]
+    again = scene_run_fast.run.draw(index=traced.index)
+    np.testing.assert_allclose(again.p_c, traced.p_c, rtol=1e-5, atol=1e-8)
+    np.testing.assert_array_equal(again.u2_pix, traced.u2_pix)
+    k = n - 7
+    assert k not in {d.index for d in dbg.draws}
+    s.value = k
+    d = dbg.current_draw
+    assert d.index == k and dbg.stage == "draws"
+    ms = scene_run_fast.trace.one(MaskSamples)
+    assert d.view == ms.view[k] and tuple(d.pix) == tuple(ms.pix[k])
+    pos = np.array(dbg.handles["u1"].position)
+    np.testing.assert_allclose(pos, dbg.geoms[d.view].plane_points(d.pix[None])[0], atol=1e-4)
+    dbg.gui["draw_next"].value = True
+    assert dbg.current_draw.index == k + 1
+    s.value = 0
+
+
 def test_play_toggle_advances_draws(dbg):
     dbg.play_interval = 0.05
     s = dbg.gui["draw_slider"]
