@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
+from core.plain_config import PlainConfig
 from core.surface import DEFAULT_N_SURFACE
 
 
 @dataclass
-class EstimatorConfig:
+class EstimatorConfig(PlainConfig):
     """EpiSurfEmb parameters (defaults from the paper and its reference code).
 
     Sampling (stages 1-3):
@@ -36,6 +36,7 @@ class EstimatorConfig:
         seed: seed of every random draw of an estimate.
     """
 
+    KIND = "estimator parameter"
     n_mask_samples: int = 5000
     n_c_per_u1: int = 5
     n_u2_per_c: int = 5
@@ -54,14 +55,3 @@ class EstimatorConfig:
     n_surface: int = DEFAULT_N_SURFACE
     batch_u1: int = 500
     seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EstimatorConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown estimator parameters: {', '.join(sorted(unknown))}")
-        return cls(**d)

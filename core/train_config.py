@@ -3,14 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
 
-from core.errors import DataError
+from core.plain_config import PlainConfig
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(PlainConfig):
     """Training parameters (see the module docstring).
 
     Data: ``res`` network / render resolution (px); ``supersample`` colour render
@@ -29,6 +28,7 @@ class TrainConfig:
     :func:`calibrate_query_scale`), ``seed``.
     """
 
+    KIND = "training parameter"
     res: int = 96
     supersample: int = 2
     pad: float = 1.2
@@ -59,17 +59,3 @@ class TrainConfig:
     val_seed: int = 777
     calibrate: bool = True
     seed: int = 0
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        names = {f.name: f for f in fields(cls)}
-        kw = {}
-        for k, v in d.items():
-            if k not in names:
-                raise DataError(f"unknown training parameter {k!r}")
-            kw[k] = tuple(v) if isinstance(v, list) else v
-        return cls(**kw)

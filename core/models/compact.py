@@ -30,7 +30,7 @@ ids with their bounding spheres, the state dict), loadable with
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -49,15 +49,17 @@ from core.models.surfemb import (
     resize_maps,
     rotation_ensemble,
 )
+from core.plain_config import PlainConfig
 
 FORMAT = "episurf-viz-compact"
 VERSION = 1
 
 
 @dataclass
-class CompactConfig:
+class CompactConfig(PlainConfig):
     """Hyper-parameters of the compact model."""
 
+    KIND = "compact-model hyper-parameter"
     n_objs: int
     emb_dim: int = 12
     res: int = 96
@@ -68,18 +70,6 @@ class CompactConfig:
     rot_ensemble: bool = False
     aux_coords: bool = True
     query_scale: float = 1.0
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CompactConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise DataError(f"unknown compact-model hyper-parameters: {', '.join(sorted(unknown))}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def _cbr(n_in: int, n_out: int, stride: int = 1) -> nn.Sequential:
