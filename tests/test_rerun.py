@@ -388,3 +388,26 @@ def test_cli_scene_saves_a_valid_recording(tmp_path):
     assert rows[("/world/cams/v0/crop/u1", "draw")] == 8  # --draws default
     assert ("/world/refine", "refine_iter") in rows
     assert main(["scene", "000001", "--no-serve", "--save", str(out)]) == 2  # exists
+
+
+@pytest.mark.slow
+def test_scene_command_records_a_surfemb_checkpoint_run(tmp_path, capsys):
+    """`episurf-viz scene 000001 --model FILE.ckpt` with a SurfEmb Lightning checkpoint for
+    the dataset's 7 objects (mapped to its ids in sorted order; untrained weights: the run
+    must work end to end, not be accurate)."""
+    import torch
+
+    from core.models.surfemb import SurfEmbModel
+    from episurf_viz.cli import main
+
+    torch.manual_seed(2)
+    net = SurfEmbModel(n_objs=7, emb_dim=12, mlp_hidden_features=32, mlp_hidden_layers=1)
+    ckpt = tmp_path / "surfemb-tless.ckpt"
+    torch.save(net.lightning_dict(), ckpt)
+    out = tmp_path / "run.rrd"
+    argv = ["scene", "000001", "--no-serve", "--save", str(out), "--model", str(ckpt)]
+    assert main([*argv, "--draws", "1"]) == 0
+    assert f"model: surfemb ({ckpt})" in capsys.readouterr().out
+    rows = _rows(out)
+    assert rows[("/world/draw/x", "draw")] == 1
+    assert rows[("/plots/hypothesis/score/total", "hypothesis")] > 0
