@@ -59,19 +59,23 @@ def sample_inverse_cdf(
     """
     B, n = logits.shape
     k = u.shape[1]
+    block = min(block, n)
     p, m = exp_shifted(logits, dim=-1, exact_zeros=not finite)
     valid = torch.isfinite(m[:, 0])
-    nb = -(-n // block)
-    if nb * block != n:
-        p = torch.nn.functional.pad(p, (0, nb * block - n))
-    pb = p.view(B, nb, block)
-    cb = torch.cumsum(pb.sum(-1), dim=-1)  # (B, nb)
+    nb, tail = -(-n // block), n % block
+    sums = p.unfold(1, block, block).sum(-1)  # (B, n // block): full blocks, no copy
+    if tail:
+        sums = torch.cat([sums, p[:, n - tail :].sum(-1, keepdim=True)], dim=1)
+    cb = torch.cumsum(sums, dim=-1)  # (B, nb)
     target = (u * cb[:, -1:]).to(cb.dtype)
     j = torch.searchsorted(cb, target, right=True).clamp_max(nb - 1)  # (B, k) block
     before = torch.where(j > 0, torch.gather(cb, 1, (j - 1).clamp_min(0)), 0.0)
     rest = (target - before)[..., None]  # (B, k, 1)
-    rows = torch.arange(B, device=p.device)[:, None].expand(B, k)
-    inner = torch.cumsum(pb[rows, j], dim=-1)  # (B, k, block)
+    cols = j[..., None] * block + torch.arange(block, device=p.device)  # (B, k, block)
+    entries = torch.gather(p, 1, cols.clamp_max(n - 1).view(B, k * block)).view(B, k, block)
+    if tail:
+        entries = entries.masked_fill(cols >= n, 0.0)  # past the end of the last block
+    inner = torch.cumsum(entries, dim=-1)  # (B, k, block)
     i = torch.searchsorted(inner, rest, right=True)[..., 0].clamp_max(block - 1)
     return (j * block + i).clamp_max(n - 1), valid
 
@@ -115,9 +119,10 @@ def u2_logits(problem: Problem, raster: LineRaster, c_idx: torch.Tensor) -> torc
     the crop, on the own view, or below the mask floor get -inf.
     """
     B, V, L = raster.valid.shape
-    vidx = torch.arange(V, device=problem.device)[None, :, None].expand(B, V, L)
-    q = problem.queries[vidx, raster.flat]  # (B, V, L, E)
-    base = problem.u2_base[vidx, raster.flat]  # (B, V, L)
+    r2 = problem.r * problem.r
+    at = (raster.flat + torch.arange(V, device=problem.device)[:, None] * r2).view(-1)  # (B*V*L,)
+    q = problem.queries.view(V * r2, -1).index_select(0, at).view(B, V, L, -1)  # (B, V, L, E)
+    base = problem.u2_base.view(-1).index_select(0, at).view(B, V, L)
     kc = problem.keys[c_idx]  # (B, C, E)
     logits = base[:, None] + torch.einsum("bvle,bce->bcvl", q, kc)
     return logits.masked_fill(~raster.valid[:, None], float("-inf"))

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from core import __version__
+from core.allocator import keep_freed_memory
 from core.errors import DataError
 from episurf_viz.paths import sample_scenes_path
 
@@ -392,6 +393,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    keep_freed_memory()
     try:
         with _interrupts_raise():
             return int(args.func(args) or 0)

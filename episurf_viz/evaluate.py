@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from core.allocator import keep_freed_memory
 from core.bop import BopDataset
 from core.config import EstimatorConfig
 from core.crops import CropSet, make_crop_set
@@ -224,6 +225,7 @@ _WORKER: SetEvaluator | None = None
 
 def _init_worker(settings: EvalSettings) -> None:
     global _WORKER
+    keep_freed_memory()
     torch.set_num_threads(1)
     _WORKER = SetEvaluator(settings)
 
