@@ -99,6 +99,25 @@ class RefineObjective:
             .contiguous()
         )
         self.t_scale = problem.diameter / 10.0
+        self.set_samples(self.visible)
+
+    def set_samples(self, visible: list[torch.Tensor]) -> None:
+        """Use these surface samples (indices, one tensor per view; any lengths).
+
+        They are padded to one (V, n) batch; views without samples are left out of the mean.
+        """
+        dev = self.p.device
+        self.visible = visible
+        n = max(1, max(len(i) for i in visible))
+        self.used = torch.tensor([len(i) > 0 for i in visible], device=dev)  # (V,)
+        self.real = torch.zeros(self.p.V, n, dtype=torch.bool, device=dev)  # (V, n)
+        idx = torch.zeros(self.p.V, n, dtype=torch.int64, device=dev)
+        for v, i in enumerate(visible):
+            self.real[v, : len(i)] = True
+            idx[v, : len(i)] = i
+        self.count = self.real.sum(-1).clamp_min(1)  # (V,)
+        self.pts = self.p.points[idx].double()  # (V, n, 3) object frame, mm
+        self.keys = self.p.keys[idx]  # (V, n, E)
 
     def pose(self, theta: torch.Tensor) -> torch.Tensor:
         """world_T_obj (4, 4) float64 for parameters θ (6,)."""
@@ -109,30 +128,23 @@ class RefineObjective:
         return torch.cat([torch.cat([R, t[:, None]], 1), T[3:]], 0)
 
     def value(self, theta: torch.Tensor) -> torch.Tensor:
-        """J(θ), a differentiable scalar (higher is better)."""
+        """J(θ), a differentiable scalar (higher is better); all views in one batch."""
         p = self.p
-        world_T_obj = self.pose(theta)
-        terms = []
-        for v, idx in enumerate(self.visible):
-            if len(idx) == 0:
-                continue
-            x_cam = transform_points(p.cam_T_world[v] @ world_T_obj, p.points[idx].double())
-            uv = project(p.K[v], x_cam)
-            grid = (uv / (p.r - 1) * 2 - 1).float()[None, None]  # (1, 1, n, 2)
-            s = Fnn.grid_sample(
-                self.img[v : v + 1], grid, align_corners=True, padding_mode="border"
-            )[0, :, 0].T
-            q, lse, lg = s[:, : p.E], s[:, p.E], s[:, p.E + 1]
-            log_p = (q * p.keys[idx]).sum(-1) - lse
-            seen = (x_cam[:, 2] > 0) & (uv >= 0).all(-1) & (uv <= p.r - 1).all(-1)
-            log_p = torch.where(seen, log_p, log_p.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
-            term = log_p.mean() / math.log(p.N)
-            if self.mask_term:
-                term = term + Fnn.logsigmoid(lg).mean() / math.log(2)
-            terms.append(term)
-        if not terms:
+        if not bool(self.used.any()):
             return torch.zeros((), dtype=torch.float64, device=theta.device)
-        return torch.stack(terms).mean().double()
+        x_cam = transform_points(p.cam_T_world @ self.pose(theta), self.pts)  # (V, n, 3)
+        uv = project(p.K, x_cam)  # (V, n, 2)
+        grid = (uv / (p.r - 1) * 2 - 1).float()[:, None]  # (V, 1, n, 2)
+        s = Fnn.grid_sample(self.img, grid, align_corners=True, padding_mode="border")[:, :, 0]
+        q, lse, lg = s[:, : p.E], s[:, p.E], s[:, p.E + 1]  # (V, E, n), (V, n), (V, n)
+        log_p = (q.transpose(1, 2) * self.keys).sum(-1) - lse  # (V, n)
+        seen = (x_cam[..., 2] > 0) & (uv >= 0).all(-1) & (uv <= p.r - 1).all(-1)
+        log_p = torch.where(seen, log_p, log_p.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
+        term = torch.where(self.real, log_p, 0.0).sum(-1) / self.count / math.log(p.N)
+        if self.mask_term:
+            mask = torch.where(self.real, Fnn.logsigmoid(lg), 0.0).sum(-1) / self.count
+            term = term + mask / math.log(2)
+        return term[self.used].mean().double()
 
 
 def refine_pose(

@@ -126,6 +126,51 @@ def test_refinement_moves_a_perturbed_pose_back(sample_dataset, crops, oracle):
     assert r1 < 0.35 * r0 and t1 < 0.35 * t0, (r0, t0, r1, t1)
 
 
+def test_refinement_objective_matches_a_per_view_reference(sample_dataset, crops, oracle):
+    """The batched objective equals J written out view by view (module doc), with gradients,
+    including samples that leave the crop."""
+    import math
+
+    import torch.nn.functional as Fnn
+
+    from core.geometry import project, transform_points
+    from core.refine import OUTSIDE_LOG_P, RefineObjective
+
+    problem = _problem(sample_dataset, crops, oracle)
+    start = torch.tensor(_perturb(crops.world_T_obj, 5.0, 10.0, seed=4))
+    obj = RefineObjective(problem, start, 700, torch.Generator().manual_seed(0))
+    p = problem
+
+    def reference(theta):
+        T = obj.pose(theta)
+        terms = []
+        for v, idx in enumerate(obj.visible):
+            x = transform_points(p.cam_T_world[v] @ T, p.points[idx].double())
+            uv = project(p.K[v], x)
+            ch = [p.queries.reshape(p.V, p.r, p.r, -1)[v], p.lse.reshape(p.V, p.r, p.r, 1)[v]]
+            ch.append(p.mask_logits[v][..., None])
+            img = torch.cat(ch, -1).permute(2, 0, 1)[None]
+            g = (uv / (p.r - 1) * 2 - 1).float()[None, None]
+            smp = Fnn.grid_sample(img, g, align_corners=True, padding_mode="border")[0, :, 0].T
+            lp = (smp[:, : p.E] * p.keys[idx]).sum(-1) - smp[:, p.E]
+            seen = (x[:, 2] > 0) & (uv >= 0).all(-1) & (uv <= p.r - 1).all(-1)
+            lp = torch.where(seen, lp, lp.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
+            mask = Fnn.logsigmoid(smp[:, p.E + 1]).mean() / math.log(2)
+            terms.append(lp.mean() / math.log(p.N) + mask)
+        return torch.stack(terms).mean().double()
+
+    assert obj.mask_term and all(len(i) == 700 for i in obj.visible)
+    obj.set_samples([i[: 700 - 150 * v] for v, i in enumerate(obj.visible)])  # unequal counts
+    g = torch.Generator().manual_seed(1)
+    for scale in (0.0, 0.05, 2.0):  # 2.0: a large shift pushes samples out of the crop
+        theta = (torch.randn(6, generator=g, dtype=torch.float64) * scale).requires_grad_()
+        J, J_ref = obj.value(theta), reference(theta)
+        (grad,) = torch.autograd.grad(J, theta)
+        (grad_ref,) = torch.autograd.grad(J_ref, theta)
+        assert torch.allclose(J, J_ref, atol=1e-5), (J, J_ref)
+        assert torch.allclose(grad, grad_ref, atol=1e-4, rtol=1e-4), (grad, grad_ref)
+
+
 def test_trace_holds_every_stage_and_probes_match(sample_dataset, crops, oracle):
     trace = MemoryTrace(draws_wanted=[0, 5, 17])
     run = estimate_pose(crops, oracle, sample_dataset, config=FAST, trace=trace)
