@@ -33,7 +33,7 @@ def keep_freed_memory() -> bool:
     """Serve big blocks from the heap and never trim it (glibc ``mallopt``); idempotent.
 
     Returns:
-        True when both settings took effect; False off glibc (macOS, Windows, musl), where
+        True when all three settings took effect; False off glibc (macOS, Windows, musl), where
         nothing changes.
     """
     global _applied
