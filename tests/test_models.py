@@ -233,10 +233,19 @@ def test_weights_only_refuses_pickled_objects(small, sample_dataset, tmp_path):
     d["hyper_parameters"] = argparse.Namespace(**d["hyper_parameters"])
     path = tmp_path / "pickled.ckpt"
     torch.save(d, path)
-    with pytest.raises(DataError, match="allow_pickle"):
+    with pytest.raises(DataError, match=r"\(first: argparse\.Namespace\).*allow_pickle"):
         load_model_file(path, sample_dataset, obj_ids=[4])
     model = load_model_file(path, sample_dataset, obj_ids=[4], allow_pickle=True)
     assert model.hparams["emb_dim"] == 12
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint\n", b"PK\x03\x04truncated"])
+def test_a_file_that_is_no_checkpoint_is_named_as_such(sample_dataset, tmp_path, content):
+    path = tmp_path / "model.ckpt"
+    path.write_bytes(content)
+    with pytest.raises(DataError, match=r"model\.ckpt: not a readable PyTorch checkpoint") as e:
+        load_model_file(path, sample_dataset, obj_ids=[4])
+    assert "allow_pickle" not in str(e.value)
 
 
 def test_rotation_ensemble_is_equivariant(surfemb, sample_dataset):

@@ -19,6 +19,7 @@ unexpected keys (the first few of each, and their counts).
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -82,13 +83,25 @@ def read_file(path: str | Path, allow_pickle: bool = False) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=not allow_pickle)
     except Exception as e:  # pickle.UnpicklingError, RuntimeError, EOFError, ...
-        if not allow_pickle and "weights_only" in str(e).lower():
+        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if not allow_pickle and found:
             raise DataError(
-                f"{path}: the file holds pickled Python objects besides tensors; it was not "
-                "loaded (weights-only). Pass allow_pickle=True (CLI: --allow-pickle) only for "
-                "a file you trust"
+                f"{path}: the file holds pickled Python objects besides tensors (first: "
+                f"{found.group(1)}); it was not loaded (weights-only). Pass allow_pickle=True "
+                "(CLI: --allow-pickle) only for a file you trust"
             ) from None
-        raise DataError(f"{path}: unreadable model file ({type(e).__name__}: {e})") from None
+        raise DataError(
+            f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {_reason(e)})"
+        ) from None
+
+
+def _reason(e: Exception) -> str:
+    """The informative line of a ``torch.load`` error (its weights-only errors are long)."""
+    text = str(e)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    return lines[0] if lines else "empty or truncated file"
 
 
 def save_file(obj: Any, path: str | Path) -> None:
