@@ -37,7 +37,7 @@ import torch.nn.functional as Fnn
 
 from core.geometry import axis_angle_to_matrix, project, transform_points
 from core.problem import Problem
-from core.splat import splat_visible
+from core.splat import visible_sample_mask
 
 OUTSIDE_LOG_P = -2.0
 """``log p(c | u) / log N`` of a sample projecting outside the crop or behind the camera: no
@@ -45,22 +45,31 @@ evidence, scored as twice as unlikely as a uniform guess (zero padding would sco
 best possible value, and refinement would push the object out of view)."""
 
 
+VISIBLE_DEPTH_TOL = 0.02
+"""Depth tolerance of the visibility test, as a fraction of the object's diameter."""
+
+
 def visible_samples(
     problem: Problem, world_T_obj: torch.Tensor, max_per_view: int, generator: torch.Generator
 ) -> list[torch.Tensor]:
-    """Indices of surface samples visible at a pose, per view (at most ``max_per_view``)."""
+    """Indices of surface samples visible at a pose, per view (at most ``max_per_view``).
+
+    Visibility is a depth test against a gap-free z-buffer at crop resolution
+    (:func:`core.splat.visible_sample_mask`, tolerance ``VISIBLE_DEPTH_TOL`` x diameter).
+    """
     cam_T_obj = (problem.cam_T_world @ world_T_obj).float()  # (V, 4, 4)
     out = []
     for v in range(problem.V):
-        rend = splat_visible(
+        vis = visible_sample_mask(
             problem.points,
             problem.normals,
             cam_T_obj[v : v + 1],
             problem.K[v],
             problem.r,
             problem.r,
-        )
-        idx = torch.unique(rend.index[rend.index >= 0])
+            depth_tol=VISIBLE_DEPTH_TOL * problem.diameter,
+        )[0]
+        idx = vis.nonzero()[:, 0]
         if len(idx) > max_per_view:
             pick = torch.randperm(len(idx), generator=generator)[:max_per_view]
             idx = idx[pick.to(idx.device)]
