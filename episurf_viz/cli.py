@@ -102,7 +102,7 @@ def _stage_bar(desc: str):
     """A tqdm bar that advances once per estimator stage name it is called with."""
     from tqdm import tqdm
 
-    bar = tqdm(total=None, desc=desc, unit="stage", bar_format="{desc}: {n} stages {elapsed}")
+    bar = tqdm(total=None, desc=desc, unit="stage", bar_format="{desc}{elapsed}")  # "desc: 00:02"
 
     def say(stage: str) -> None:
         bar.set_description(f"{desc}: {stage}")
