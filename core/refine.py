@@ -34,6 +34,7 @@ import numpy as np
 import scipy.optimize
 import torch
 import torch.nn.functional as Fnn
+from torch.nn.utils.rnn import pad_sequence
 
 from core.geometry import axis_angle_to_matrix, project, transform_points
 from core.problem import Problem
@@ -58,18 +59,17 @@ def visible_samples(
     (:func:`core.splat.visible_sample_mask`, tolerance ``VISIBLE_DEPTH_TOL`` x diameter).
     """
     cam_T_obj = (problem.cam_T_world @ world_T_obj).float()  # (V, 4, 4)
+    vis = visible_sample_mask(
+        problem.points,
+        problem.normals,
+        cam_T_obj,
+        problem.K,
+        problem.r,
+        problem.r,
+        depth_tol=VISIBLE_DEPTH_TOL * problem.diameter,
+    )  # (V, N)
     out = []
-    for v in range(problem.V):
-        vis = visible_sample_mask(
-            problem.points,
-            problem.normals,
-            cam_T_obj[v : v + 1],
-            problem.K[v],
-            problem.r,
-            problem.r,
-            depth_tol=VISIBLE_DEPTH_TOL * problem.diameter,
-        )[0]
-        idx = vis.nonzero()[:, 0]
+    for idx in (row.nonzero()[:, 0] for row in vis):
         if len(idx) > max_per_view:
             pick = torch.randperm(len(idx), generator=generator)[:max_per_view]
             idx = idx[pick.to(idx.device)]
@@ -115,16 +115,12 @@ class RefineObjective:
 
         They are padded to one (V, n) batch; views without samples are left out of the mean.
         """
-        dev = self.p.device
         self.visible = visible
-        n = max(1, max(len(i) for i in visible))
-        self.used = torch.tensor([len(i) > 0 for i in visible], device=dev)  # (V,)
-        self.real = torch.zeros(self.p.V, n, dtype=torch.bool, device=dev)  # (V, n)
-        idx = torch.zeros(self.p.V, n, dtype=torch.int64, device=dev)
-        for v, i in enumerate(visible):
-            self.real[v, : len(i)] = True
-            idx[v, : len(i)] = i
-        self.count = self.real.sum(-1).clamp_min(1)  # (V,)
+        lengths = torch.tensor([len(i) for i in visible], device=self.p.device)  # (V,)
+        idx = pad_sequence(visible, batch_first=True)  # (V, n), zero-padded
+        self.real = torch.arange(idx.shape[1], device=idx.device) < lengths[:, None]  # (V, n)
+        self.used = lengths > 0  # (V,)
+        self.count = lengths.clamp_min(1)
         self.pts = self.p.points[idx].double()  # (V, n, 3) object frame, mm
         self.keys = self.p.keys[idx]  # (V, n, E)
 

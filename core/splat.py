@@ -30,6 +30,7 @@ from typing import NamedTuple
 import torch
 
 from core.errors import DataError
+from core.geometry import camera_centre, project, transform_points
 
 __all__ = ["SplatResult", "splat_visible", "visible_sample_mask"]
 
@@ -204,16 +205,15 @@ def visible_sample_mask(
 
     A sample is visible when it is in front of the camera, faces it, projects into the image,
     and lies at most ``depth_tol`` (mm), plus what its surface's inclination explains, behind
-    the z-buffer at its pixel. The z-buffer is
-    splatted with radius 1, which closes the gaps between samples: at full crop resolution a
-    z-buffer of single pixels leaves much of the silhouette empty, and samples behind the
-    front surface (occluded) show through the gaps (13-29 % of the "visible" samples on the
-    sample scenes). The radius and the tolerance also decide the samples near a silhouette
-    or on a steep surface: those within ``depth_tol`` of the nearest depth one pixel away count.
+    the z-buffer at its pixel. The z-buffer is splatted with radius 1, which closes the gaps
+    between samples: at full crop resolution a z-buffer of single pixels leaves much of the
+    silhouette empty, and samples behind the front surface (occluded) show through the gaps
+    (13-29 % of the "visible" samples on the sample scenes).
 
     Args:
         pts_obj: (N, 3) samples, object frame (mm); normals_obj: (N, 3) outward normals.
-        cam_T_obj: (B, 4, 4) poses; K: (3, 3) intrinsics; width, height: image size (px).
+        cam_T_obj: (B, 4, 4) poses; K: (3, 3) or (B, 3, 3) intrinsics; width, height: image
+            size (px).
         depth_tol: depth tolerance in mm (e.g. 2 % of the object's diameter).
 
     Returns:
@@ -221,25 +221,21 @@ def visible_sample_mask(
     """
     dtype = pts_obj.dtype
     cam_T_obj = cam_T_obj.to(dtype)
-    K = K.to(dtype)
+    K = K.to(dtype).expand(cam_T_obj.shape[0], 3, 3)
     zbuf = splat_visible(pts_obj, normals_obj, cam_T_obj, K, width, height, radius=1).depth
-    x = pts_obj @ cam_T_obj[:, :3, :3].transpose(1, 2) + cam_T_obj[:, None, :3, 3]  # (B, N, 3)
+    x = transform_points(cam_T_obj, pts_obj)  # (B, N, 3) camera frame
     z = x[..., 2]
-    uvw = x @ K.T
-    pix = torch.floor(uvw[..., :2] / z.clamp_min(1e-3)[..., None] + 0.5)  # (B, N, 2)
-    inside = (z > 1e-3) & (pix[..., 0] >= 0) & (pix[..., 0] < width)
-    inside &= (pix[..., 1] >= 0) & (pix[..., 1] < height)
+    pix = torch.floor(project(K, x) + 0.5)  # (B, N, 2); junk where z <= 0 (masked below)
+    inside = (z > 1e-3) & (pix >= 0).all(-1) & (pix[..., 0] < width) & (pix[..., 1] < height)
     # facing: n . (c - p) > 0, with c the camera centre in the object frame
+    to_cam = camera_centre(cam_T_obj)[:, None, :] - pts_obj  # (B, N, 3)
     n_obj = torch.nn.functional.normalize(normals_obj.to(dtype), dim=-1)
-    c_obj = -(cam_T_obj[:, :3, :3].transpose(1, 2) @ cam_T_obj[:, :3, 3:])[..., 0]  # (B, 3)
-    to_cam = c_obj[:, None, :] - pts_obj  # (B, N, 3)
     cos = (to_cam * n_obj).sum(-1) / to_cam.norm(dim=-1).clamp_min(1e-9)  # (B, N)
-    facing = cos > 0
     # the z-buffer holds the nearest depth up to 1.5 px away: on a surface inclined by theta
     # that is up to 1.5 px x (z / f) x tan(theta) in front of the sample itself
     tan = (1 - cos.square()).clamp_min(0).sqrt() / cos.clamp_min(1e-3)
-    slack = depth_tol + 1.5 * z / K[0, 0] * tan.clamp_max(_MAX_TAN)
+    slack = depth_tol + 1.5 * z / K[:, :1, 0] * tan.clamp_max(_MAX_TAN)
     px = pix[..., 0].clamp(0, width - 1).long()
     py = pix[..., 1].clamp(0, height - 1).long()
     zb = torch.gather(zbuf.reshape(zbuf.shape[0], -1), 1, py * width + px)  # (B, N)
-    return inside & facing & (z <= zb + slack)
+    return inside & (cos > 0) & (z <= zb + slack)

@@ -75,6 +75,19 @@ def _poses(n: int, seed: int, dist: float = 500.0) -> torch.Tensor:
     return G.pose_from_Rt(R, t)
 
 
+def _occluded_by(mesh: trimesh.Trimesh, pts: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """How far (mm) the first surface hit on the ray from camera centre ``c`` to each point lies
+    in front of the point (about 0: nothing in front, the point is visible)."""
+    d = pts - c
+    dist = np.linalg.norm(d, axis=1)
+    loc, ray_idx, _ = mesh.ray.intersects_location(
+        np.repeat(c[None], len(pts), axis=0), d / dist[:, None], multiple_hits=False
+    )
+    hit = np.full(len(pts), np.inf)
+    hit[ray_idx] = np.linalg.norm(loc - c, axis=1)
+    return dist - hit
+
+
 @pytest.mark.parametrize("cull", [True, False])
 def test_matches_raycast(scene: Scene, cull: bool) -> None:
     mesh, pts, nrm = scene
@@ -101,16 +114,7 @@ def test_matches_raycast(scene: Scene, cull: bool) -> None:
         assert (res.depth[i][~res.mask[i]] == 0).all() and (res.index[i][~res.mask[i]] == -1).all()
         # exact visibility: the first hit of the ray from the camera to each winning sample is
         # the sample itself (nothing in front of it)
-        p = pts[idx].numpy()
-        c = G.camera_centre(T[i]).numpy()
-        d = p - c
-        dist = np.linalg.norm(d, axis=1)
-        loc, ray_idx, _ = mesh.ray.intersects_location(
-            np.repeat(c[None], len(p), axis=0), d / dist[:, None], multiple_hits=False
-        )
-        hit = np.full(len(p), np.inf)
-        hit[ray_idx] = np.linalg.norm(loc - c, axis=1)
-        occluded_by = dist - hit  # > 0: something lies in front of the sample
+        occluded_by = _occluded_by(mesh, pts[idx].numpy(), G.camera_centre(T[i]).numpy())
         if cull:
             assert occluded_by.max() < 0.05
         else:
@@ -260,19 +264,6 @@ def test_bad_input_raises_data_error() -> None:
         splat_visible(pts, torch.zeros(3, 3), T, K, 21, 17)
     empty = splat_visible(torch.zeros(0, 3), None, T, K, 21, 17)
     assert empty.index.shape == (1, 17, 21) and not empty.mask.any()
-
-
-def _occluded_by(mesh: trimesh.Trimesh, pts: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """How far (mm) the first surface hit on the ray from camera centre ``c`` to each point lies
-    in front of the point (about 0: nothing in front, the point is visible)."""
-    d = pts - c
-    dist = np.linalg.norm(d, axis=1)
-    loc, ray_idx, _ = mesh.ray.intersects_location(
-        np.repeat(c[None], len(pts), axis=0), d / dist[:, None], multiple_hits=False
-    )
-    hit = np.full(len(pts), np.inf)
-    hit[ray_idx] = np.linalg.norm(loc - c, axis=1)
-    return dist - hit
 
 
 def _plates() -> trimesh.Trimesh:
