@@ -10,10 +10,10 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from core import __version__
 from core.allocator import keep_freed_memory
 from core.errors import DataError
 from episurf_viz.paths import sample_scenes_path
+from episurf_viz.versions import version_text
 
 
 def _dataset_arg(p: argparse.ArgumentParser) -> None:
@@ -288,12 +288,27 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: print :func:`version_text` as it is (argparse's own rewraps lines)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=argparse.SUPPRESS, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="episurf-viz",
         description="Visual debugger for EpiSurfEmb multi-view object pose estimation.",
     )
-    parser.add_argument("--version", action="version", version=f"episurf-viz {__version__}")
+    parser.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="print the version of episurf-viz and of the packages a run depends on",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("make-scenes", help="generate a procedural T-LESS-like BOP dataset")

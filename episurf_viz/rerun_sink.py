@@ -59,7 +59,8 @@ is named):
     ``info/summary``                   TextDocument (markdown): command, errors, timings
     ``info/config``                    TextDocument (markdown): the estimator config
     ``info/hypothesis``                TextLog [hypothesis]: one line per hypothesis
-    recording properties               ``episurf`` (command, seed, version, config JSON),
+    recording properties               ``episurf`` (command, seed, version, package
+                                       versions JSON, config JSON),
                                        ``errors``, ``timings`` (numbers), ``write``
                                        (complete: bool, stages: the stages written)
 
@@ -271,6 +272,7 @@ def _log_info(rec: rr.RecordingStream, ctx: _Ctx) -> None:
             command=sr.command,
             seed=int(sr.config.seed),
             version=str(sr.version),
+            versions=json.dumps(sr.versions, sort_keys=True),
             config=json.dumps(cfg, sort_keys=True),
         ),
     )
@@ -289,6 +291,7 @@ def _summary_markdown(sr) -> str:
         "# EpiSurfEmb run",
         f"**command:** `{sr.command}`  ",
         f"**seed:** {sr.config.seed}  **version:** {sr.version}  ",
+        "**packages:** " + ", ".join(f"{k} {v}" for k, v in sr.versions.items()) + "  ",
         "",
         *[f"- {line}" for line in summary_lines(sr)],
         "",

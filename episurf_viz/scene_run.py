@@ -10,7 +10,7 @@ from __future__ import annotations
 import shlex
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -25,6 +25,7 @@ from core.groups import LinkedInstance, ViewGroup
 from core.models.base import CorrespondenceModel
 from core.trace import MemoryTrace
 from episurf_viz.paths import sample_scenes_path
+from episurf_viz.versions import dependency_versions
 
 
 @dataclass
@@ -36,7 +37,9 @@ class SceneRun:
         crops: its linked crops; ``model``: the correspondence model; ``model_spec``: the
         resolved ``--model`` value it came from (``oracle`` or a file); ``config``.
         run: the estimator run (result, problem for probes); ``trace``: every artifact.
-        command: the command line that reproduces this run; ``version``: package version.
+        command: the command line that reproduces this run; ``version``: package version;
+        ``versions``: the installed versions of the packages that shape a run
+        (:func:`episurf_viz.versions.dependency_versions`), stored in every recording.
     """
 
     dataset: BopDataset
@@ -51,6 +54,7 @@ class SceneRun:
     trace: MemoryTrace
     command: str
     version: str = __version__
+    versions: dict[str, str] = field(default_factory=dependency_versions)
 
     @property
     def diameter(self) -> float:

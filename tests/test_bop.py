@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import shutil
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from core import __version__
 from core.bop import BopDataset
 from core.errors import DataError
 from core.surface import sample_surface
@@ -177,6 +179,18 @@ def test_cli_help_and_errors(capsys, tmp_path):
     assert main(["info", "1"]) == 0
     out = capsys.readouterr().out
     assert "scene 000001 group 0" in out and "GT " in out
+
+
+def test_version_lists_the_packages_a_run_depends_on(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == f"episurf-viz {__version__}"
+    listed = dict(line.split() for line in lines[1:])
+    for name in ("torch", "numpy", "rerun-sdk", "viser", "manifold3d", "trimesh"):
+        assert listed[name] == importlib.metadata.version(name), name
+    assert listed["pyrender-maintained"] == importlib.metadata.version("pyrender-maintained")
 
 
 def test_make_scenes_command_writes_a_dataset_and_refuses_to_overwrite(tmp_path, capsys):

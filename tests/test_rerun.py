@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import importlib.metadata
+import json
 import os
 import shutil
 import socket
@@ -30,6 +32,7 @@ from episurf_viz.rerun_sink import (
     serve_recording,
     write_recording,
 )
+from episurf_viz.versions import dependency_versions
 
 TIMELINES = {"draw", "triplet", "hypothesis", "refine_iter"}
 
@@ -202,6 +205,11 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
     assert len(pts) == int((corr.valid & np.isfinite(corr.x).all(axis=1)).sum())
     # reproducibility info
     assert _static(rrd, "/__properties/episurf", "command") == [sr.command]
+    versions = json.loads(_static(rrd, "/__properties/episurf", "versions")[0])
+    assert versions == dependency_versions()
+    assert versions["manifold3d"] == importlib.metadata.version("manifold3d")
+    summary_text = _static(rrd, "/info/summary", "TextDocument:text")[0]
+    assert f"torch {versions['torch']}" in summary_text
     assert sr.command in _static(rrd, "/info/summary", "TextDocument:text")[0]
     assert RrdReader(rrd).recordings()[0].recording_id == recording_id(sr)
     assert _static(rrd, "/__properties/write", "complete") == [True]

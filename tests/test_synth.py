@@ -12,8 +12,16 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from core.errors import DataError
-from core.synth.parts import make_parts, mesh_diameter, models_info_entry, rot_x, rot_z
+from core.errors import DataError, SetupError
+from core.synth.parts import (
+    check_manifold_version,
+    make_parts,
+    mesh_diameter,
+    models_info_entry,
+    rot_x,
+    rot_z,
+)
+from episurf_viz.paths import sample_scenes_path
 
 W, H = 320, 240  # small images keep the rendering tests fast
 
@@ -117,6 +125,33 @@ def test_parts_are_independent_of_everything(parts):
     for a, b in zip(parts, again, strict=True):
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
         assert np.array_equal(a.mesh.faces, b.mesh.faces)
+
+
+def test_parts_are_the_shipped_models(parts):
+    """make_parts() builds exactly the meshes that sample_scenes/models/ ships (and that the
+    shipped correspondence model was trained on): same faces, vertices within 1e-4 mm (the
+    .ply files hold float32), same models_info.json entries. Fails on a manifold3d release
+    that tessellates differently (3.3 and 4.0 do)."""
+    models = sample_scenes_path() / "models"
+    info = json.loads((models / "models_info.json").read_text())
+    for p in parts:
+        ref = trimesh.load(models / f"obj_{p.obj_id:06d}.ply", process=False)
+        assert len(p.mesh.faces) == len(ref.faces), p.name
+        assert np.array_equal(p.mesh.faces, ref.faces), p.name
+        np.testing.assert_allclose(p.mesh.vertices, ref.vertices, rtol=0, atol=1e-4)
+        entry = models_info_entry(p.mesh, p.symmetries_discrete, p.symmetries_continuous)
+        want = info[str(p.obj_id)]
+        assert entry.keys() == want.keys(), p.name
+        for k in ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
+            assert entry[k] == pytest.approx(want[k], abs=1e-4), (p.name, k)
+
+
+@pytest.mark.parametrize("version", ["4.0.0", "3.3.2", "3.6.0", "2.5.1"])
+def test_other_manifold_releases_are_refused_with_the_range(version):
+    with pytest.raises(SetupError, match=rf"manifold3d {version} .*manifold3d>=3\.4\.1,<3\.6"):
+        check_manifold_version(version)
+    for ok in ("3.4.1", "3.5.5"):
+        check_manifold_version(ok)
 
 
 def test_symmetry_classes_are_covered(parts):

@@ -34,13 +34,17 @@ triangle meshes too.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
+from importlib import metadata
 
 import manifold3d as mf
 import numpy as np
 import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
+
+from core.errors import SetupError
 
 # Segments for full circles: a multiple of 24, so 2-, 4-, 8- and 12-fold
 # rotations of every circle map its vertices onto vertices.
@@ -83,11 +87,6 @@ def rot_z(deg: float) -> np.ndarray:
 def rot_x(deg: float) -> np.ndarray:
     """``(4, 4)`` rotation by ``deg`` degrees about the x axis."""
     return _rot(np.array([1.0, 0.0, 0.0]), deg)
-
-
-def rot_y(deg: float) -> np.ndarray:
-    """``(4, 4)`` rotation by ``deg`` degrees about the y axis."""
-    return _rot(np.array([0.0, 1.0, 0.0]), deg)
 
 
 def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
@@ -309,6 +308,28 @@ def _symmetries(cls: str) -> tuple[list[np.ndarray], list[dict]]:
 
 _CACHE: list[Part] | None = None
 
+#: manifold3d releases that tessellate the parts exactly as ``sample_scenes/models/`` holds
+#: them (checked: 3.4.1, 3.5.0, 3.5.4, 3.5.5; 3.0.1, 3.3.2 and 4.0.0 give other meshes).
+MANIFOLD_RANGE = ((3, 4, 1), (3, 6, 0))
+
+
+def check_manifold_version(version: str | None = None) -> None:
+    """Raise :class:`SetupError` unless manifold3d is in :data:`MANIFOLD_RANGE`.
+
+    Another release would build other triangle meshes (or fail: 4.0 changed its API), so a
+    generated dataset would silently hold other objects than the shipped model expects.
+    """
+    version = version if version is not None else metadata.version("manifold3d")
+    nums = tuple(int(n) for n in re.findall(r"\d+", version)[:3])
+    lo, hi = MANIFOLD_RANGE
+    if not lo <= nums < hi:
+        want = f">={'.'.join(map(str, lo))},<{hi[0]}.{hi[1]}"
+        raise SetupError(
+            f"manifold3d {version} is installed; the procedural parts need manifold3d{want} "
+            f"(other releases tessellate them differently from sample_scenes/models): "
+            f"pip install 'manifold3d{want}'"
+        )
+
 
 def make_parts() -> list[Part]:
     """The fixed set of object models (ids 1..7), independent of any seed.
@@ -318,6 +339,7 @@ def make_parts() -> list[Part]:
     """
     global _CACHE
     if _CACHE is None:
+        check_manifold_version()
         parts = []
         for obj_id, name, build, cls in _BUILDERS:
             mesh = _to_trimesh(build())
