@@ -84,6 +84,7 @@ import atexit
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -115,6 +116,7 @@ from core.trace import (
 )
 
 APP_ID = "episurf-viz"
+RRD_MAGIC = b"RRF"  # the first bytes of every .rrd file ("RRF2" for this rerun)
 N_TRIPLETS = 50
 ERR_FRACTION = 0.05
 P_U2_SHOWN = 0.01  # p_u2 overlay: points with p >= this fraction of the line maximum
@@ -767,15 +769,17 @@ def _open_stream(sr) -> rr.RecordingStream:
 
 @contextlib.contextmanager
 def _sigint_ignored() -> Iterator[None]:
-    """Ignore Ctrl+C while finalising a file (main thread only; elsewhere a no-op)."""
+    """Ignore Ctrl+C and SIGTERM while finalising a file (main thread only; elsewhere a
+    no-op): a second signal must not cut the footer or the rename short."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def write_recording(sr, path: Path, force: bool = False) -> None:
@@ -788,12 +792,19 @@ def write_recording(sr, path: Path, force: bool = False) -> None:
     path = Path(path)
     if path.suffix != ".rrd":
         raise DataError(f"{path}: a rerun recording must end in .rrd")
+    if path.is_dir():
+        raise DataError(f"{path} is a folder; expected a .rrd file name")
     if path.exists() and not force:
         raise DataError(f"{path} exists; pass --force to overwrite it")
     if not path.parent.is_dir():
         raise DataError(f"{path}: folder {path.parent} does not exist")
     ctx = _context(sr)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial.rrd", dir=path.parent)
+    try:
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=f".{path.stem}.", suffix=".partial.rrd", dir=path.parent
+        )
+    except OSError as e:
+        raise DataError(f"{path}: cannot write in folder {path.parent} ({e.strerror})") from None
     os.close(fd)
     tmp = Path(tmp_name)
     rec = _open_stream(sr)
@@ -861,8 +872,6 @@ def _disable_analytics() -> None:
 
 def _verify_reason(output: str) -> str:
     """The most telling line of ``rerun rrd verify`` output."""
-    import re
-
     plain = re.sub(r"\x1b\[[0-9;]*m", "", output)
     lines = [ln.strip() for ln in plain.splitlines() if ln.strip()]
     lines = [ln for ln in lines if " ERROR " not in ln and " WARN " not in ln]
@@ -881,6 +890,15 @@ def check_recording(path: Path) -> None:
         raise DataError(f"{path}: not a file")
     if path.suffix != ".rrd":
         raise DataError(f"{path}: not a rerun recording (expected a .rrd file)")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise DataError(f"{path}: cannot read the file ({e.strerror})") from None
+    if not head:
+        raise DataError(f"{path}: not a valid rerun recording (the file is empty)")
+    if not head.startswith(RRD_MAGIC):
+        raise DataError(f"{path}: not a valid rerun recording (no rerun file header)")
     _disable_analytics()
     try:
         out = subprocess.run(
@@ -895,9 +913,23 @@ def check_recording(path: Path) -> None:
     if out.returncode != 0:
         reason = _verify_reason(out.stdout + "\n" + out.stderr)
         raise DataError(f"{path}: not a valid rerun recording ({reason})")
+    # `rrd verify` accepts a file with no recording in it (empty, a header only, cut right
+    # after the header) and says "0 files verified"
+    if not re.search(r"\b1 file verified", out.stdout + out.stderr):
+        raise DataError(f"{path}: not a valid rerun recording (it holds no recording data)")
 
 
 # ------------------------------------------------------------------------------ serving
+
+
+def port_free(port: int) -> bool:
+    """Whether ``port`` can be bound on 127.0.0.1 now."""
+    return _port_free(port)
+
+
+def free_port() -> int:
+    """A port that is free on 127.0.0.1 now (asked of the OS)."""
+    return _free_port()
 
 
 def _port_free(port: int) -> bool:
@@ -1029,6 +1061,8 @@ def serve_recording(path: Path, port: int = 9090, timeout: float = 30.0) -> Reru
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    if not 0 <= int(port) <= 65535:
+        raise DataError(f"port {port}: expected 0 to 65535 (0: any free port)")
     if port and not _port_free(port):
         raise DataError(f"port {port} on 127.0.0.1 is in use; pick another with --port")
     web_port = port or _free_port()
