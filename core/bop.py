@@ -77,6 +77,81 @@ def _field(entry: dict, key: str, path: Path, where: str, n: int | None = None) 
     return value
 
 
+def _number(
+    entry: dict,
+    key: str,
+    path: Path,
+    where: str,
+    default: Any = None,
+    lo: float | None = None,
+    hi: float | None = None,
+    above: float | None = None,
+    integer: bool = False,
+) -> Any:
+    """``entry[key]`` as a finite number (an ``int`` if ``integer``) within the given bounds.
+
+    ``default`` None: the field is required; ``lo``/``hi`` inclusive, ``above`` exclusive.
+    """
+    if not isinstance(entry, dict):
+        raise DataError(f"{path}: {where} must be an object with field '{key}'")
+    if key not in entry:
+        if default is None:
+            raise DataError(f"{path}: {where} has no field '{key}'")
+        return default
+    value = entry[key]
+    kind = "a whole number" if integer else "a number"
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if ok and integer and isinstance(value, float):
+        ok = value.is_integer()
+    if not ok or not np.isfinite(value):
+        raise DataError(f"{path}: {where} field '{key}' must be {kind}, got {value!r}")
+    bounds = []
+    if lo is not None:
+        bounds.append(f">= {lo:g}")
+    if above is not None:
+        bounds.append(f"> {above:g}")
+    if hi is not None:
+        bounds.append(f"<= {hi:g}")
+    if (
+        (lo is not None and value < lo)
+        or (above is not None and value <= above)
+        or (hi is not None and value > hi)
+    ):
+        raise DataError(
+            f"{path}: {where} field '{key}' must be {kind} {' and '.join(bounds)}, got {value!r}"
+        )
+    return int(value) if integer else float(value)
+
+
+def _rotation(R: np.ndarray, path: Path, where: str, key: str, tol: float = 1e-2) -> np.ndarray:
+    """Check that 9 numbers are a row-major rotation matrix (orthonormal, det +1)."""
+    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    if np.abs(R @ R.T - np.eye(3)).max() > tol or np.linalg.det(R) <= 0:
+        raise DataError(
+            f"{path}: {where} field '{key}' must be a rotation matrix (orthonormal rows, "
+            f"determinant +1), got {np.round(R.reshape(-1), 4).tolist()}"
+        )
+    return R
+
+
+def _intrinsics(K: np.ndarray, path: Path, where: str) -> np.ndarray:
+    """Check a (3, 3) camera matrix: positive focal lengths, last row (0, 0, 1)."""
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise DataError(
+            f"{path}: {where} field 'cam_K' must be a camera matrix [fx, 0, cx, 0, fy, cy, 0, 0, 1]"
+            f" with fx, fy > 0, got {np.round(K.reshape(-1), 4).tolist()}"
+        )
+    return K
+
+
+def _image_id_keys(data: dict, path: Path) -> None:
+    """Every key of a per-image JSON file must be an image id (a whole number >= 0)."""
+    for k in data:
+        if not (isinstance(k, str) and k.isdigit()):
+            raise DataError(f'{path}: key {k!r} is not an image id (expected a number like "0")')
+
+
 def pose_from_Rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4x4 pose from a row-major 3x3 rotation (9,) or (3, 3) and a translation (3,) in mm."""
     T = np.eye(4)
@@ -191,6 +266,7 @@ class Scene:
             data = read_json(self.path / name)
             if not isinstance(data, dict):
                 raise DataError(f"{self.path / name}: expected an object keyed by image id")
+            _image_id_keys(data, self.path / name)
             self._cache[name] = data
         return self._cache[name]
 
@@ -214,13 +290,12 @@ class Scene:
         path = self.path / "scene_camera.json"
         e = self._entry("scene_camera.json", im_id)
         where = f"image {im_id}"
-        K = _field(e, "cam_K", path, where, 9).reshape(3, 3)
-        scale = float(e.get("depth_scale", 1.0))
+        K = _intrinsics(_field(e, "cam_K", path, where, 9), path, where)
+        scale = _number(e, "depth_scale", path, where, default=1.0, above=0.0)
         cam_T_world = None
         if "cam_R_w2c" in e or "cam_t_w2c" in e:
-            cam_T_world = pose_from_Rt(
-                _field(e, "cam_R_w2c", path, where, 9), _field(e, "cam_t_w2c", path, where, 3)
-            )
+            R = _rotation(_field(e, "cam_R_w2c", path, where, 9), path, where, "cam_R_w2c")
+            cam_T_world = pose_from_Rt(R, _field(e, "cam_t_w2c", path, where, 3))
         return Camera(K=K, depth_scale=scale, cam_T_world=cam_T_world)
 
     def gt(self, im_id: int) -> list[GtInstance]:
@@ -243,19 +318,20 @@ class Scene:
         out = []
         for gt_id, e in enumerate(entries):
             where = f"image {im_id} instance {gt_id}"
-            obj_id = int(_field(e, "obj_id", path, where))
-            T = pose_from_Rt(
-                _field(e, "cam_R_m2c", path, where, 9), _field(e, "cam_t_m2c", path, where, 3)
-            )
+            obj_id = _number(e, "obj_id", path, where, lo=0, integer=True)
+            R = _rotation(_field(e, "cam_R_m2c", path, where, 9), path, where, "cam_R_m2c")
+            T = pose_from_Rt(R, _field(e, "cam_t_m2c", path, where, 3))
             kw: dict[str, Any] = {}
             if infos is not None:
                 info = infos[gt_id]
                 ipath = self.path / "scene_gt_info.json"
                 kw = dict(
-                    bbox_obj=tuple(int(v) for v in _field(info, "bbox_obj", ipath, where, 4)),
-                    bbox_visib=tuple(int(v) for v in _field(info, "bbox_visib", ipath, where, 4)),
-                    px_count_visib=int(_field(info, "px_count_visib", ipath, where)),
-                    visib_fract=float(_field(info, "visib_fract", ipath, where)),
+                    bbox_obj=_bbox(info, "bbox_obj", ipath, where),
+                    bbox_visib=_bbox(info, "bbox_visib", ipath, where),
+                    px_count_visib=_number(
+                        info, "px_count_visib", ipath, where, lo=-1, integer=True
+                    ),
+                    visib_fract=_number(info, "visib_fract", ipath, where, lo=-1, hi=1),
                 )
             out.append(GtInstance(gt_id=gt_id, obj_id=obj_id, cam_T_obj=T, **kw))
         self._cache[key] = out
@@ -337,17 +413,23 @@ class BopDataset:
             except ValueError:
                 raise DataError(f"{path}: object key {key!r} is not an integer id") from None
             where = f"object {obj_id}"
-            diameter = float(_field(e, "diameter", path, where, 1)[0])
-            bmin = np.array([float(e.get(f"min_{a}", 0.0)) for a in "xyz"])
-            bsize = np.array([float(e.get(f"size_{a}", 0.0)) for a in "xyz"])
+            if not isinstance(e, dict):
+                raise DataError(f"{path}: {where} must be an object of fields, got {e!r}")
+            diameter = _number(e, "diameter", path, where, above=0.0)
+            bmin = np.array([_number(e, f"min_{a}", path, where, default=0.0) for a in "xyz"])
+            bsize = np.array(
+                [_number(e, f"size_{a}", path, where, default=0.0, lo=0.0) for a in "xyz"]
+            )
             disc = [
-                np.asarray(s, dtype=np.float64).reshape(4, 4)
-                if np.asarray(s).size == 16
-                else _bad(path, where, "symmetries_discrete", "entries of 16 numbers")
-                for s in e.get("symmetries_discrete", [])
+                _symmetry(
+                    _field({"s": s}, "s", path, where + " symmetries_discrete", 16),
+                    path,
+                    where,
+                )
+                for s in _list(e, "symmetries_discrete", path, where)
             ]
             cont = []
-            for s in e.get("symmetries_continuous", []):
+            for s in _list(e, "symmetries_continuous", path, where):
                 axis = _field(s, "axis", path, where + " symmetries_continuous", 3)
                 offset = _field(s, "offset", path, where + " symmetries_continuous", 3)
                 if np.linalg.norm(axis) < 1e-9:
@@ -417,15 +499,50 @@ class BopDataset:
         if not path.is_file():
             return None
         out: dict[tuple[int, int], set[int]] = {}
-        for i, e in enumerate(read_json(path)):
+        data = read_json(path)
+        if not isinstance(data, list):
+            raise DataError(f"{path}: expected a list of {{scene_id, im_id, obj_id}} entries")
+        for i, e in enumerate(data):
             where = f"entry {i}"
-            key = (int(_field(e, "scene_id", path, where)), int(_field(e, "im_id", path, where)))
-            out.setdefault(key, set()).add(int(_field(e, "obj_id", path, where)))
+            key = (
+                _number(e, "scene_id", path, where, lo=0, integer=True),
+                _number(e, "im_id", path, where, lo=0, integer=True),
+            )
+            out.setdefault(key, set()).add(_number(e, "obj_id", path, where, lo=0, integer=True))
         return out
 
 
 def _bad(path: Path, where: str, key: str, expected: str):
     raise DataError(f"{path}: {where} field '{key}' must be {expected}")
+
+
+def _list(entry: dict, key: str, path: Path, where: str) -> list:
+    """``entry[key]`` as a list (absent: empty)."""
+    value = entry.get(key, [])
+    if not isinstance(value, list):
+        _bad(path, where, key, f"a list, got {value!r}")
+    return value
+
+
+def _symmetry(values: np.ndarray, path: Path, where: str) -> np.ndarray:
+    """A discrete symmetry: 16 numbers of a rigid 4x4 transform (rotation, translation, 0 0 0 1)."""
+    T = values.reshape(4, 4)
+    R = T[:3, :3]
+    if (
+        not np.allclose(T[3], [0, 0, 0, 1])
+        or np.abs(R @ R.T - np.eye(3)).max() > 1e-2
+        or np.linalg.det(R) <= 0
+    ):
+        _bad(path, where, "symmetries_discrete", "rigid 4x4 transforms (a rotation, then 0 0 0 1)")
+    return T
+
+
+def _bbox(info: dict, key: str, path: Path, where: str) -> tuple[int, int, int, int]:
+    """A BOP box (x, y, w, h) of whole numbers, w and h >= -1 (BOP writes -1 for none)."""
+    arr = _field(info, key, path, where, 4)
+    if not np.all(arr == np.round(arr)) or arr[2] < -1 or arr[3] < -1:
+        _bad(path, where, key, f"4 whole numbers x, y, w, h (w, h >= 0), got {arr.tolist()}")
+    return tuple(int(v) for v in arr)
 
 
 @lru_cache(maxsize=64)
@@ -436,4 +553,8 @@ def _load_mesh(path: Path) -> trimesh.Trimesh:
         raise DataError(f"unreadable mesh {path}: {e}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise DataError(f"{path}: expected a triangle mesh")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise DataError(f"{path}: the mesh has vertices that are not finite numbers")
+    if mesh.area <= 0:
+        raise DataError(f"{path}: the mesh has no surface (zero area)")
     return mesh

@@ -174,6 +174,10 @@ def make_crop_view(
         box: explicit crop square (x0, y0, side); default from the GT projection.
         with_gt: also compute GT masks and object coordinates in the crop.
     """
+    if not (isinstance(res, int) and res >= 8):
+        raise DataError(f"crop resolution must be a whole number of at least 8 pixels, got {res}")
+    if not (np.isfinite(pad) and pad > 0):
+        raise DataError(f"crop pad must be a number above 0, got {pad}")
     cam = scene.camera(im_id)
     if cam.cam_T_world is None:
         raise DataError(
@@ -193,7 +197,8 @@ def make_crop_view(
         pts = hull @ inst.cam_T_obj[:3, :3].T + inst.cam_T_obj[:3, 3]
         if np.any(pts[:, 2] <= 1e-6):
             raise DataError(
-                f"scene {scene.scene_id} image {im_id} GT {gt_id}: object behind camera"
+                f"{scene.path / 'scene_gt.json'}: image {im_id} instance {gt_id} field "
+                "'cam_t_m2c' puts the object (partly) behind the camera; expected it in front"
             )
         uv = (pts @ cam.K.T)[:, :2] / pts[:, 2:3]
         box = crop_box(uv, pad)
@@ -213,13 +218,26 @@ def make_crop_view(
         K=cam.K,
     )
     if (scene.path / "depth").is_dir():
-        view.depth = _warp(scene.depth(im_id), A, res, nearest=True)
+        depth = scene.depth(im_id)
+        _same_size(depth, rgb_full, scene, "depth", im_id)
+        view.depth = _warp(depth, A, res, nearest=True)
     if with_gt:
         view.cam_T_obj = inst.cam_T_obj
         view.mask_full, view.obj_coords = ray_cast_coords(mesh, inst.cam_T_obj, K_crop, res, res)
-        visib = _warp(scene.mask_visib(im_id, gt_id).astype(np.uint8), A, res, nearest=True) > 0
+        mask = scene.mask_visib(im_id, gt_id)
+        _same_size(mask, rgb_full, scene, f"mask_visib (GT {gt_id})", im_id)
+        visib = _warp(mask.astype(np.uint8), A, res, nearest=True) > 0
         view.mask_visib = visib & view.mask_full
     return view
+
+
+def _same_size(img: np.ndarray, rgb: np.ndarray, scene: Scene, what: str, im_id: int) -> None:
+    """DataError unless ``img`` has the RGB image's height and width."""
+    if img.shape[:2] != rgb.shape[:2]:
+        raise DataError(
+            f"{scene.path}: image {im_id}: the {what} image is {img.shape[1]}x{img.shape[0]} px, "
+            f"the rgb image {rgb.shape[1]}x{rgb.shape[0]} px; they must be the same size"
+        )
 
 
 def make_crop_set(
