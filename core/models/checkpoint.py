@@ -76,32 +76,84 @@ def load_state_strict(model: nn.Module, state: dict[str, Any], what: str = "mode
 
 
 def read_file(path: str | Path, allow_pickle: bool = False) -> Any:
-    """``torch.load`` a file on the CPU; weights only unless ``allow_pickle``."""
+    """``torch.load`` a file on the CPU; weights only unless ``allow_pickle``.
+
+    A file holding pickled Python objects (which could run code when loaded) is refused with
+    this project's own message naming the first of them; torch's own advice to load it
+    unsafely is never passed on."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"model file {path} is a folder; expected a checkpoint file")
     if not path.is_file():
         raise DataError(f"model file {path} does not exist")
     try:
         return torch.load(path, map_location="cpu", weights_only=not allow_pickle)
     except Exception as e:  # pickle.UnpicklingError, RuntimeError, EOFError, ...
-        found = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
-        if not allow_pickle and found:
+        unsafe = [] if allow_pickle else _unsafe_globals(path, e)
+        if unsafe:
+            trusted = ""
+            if all(g in HPARAM_CONTAINERS for g in unsafe):
+                trusted = (
+                    " (here a Lightning checkpoint's hyper-parameters: from Python, "
+                    "load_model_file(..., allow_pickle=True) reads a file you trust)"
+                )
             raise DataError(
-                f"{path}: the file holds pickled Python objects besides tensors (first: "
-                f"{found.group(1)}); it was not loaded (weights-only). Pass allow_pickle=True "
-                "(CLI: --allow-pickle) only for a file you trust"
+                f"{path}: refused: the file holds pickled Python objects besides tensors "
+                f"(first: {unsafe[0]}), which could run code when loaded; model files are "
+                f"loaded weights-only{trusted}"
             ) from None
-        raise DataError(
-            f"{path}: not a readable PyTorch checkpoint ({type(e).__name__}: {_reason(e)})"
-        ) from None
+        raise DataError(f"{path}: not a readable PyTorch checkpoint ({_reason(path, e)})") from None
 
 
-def _reason(e: Exception) -> str:
-    """The informative line of a ``torch.load`` error (its weights-only errors are long)."""
-    text = str(e)
+def _unsafe_globals(path: Path, error: Exception) -> list[str]:
+    """The pickled globals of a checkpoint that weights-only loading refuses (none for a file
+    that is not a checkpoint). Asks torch (it reads the pickle without running it); falls back
+    to the name in its error message."""
+    import pickle
+
+    if not isinstance(error, pickle.UnpicklingError):
+        return []
+    try:
+        found = list(torch.serialization.get_unsafe_globals_in_checkpoint(path))
+    except Exception:  # not a zip checkpoint, a legacy file, ...
+        found = []
+    if not found:
+        m = re.search(r"(?:GLOBAL|unsupported GLOBAL) ([\w.]+)", str(error))
+        found = [m.group(1)] if m else []
+    return found
+
+
+#: Pickled classes Lightning stores hyper-parameters in: harmless containers, yet refused by
+#: weights-only loading. Only for these does the refusal mention ``allow_pickle``.
+HPARAM_CONTAINERS = frozenset(
+    {
+        "argparse.Namespace",
+        "lightning_fabric.utilities.data.AttributeDict",
+        "pytorch_lightning.utilities.parsing.AttributeDict",
+    }
+)
+
+
+def _reason(path: Path, e: Exception) -> str:
+    """Why ``torch.load`` failed, in a few words: what the file's first bytes say, else the
+    informative line of its error (weights-only errors are long and suggest loading unsafely:
+    such lines are left out)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as err:
+        return f"cannot read it: {err.strerror}"
+    if not head:
+        return "the file is empty"
+    if not (head.startswith(b"PK") or head[:1] == b"\x80"):
+        return "neither a zip archive nor a pickle: not written by torch.save"
+    text = f"{type(e).__name__}: {e}"
     if "WeightsUnpickler error:" in text:
         text = text.split("WeightsUnpickler error:", 1)[1]
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    return lines[0] if lines else "empty or truncated file"
+    lines = [ln for ln in lines if "weights_only" not in ln and "torch.load" not in ln]
+    first = lines[0].split(". ")[0] if lines else "truncated or damaged"
+    return first if len(first) <= 200 else first[:197] + "..."
 
 
 def save_file(obj: Any, path: str | Path) -> None:
@@ -235,6 +287,8 @@ def load_model_file(
         raise DataError(f"{path}: expected a dict of tensors, got {type(d).__name__}")
     try:
         if d.get("format") == "episurf-viz-train":
+            if not isinstance(d.get("model"), dict):
+                raise DataError("a training checkpoint without its 'model' entry")
             d = d["model"]
         if is_compact_dict(d):
             model = compact_from_dict(d, device)
@@ -250,6 +304,11 @@ def load_model_file(
             return surfemb_from_dict(d, dataset, obj_ids, device)
     except DataError as e:
         raise DataError(f"{path}: {e}") from None
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as e:
+        # a file of the right kind whose entries are of the wrong kind or shape
+        raise DataError(
+            f"{path}: a damaged model file ({type(e).__name__}: {' '.join(str(e).split())[:160]})"
+        ) from None
     shown = ", ".join(map(str, list(d)[:8]))
     raise DataError(
         f"{path}: not a SurfEmb checkpoint nor a compact-model file (top-level keys: {shown})"

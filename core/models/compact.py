@@ -244,9 +244,40 @@ def compact_from_dict(d: dict[str, Any], device: torch.device | str = "cpu") -> 
 
     if not is_compact_dict(d):
         raise DataError("not a compact-model file (missing format tag)")
-    if int(d.get("version", 0)) > VERSION:
-        raise DataError(f"compact-model file version {d.get('version')} is newer than {VERSION}")
-    cfg = CompactConfig.from_dict(dict(d["hyper_parameters"]))
+    version = d.get("version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise DataError(f"compact-model file: 'version' must be a whole number, got {version!r}")
+    if version > VERSION:
+        raise DataError(f"compact-model file version {version} is newer than {VERSION}")
+    kinds = {
+        "hyper_parameters": dict,
+        "obj_ids": (list, tuple),
+        "sphere_centres": torch.Tensor,
+        "sphere_radii": torch.Tensor,
+        "state_dict": dict,
+    }
+    for key, kind in kinds.items():
+        if key not in d:
+            raise DataError(f"compact-model file without its '{key}' entry")
+        if not isinstance(d[key], kind):
+            raise DataError(
+                f"compact-model file: '{key}' has the wrong type ({type(d[key]).__name__})"
+            )
+    try:
+        cfg = CompactConfig.from_dict(dict(d["hyper_parameters"]))
+    except TypeError as e:  # a required hyper-parameter is missing
+        raise DataError(f"compact-model file: incomplete hyper_parameters ({e})") from None
+    n = len(d["obj_ids"])
+    if not all(isinstance(o, int) and not isinstance(o, bool) for o in d["obj_ids"]):
+        raise DataError("compact-model file: 'obj_ids' must be whole numbers")
+    if tuple(d["sphere_centres"].shape) != (n, 3) or tuple(d["sphere_radii"].shape) != (n,):
+        raise DataError(
+            f"compact-model file: sphere_centres / sphere_radii must be ({n}, 3) / ({n},) for "
+            f"{n} objects, got {tuple(d['sphere_centres'].shape)} / "
+            f"{tuple(d['sphere_radii'].shape)}"
+        )
+    if cfg.n_objs != n:
+        raise DataError(f"compact-model file: n_objs {cfg.n_objs} but {n} obj_ids")
     objects = ObjectMap(list(d["obj_ids"]), d["sphere_centres"], d["sphere_radii"])
     model = CompactModel(cfg, objects)
     load_state_strict(model, d["state_dict"], what="compact model")
