@@ -6,12 +6,21 @@ Poisson-disk-like rejection (``trimesh.sample.sample_surface_even``), topped
 up with area-weighted samples when rejection returns fewer than asked, and
 cached under ``$EPISURF_CACHE`` (default ``~/.cache/episurf-viz``) keyed by the
 mesh's content, ``n`` and the seed.
+
+The cache heals itself: an entry that cannot be read or holds the wrong arrays (a truncated
+write, a damaged disk) is rebuilt, and a cache folder that cannot be written is skipped (the
+samples are then computed every time); each says so once through the ``core.surface``
+logger (the CLI shows it as a one-line notice). Entries are written to a temporary file and
+renamed, so a reader never sees half of one.
 """
 
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
+import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +28,9 @@ import numpy as np
 import trimesh
 
 DEFAULT_N_SURFACE = 20_000
+
+_log = logging.getLogger(__name__)
+_unwritable_noticed: set[Path] = set()
 
 
 @dataclass(frozen=True)
@@ -64,8 +76,9 @@ def sample_surface(
         raise ValueError(f"the number of surface samples must be positive, got {n}")
     path = cache_dir() / "surface" / f"{_mesh_key(mesh)}_{n}_{seed}.npz"
     if cache and path.is_file():
-        with np.load(path) as f:
-            return SurfaceSamples(points=f["points"], normals=f["normals"])
+        cached = _read_cached(path, n)
+        if cached is not None:
+            return cached
     # Rejection sampling keeps points about `radius` apart; ask for more than n so that
     # spacing stays even, then take the first n (the order is random).
     radius = np.sqrt(mesh.area / (n * np.pi)) * 1.0
@@ -78,8 +91,52 @@ def sample_surface(
     normals = mesh.face_normals[faces]
     out = SurfaceSamples(points=pts.astype(np.float32), normals=normals.astype(np.float32))
     if cache:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-        np.savez(tmp, points=out.points, normals=out.normals)
-        tmp.replace(path)
+        _write_cached(path, out)
     return out
+
+
+def _read_cached(path: Path, n: int) -> SurfaceSamples | None:
+    """A cache entry, or None (with a notice) if it is unreadable or holds the wrong arrays."""
+    try:
+        with np.load(path) as f:
+            points, normals = np.asarray(f["points"]), np.asarray(f["normals"])
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        _log.warning(f"surface-sample cache {path} is unreadable ({type(e).__name__}); rebuilt")
+        return None
+    ok = (
+        points.shape == (n, 3)
+        and normals.shape == (n, 3)
+        and points.dtype == np.float32
+        and normals.dtype == np.float32
+        and np.isfinite(points).all()
+        and np.isfinite(normals).all()
+    )
+    if not ok:
+        _log.warning(f"surface-sample cache {path} holds the wrong arrays; rebuilt")
+        return None
+    return SurfaceSamples(points=points, normals=normals)
+
+
+def _write_cached(path: Path, samples: SurfaceSamples) -> None:
+    """Write a cache entry atomically (temporary file, then rename); an unwritable cache
+    folder is skipped with one notice per folder."""
+    tmp: Path | None = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
+        tmp = Path(name)
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o644)  # as a plain write would leave it (mkstemp: 0600)
+            np.savez(f, points=samples.points, normals=samples.normals)
+        os.replace(tmp, path)
+        tmp = None
+    except OSError as e:
+        if path.parent not in _unwritable_noticed:
+            _unwritable_noticed.add(path.parent)
+            _log.warning(
+                f"cannot write the surface-sample cache in {path.parent} ({e.strerror or e}); "
+                "running without it (set EPISURF_CACHE to a writable folder)"
+            )
+    finally:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
