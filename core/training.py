@@ -593,6 +593,26 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t)))
 
 
+def _check_checkpoint(state: Any, path: Path) -> None:
+    """DataError (one line) unless ``state`` has every entry of a training checkpoint."""
+    if not isinstance(state, dict) or state.get("format") != "episurf-viz-train":
+        raise DataError(f"{path}: not a training checkpoint")
+    kinds = {"config": dict, "model": dict, "optimizer": dict, "step": int}
+    for key, kind in kinds.items():
+        if key not in state:
+            raise DataError(f"{path}: a training checkpoint without its '{key}' entry")
+        if not isinstance(state[key], kind) or isinstance(state[key], bool):
+            raise DataError(
+                f"{path}: training checkpoint entry '{key}' has the wrong type "
+                f"({type(state[key]).__name__})"
+            )
+    if state["step"] < 0:
+        raise DataError(f"{path}: training checkpoint entry 'step' is negative")
+    for key in ("history", "val"):
+        if not isinstance(state.get(key, []), list):
+            raise DataError(f"{path}: training checkpoint entry '{key}' must be a list")
+
+
 def checkpoint_path(weights_path: str | Path) -> Path:
     """The training checkpoint next to a weights file: ``<weights>.ckpt``."""
     p = Path(weights_path)
@@ -674,12 +694,17 @@ def train(
     state = None
     if resume and ckpt_file.is_file():
         state = read_file(ckpt_file)
-        if not isinstance(state, dict) or state.get("format") != "episurf-viz-train":
-            raise DataError(f"{ckpt_file}: not a training checkpoint")
+        _check_checkpoint(state, ckpt_file)
         steps = cfg.steps
-        cfg = TrainConfig.from_dict(dict(state["config"]))
+        try:
+            cfg = TrainConfig.from_dict(dict(state["config"]))
+        except DataError as e:
+            raise DataError(f"{ckpt_file}: {e}") from None
         cfg.steps = max(steps, cfg.steps)
-        model = compact_from_dict(state["model"])
+        try:
+            model = compact_from_dict(state["model"])
+        except DataError as e:
+            raise DataError(f"{ckpt_file}: {e}") from None
         if model.objects.obj_ids != list(dataset.obj_ids):
             raise DataError(
                 f"{ckpt_file}: trained on objects {model.objects.obj_ids}, the dataset has "
@@ -706,7 +731,12 @@ def train(
     val_log: list[dict[str, float]] = []
     calibration: list[list[float]] = []
     if state is not None:
-        opt.load_state_dict(state["optimizer"])
+        try:
+            opt.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError, TypeError, RuntimeError) as e:
+            raise DataError(
+                f"{ckpt_file}: its 'optimizer' entry does not fit the model ({type(e).__name__})"
+            ) from None
         step = int(state["step"])
         history = list(state.get("history", []))
         val_log = list(state.get("val", []))

@@ -23,6 +23,7 @@ import torch
 from core.bop import BopDataset
 from core.config import EstimatorConfig
 from core.crops import CropSet, gt_crop_set
+from core.errors import DataError
 from core.estimate import estimate_pose
 from core.models.oracle import OracleModel
 from core.trace import MemoryTrace, NullTrace
@@ -84,6 +85,8 @@ def run_bench(
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Benchmark the estimator; returns the JSON-able report."""
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise DataError(f"repeats must be a whole number of at least 1, got {repeats!r}")
     ds = BopDataset(dataset or sample_scenes_path())
     crops = gt_crop_set(ds, 1)
     model = OracleModel(ds)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
+import os
+import shutil
 import signal
 import sys
 import threading
@@ -12,8 +15,18 @@ from pathlib import Path
 
 from core.allocator import keep_freed_memory
 from core.errors import DataError
+from episurf_viz import checks
 from episurf_viz.paths import sample_scenes_path
 from episurf_viz.versions import version_text
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (``episurf-viz scene: error: argument --port: ...``), exit 2.
+
+    argparse's own errors print the whole usage first; ours point to ``--help`` instead."""
+
+    def error(self, message: str):  # noqa: D102 (argparse's signature)
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
 def _dataset_arg(p: argparse.ArgumentParser) -> None:
@@ -48,6 +61,7 @@ def cmd_make_scenes(args: argparse.Namespace) -> int:
 
     from core.synth.scenes import make_dataset
 
+    checks.check_output_folder(args.out, "--out")
     if args.out.exists() and any(args.out.iterdir()) and not args.force:
         raise DataError(f"--out {args.out} is not empty; pass --force to overwrite the dataset")
     with tqdm(total=args.scenes * args.views, unit="view", desc="rendering") as bar:
@@ -74,9 +88,15 @@ def cmd_info(args: argparse.Namespace) -> int:
     from core.groups import linked_instances, scene_groups
 
     ds = _open_dataset(args)
+    objects = ds.objects  # every problem with the files is reported before anything is printed
+    scenes = [args.scene] if args.scene is not None else []
+    for sid in scenes:
+        groups = scene_groups(ds, sid, n_views=args.views)
+        for g in groups:
+            linked_instances(ds, g)
     print(f"dataset {ds.root}  (models: {ds.models_path.name}, split: {ds.split_path.name})")
-    print(f"{len(ds.objects)} objects:")
-    for o in ds.objects.values():
+    print(f"{len(objects)} objects:")
+    for o in objects.values():
         sym = []
         if len(o.symmetries_discrete):
             sym.append(f"{len(o.symmetries_discrete)} discrete")
@@ -87,7 +107,6 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"{', '.join(sym) or 'none'}"
         )
     print(f"{len(ds.scene_ids)} scenes: {', '.join(f'{s:06d}' for s in ds.scene_ids)}")
-    scenes = [args.scene] if args.scene is not None else []
     for sid in scenes:
         for g in scene_groups(ds, sid, n_views=args.views):
             print(f"scene {int(sid):06d} group {g.group_id}: images {list(g.im_ids)}")
@@ -140,19 +159,59 @@ def summary_lines(sr) -> list[str]:
     return lines
 
 
+def _check_scene_inputs(args: argparse.Namespace) -> None:
+    """What ``scene`` reads, checked before torch is imported and before the estimate: the
+    dataset's files for the chosen instance (cameras, GT, models info, meshes, images) and the
+    model file's presence. DataError (one line) on the first problem."""
+    from core.bop import BopDataset
+    from core.crops import select_instance
+
+    ds = BopDataset(args.dataset or sample_scenes_path(), split=args.split)
+    _, inst = select_instance(
+        ds, int(args.scene_id), group=args.group, obj_id=args.obj_id, instance=args.instance
+    )
+    scene = ds.scene(inst.scene_id)
+    for im_id in inst.im_ids:
+        scene.camera(im_id)
+        scene.gt(im_id)
+    ds.mesh(inst.obj_id)
+    if args.model is not None and args.model != "oracle":
+        path = Path(args.model)
+        if path.is_dir():
+            raise DataError(f"--model {args.model} is a folder; expected a model file or 'oracle'")
+        if not path.is_file():
+            raise DataError(f"--model {args.model}: no such file (use 'oracle' or a checkpoint)")
+
+
+def _check_ports_free(*ports_options: tuple[int, str]) -> None:
+    """DataError if a chosen (non-zero) port is taken or two options name the same port."""
+    from episurf_viz.rerun_sink import port_free
+
+    seen: dict[int, str] = {}
+    for port, option in ports_options:
+        if not port:
+            continue
+        if port in seen:
+            raise DataError(f"{option} {port}: the same port as {seen[port]}")
+        seen[port] = option
+        if not port_free(port):
+            raise DataError(f"{option} {port}: port in use on 127.0.0.1; pick another")
+
+
 def cmd_scene(args: argparse.Namespace) -> int:
     """Run the estimator on one instance and record / serve every stage."""
     import tempfile
 
-    from episurf_viz.scene_run import run_scene
-
     if args.save is not None:
         if args.save.suffix != ".rrd":
             raise DataError(f"--save {args.save}: the recording file must end in .rrd")
-        if args.save.exists() and not args.force:
-            raise DataError(f"--save {args.save} exists; pass --force to overwrite it")
-        if not args.save.parent.is_dir():
-            raise DataError(f"--save {args.save}: folder {args.save.parent} does not exist")
+        checks.check_output_file(args.save, "--save", force=args.force)
+    if not args.no_serve:
+        _check_ports_free((args.port, "--port"), (args.rerun_port, "--rerun-port"))
+    _check_scene_inputs(args)
+
+    from episurf_viz.scene_run import run_scene
+
     bar, say = _stage_bar("estimating")
     try:
         sr = run_scene(
@@ -172,31 +231,41 @@ def cmd_scene(args: argparse.Namespace) -> int:
     for line in summary_lines(sr):
         print(line)
 
-    from episurf_viz.rerun_sink import serve_recording, write_recording
+    from episurf_viz.rerun_sink import free_port, serve_recording, write_recording
 
+    temp_dir: Path | None = None
     rrd = args.save
-    if rrd is None:
-        rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{sr.scene_id:06d}.rrd"
-    write_recording(sr, rrd, force=args.force)
-    print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
-    if args.no_serve:
-        return 0
-
-    from episurf_viz.viser_app import ViserDebugger
-
-    viewer = serve_recording(rrd, port=args.rerun_port)
-    debugger = ViserDebugger(sr, port=args.port)
-    print(f"viser debugger:     {debugger.url}")
-    print(f"rerun web viewer:   {viewer.url}")
-    print("press Ctrl+C to stop")
+    if rrd is None:  # a recording only for serving: removed when the command ends
+        temp_dir = Path(tempfile.mkdtemp(prefix="episurf-viz-"))
+        rrd = temp_dir / f"scene_{sr.scene_id:06d}.rrd"
     try:
-        debugger.wait()
-    except KeyboardInterrupt:
-        pass
+        write_recording(sr, rrd, force=args.force)
+        print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+        if args.no_serve:
+            temp_dir = None  # the printed recording is this command's result: kept
+            return 0
+
+        from episurf_viz.viser_app import ViserDebugger
+
+        viewer = serve_recording(rrd, port=args.rerun_port)
+        debugger = None
+        try:
+            debugger = ViserDebugger(sr, port=args.port or free_port())
+            print(f"viser debugger:     {debugger.url}")
+            print(f"rerun web viewer:   {viewer.url}")
+            print("press Ctrl+C to stop")
+            try:
+                debugger.wait()
+            except KeyboardInterrupt:
+                pass
+        finally:
+            if debugger is not None:
+                debugger.stop()
+            viewer.stop()
+        return 0
     finally:
-        debugger.stop()
-        viewer.stop()
-    return 0
+        if temp_dir is not None:
+            shutil.rmtree(temp_dir, ignore_errors=True)
 
 
 def cmd_open(args: argparse.Namespace) -> int:
@@ -218,6 +287,8 @@ def cmd_open(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Time the estimator's stages on sample scene 000001 (paper defaults, null trace)."""
+    if args.json is not None:
+        checks.check_output_file(args.json, "--json", force=args.force)
     from episurf_viz.bench import format_report, run_bench, write_json
 
     if args.threads:
@@ -242,15 +313,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """BOP metrics over every multi-view group; the paper's table and the worst cases."""
     import json
 
-    from tqdm import tqdm
-
     from core.bop import BopDataset
-    from episurf_viz.evaluate import EvalSettings, format_summary, run_eval
+    from episurf_viz.evaluate import EvalSettings, format_summary, plan_eval, run_eval
     from episurf_viz.scene_run import resolve_model_spec
 
+    # output folders first (cheap), then the inputs, then whether the outputs may be replaced
+    outputs = [(args.out, "--out")] + ([(args.json, "--json")] if args.json is not None else [])
+    for path, option in outputs:
+        checks.check_output_file(path, option, force=True)
+    if args.json is not None and args.json.resolve() == args.out.resolve():
+        raise DataError(f"--json {args.json}: the same file as --out")
     ds_path = str((args.dataset or sample_scenes_path()).resolve())
     model = resolve_model_spec(args.model, BopDataset(ds_path, split=args.split))
-    print(f"model: {model}")
     settings = EvalSettings(
         dataset=ds_path,
         split=args.split,
@@ -259,12 +333,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         diagnostics=not args.no_diagnostics,
     )
-    if (
-        args.out.exists()
-        and not args.force
-        and not args.out.with_name(args.out.name + ".partial.jsonl").exists()
-    ):
-        raise DataError(f"--out {args.out} exists; pass --force to overwrite it")
+    plan = plan_eval(settings, args.scenes, args.out, limit=args.limit, force=args.force)
+    for path, option in [*plan.outputs(), *outputs[1:]]:
+        checks.check_output_file(path, option, force=args.force, exists_ok=plan.resumes)
+    print(f"model: {model}")
+
+    from tqdm import tqdm
+
     with tqdm(desc="instance sets", unit="set") as bar:
 
         def progress(done: int, total: int) -> None:
@@ -279,13 +354,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
             workers=args.workers,
             limit=args.limit,
             progress=progress,
+            force=args.force,
         )
     print(format_summary(summary))
     print(f"wrote {args.out} (and the single-view / multi-view variants beside it)")
     if args.json is not None:
-        args.json.write_text(json.dumps(summary, indent=2))
+        _write_text_atomic(args.json, json.dumps(summary, indent=2))
         print(f"wrote {args.json}")
     return 0
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 class _VersionAction(argparse.Action):
@@ -300,7 +386,7 @@ class _VersionAction(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="episurf-viz",
         description="Visual debugger for EpiSurfEmb multi-view object pose estimation.",
     )
@@ -310,61 +396,105 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the version of episurf-viz and of the packages a run depends on",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    seed_help = f"seed of every random draw, 0 to {checks.SEED_MAX} (default %(default)s)"
+    port_range = f"0 to {checks.PORT_MAX}, 0: any free port"
 
     p = sub.add_parser("make-scenes", help="generate a procedural T-LESS-like BOP dataset")
     p.add_argument("--out", type=Path, required=True, help="output folder (must be new or empty)")
-    p.add_argument("--seed", type=int, default=0, help="scene seed (objects never depend on it)")
-    p.add_argument("--scenes", type=int, default=4, help="number of scenes")
-    p.add_argument("--views", type=int, default=12, help="views per scene")
+    p.add_argument(
+        "--seed",
+        type=checks.seed,
+        default=0,
+        help=f"scene seed, 0 to {checks.SEED_MAX} (objects never depend on it)",
+    )
+    p.add_argument("--scenes", type=checks.count, default=4, help="number of scenes (>= 1)")
+    p.add_argument("--views", type=checks.count, default=12, help="views per scene (>= 1)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
     p.set_defaults(func=cmd_make_scenes)
 
     p = sub.add_parser("info", help="list a dataset's objects, scenes and multi-view groups")
     _dataset_arg(p)
-    p.add_argument("scene", nargs="?", default=None, help="also list this scene's groups")
-    p.add_argument("--views", type=int, default=4, help="views per group")
+    p.add_argument(
+        "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
+    )
+    p.add_argument("--views", type=checks.count, default=4, help="views per group (>= 1)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("scene", help="estimate one instance's pose and show every stage")
-    p.add_argument("scene_id", help="scene id, e.g. 000001")
+    p.add_argument("scene_id", type=checks.scene_id, help="scene id, e.g. 000001")
     _dataset_arg(p)
-    p.add_argument("--group", type=int, default=None, help="view group (default: first 4-view)")
+    p.add_argument(
+        "--group", type=checks.index, default=None, help="view group, >= 0 (default: first 4-view)"
+    )
     who = p.add_mutually_exclusive_group()
-    who.add_argument("--obj-id", type=int, default=None, help="first instance of this object")
-    who.add_argument("--instance", type=int, default=None, help="instance by GT index")
+    who.add_argument(
+        "--obj-id", type=checks.index, default=None, help="first instance of this object"
+    )
+    who.add_argument(
+        "--instance", type=checks.index, default=None, help="instance by GT index (>= 0)"
+    )
     _model_arg(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    p.add_argument("--draws", type=int, default=8, help="sample draws recorded in full")
+    p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
+    p.add_argument(
+        "--device",
+        type=checks.device,
+        default="cpu",
+        help="torch device this machine has (cpu, cuda, cuda:1, ...)",
+    )
+    p.add_argument(
+        "--draws", type=checks.count0, default=8, help="sample draws recorded in full (>= 0)"
+    )
     p.add_argument("--save", type=Path, default=None, help="write the recording to FILE.rrd")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.add_argument("--no-serve", action="store_true", help="write the recording and exit")
-    p.add_argument("--port", type=int, default=8080, help="viser debugger port")
-    p.add_argument("--rerun-port", type=int, default=9090, help="rerun web viewer port")
+    p.add_argument(
+        "--port", type=checks.port, default=8080, help=f"viser debugger port ({port_range})"
+    )
+    p.add_argument(
+        "--rerun-port",
+        type=checks.port,
+        default=9090,
+        help=f"rerun web viewer port ({port_range})",
+    )
     p.set_defaults(func=cmd_scene)
 
     p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
     _dataset_arg(p)
-    p.add_argument("--repeats", type=int, default=3, help="runs per setting (median)")
-    p.add_argument("--device", default="cpu", help="torch device")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    p.add_argument(
+        "--repeats", type=checks.count, default=3, help="runs per setting, >= 1 (median)"
+    )
+    p.add_argument("--device", type=checks.device, default="cpu", help="torch device")
+    p.add_argument(
+        "--threads", type=checks.count0, default=0, help="torch CPU threads (0: default)"
+    )
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
     p.add_argument("--no-viewer", action="store_true", help="skip the viewer latency runs")
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("eval", help="BOP metrics (AR) on every multi-view group, worst cases")
     _dataset_arg(p)
-    p.add_argument("--scenes", type=int, nargs="*", default=None, help="scene ids (default all)")
+    p.add_argument(
+        "--scenes", type=checks.index, nargs="*", default=None, help="scene ids (default all)"
+    )
     _model_arg(p)
-    p.add_argument("--views", type=int, default=4, help="views per group")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    p.add_argument("--views", type=checks.count, default=4, help="views per group (>= 1)")
+    p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
     p.add_argument("--out", type=Path, default=Path("results.csv"), help="BOP results CSV")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
-    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
-    p.add_argument("--limit", type=int, default=None, help="only the first N instance sets")
+    p.add_argument(
+        "--workers", type=checks.count, default=1, help="parallel worker processes (>= 1)"
+    )
+    p.add_argument(
+        "--limit", type=checks.count, default=None, help="only the first N instance sets (>= 1)"
+    )
     p.add_argument("--no-diagnostics", action="store_true", help="skip the stage diagnostics")
-    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite existing --out/--json files and discard an earlier partial run",
+    )
     p.set_defaults(func=cmd_eval)
 
     from episurf_viz.train import add_train_arguments, train_command
@@ -375,7 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
     p.add_argument("file", type=Path, help="recording written by 'scene --save'")
-    p.add_argument("--port", type=int, default=9090, help="web viewer port")
+    p.add_argument("--port", type=checks.port, default=9090, help=f"web viewer port ({port_range})")
     p.set_defaults(func=cmd_open)
     return parser
 
@@ -402,12 +532,32 @@ def _interrupts_raise():
             signal.signal(sig, handler)
 
 
+class _NoticeFormatter(logging.Formatter):
+    """``episurf-viz: notice: <message>`` on one line (library notices, e.g. a rebuilt cache)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return "episurf-viz: notice: " + " ".join(record.getMessage().split())
+
+
+def _log_notices_to_stderr() -> None:
+    """Show the library's warnings (``core.*``, ``episurf_viz.*`` loggers) as one-line notices."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_NoticeFormatter())
+    for name in ("core", "episurf_viz"):
+        log = logging.getLogger(name)
+        if not any(isinstance(h.formatter, _NoticeFormatter) for h in log.handlers):
+            log.addHandler(handler)
+        log.setLevel(logging.WARNING)
+        log.propagate = False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    _log_notices_to_stderr()
     keep_freed_memory()
     try:
         with _interrupts_raise():

@@ -47,7 +47,12 @@ VARIANTS = ("single_view", "multi_view", "multi_view_refined")
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """What determines an evaluation's results (the resume key)."""
+    """What determines an evaluation's results (the resume key).
+
+    ``config`` (the estimator's parameters as JSON) and ``model_digest`` (SHA-256 of the model
+    file, ``oracle`` for the oracle) are filled in from the other fields when left empty, so a
+    resume notices a changed estimator default or a model file replaced at the same path.
+    """
 
     dataset: str
     split: str | None
@@ -55,9 +60,34 @@ class EvalSettings:
     views: int
     seed: int
     diagnostics: bool
+    config: str = ""
+    model_digest: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.config:
+            cfg = EstimatorConfig(seed=self.seed).to_dict()
+            object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
+        if not self.model_digest:
+            object.__setattr__(self, "model_digest", _model_digest(self.model))
 
     def key(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _model_digest(spec: str) -> str:
+    """SHA-256 (first 16 hex digits) of a model file; the spec itself for ``oracle`` or a
+    missing file (loading it reports that)."""
+    path = Path(spec)
+    if spec == "oracle" or not path.is_file():
+        return spec
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise DataError(f"--model {spec}: cannot read the file ({e.strerror})") from None
+    return h.hexdigest()[:16]
 
 
 def list_sets(ds: BopDataset, scenes: list[int] | None, views: int) -> list[LinkedInstance]:
@@ -237,17 +267,136 @@ def _work(inst: LinkedInstance) -> dict:
 # --------------------------------------------------------------------------- the run
 
 
-def _load_partial(path: Path, key: str) -> dict[str, dict]:
+PARTIAL_FORMAT = "episurf-viz-eval-partial"
+_SHOWN_SETTINGS = {
+    "dataset": "dataset",
+    "split": "split",
+    "model": "model",
+    "model_digest": "model file contents",
+    "views": "views",
+    "seed": "seed",
+    "diagnostics": "diagnostics",
+    "config": "estimator parameters",
+}
+
+
+def partial_path(out_csv: Path) -> Path:
+    """Where finished sets of a run writing ``out_csv`` are kept: ``<out>.partial.jsonl``."""
+    return out_csv.with_name(out_csv.name + ".partial.jsonl")
+
+
+def variant_paths(out_csv: Path) -> dict[str, Path]:
+    """The results file of every variant: refined multi-view in ``out_csv``, the others beside."""
+    return {
+        v: out_csv
+        if v == "multi_view_refined"
+        else out_csv.with_name(f"{out_csv.stem}.{v.replace('_', '-')}{out_csv.suffix}")
+        for v in VARIANTS
+    }
+
+
+def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
+    diffs = []
+    for k, name in _SHOWN_SETTINGS.items():
+        if old.get(k) != new.get(k):
+            if k == "config":
+                try:
+                    a, b = json.loads(old.get(k) or "{}"), json.loads(new[k])
+                    changed = sorted(f for f in set(a) | set(b) if a.get(f) != b.get(f))
+                    diffs.append(f"{name} ({', '.join(changed[:4])})")
+                except (TypeError, ValueError):
+                    diffs.append(name)
+            else:
+                diffs.append(f"{name} {old.get(k)!r}, now {new.get(k)!r}")
+    return "; ".join(diffs) or "unknown settings"
+
+
+def _load_partial(
+    path: Path, settings: EvalSettings, sets: list[LinkedInstance]
+) -> tuple[dict[str, dict], bool]:
+    """The finished sets of ``path`` (by set id) if it was written with ``settings``, and
+    whether it holds any result of these settings. Every line is one finished set with the
+    settings' key (and, to name what differs, the settings themselves).
+
+    DataError (one line) if it holds results of other settings, of another layout of the
+    sets (same set id, other object or views: the dataset changed) or is not a partial-results
+    file at all. Lines cut by an interruption are skipped.
+    """
     done: dict[str, dict] = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by an interruption
-            if rec.get("settings") == key:
-                done[rec["result"]["set"]] = rec["result"]
-    return done
+    same_run = False
+    if not path.exists():
+        return done, same_run
+    if not path.is_file():
+        raise DataError(f"{path} is not a file (it keeps the finished sets of an eval run)")
+    key, mine = settings.key(), asdict(settings)
+    by_id = {set_id(s): s for s in sets}
+    advice = "pass --force to discard them and start over, or choose another --out"
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(f"{path}: unreadable partial results ({e}); {advice}") from None
+    for n, line in enumerate(lines, 1):
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interruption
+        if not isinstance(rec, dict):
+            raise DataError(f"{path} line {n}: not an eval partial-results line; {advice}")
+        if rec.get("settings") != key or not isinstance(rec.get("result"), dict):
+            about = rec.get("about") if rec.get("format") == PARTIAL_FORMAT else None
+            what = _differences(about, mine) if isinstance(about, dict) else "or an older version"
+            raise DataError(f"{path} holds results of a run with other settings ({what}); {advice}")
+        result = rec["result"]
+        inst = by_id.get(result.get("set"))
+        if inst is not None and (
+            result.get("obj_id") != inst.obj_id or result.get("im_ids") != list(inst.im_ids)
+        ):
+            raise DataError(
+                f"{path}: set {result.get('set')} was object {result.get('obj_id')} in images "
+                f"{result.get('im_ids')}, now object {inst.obj_id} in {list(inst.im_ids)} "
+                f"(the dataset changed); {advice}"
+            )
+        done[result["set"]] = result
+        same_run = True
+    return done, same_run
+
+
+@dataclass
+class EvalPlan:
+    """What a run will do, checked before any estimate: the sets, those already finished
+    (resumed from the partial file) and the files it writes."""
+
+    sets: list[LinkedInstance]
+    done: dict[str, dict]
+    out_csv: Path
+    partial: Path
+    resumes: bool
+
+    def outputs(self) -> list[tuple[Path, str]]:
+        """(path, option) of every results file the run writes."""
+        return [(p, "--out") for p in variant_paths(self.out_csv).values()]
+
+
+def plan_eval(
+    settings: EvalSettings,
+    scenes: list[int] | None,
+    out_csv: Path,
+    limit: int | None = None,
+    force: bool = False,
+) -> EvalPlan:
+    """List the sets and check the partial file (see :func:`_load_partial`); ``force`` starts
+    over (the partial file's results are ignored and the file is replaced)."""
+    if limit is not None and limit < 1:
+        raise DataError(f"--limit {limit}: expected at least 1 instance set")
+    ds = BopDataset(settings.dataset, split=settings.split)
+    sets = list_sets(ds, scenes, settings.views)
+    if limit is not None:
+        sets = sets[:limit]
+    if not sets:
+        raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
+    partial = partial_path(out_csv)
+    done, same_run = ({}, False) if force else _load_partial(partial, settings, sets)
+    return EvalPlan(sets, done, out_csv, partial, resumes=same_run)
 
 
 def run_eval(
@@ -257,23 +406,25 @@ def run_eval(
     workers: int = 1,
     limit: int | None = None,
     progress=None,
+    force: bool = False,
 ) -> dict[str, Any]:
-    """Evaluate; returns the summary (also what ``--json`` writes)."""
-    ds = BopDataset(settings.dataset, split=settings.split)
-    sets = list_sets(ds, scenes, settings.views)[: limit or None]
-    if not sets:
-        raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
-    partial = out_csv.with_name(out_csv.name + ".partial.jsonl")
+    """Evaluate; returns the summary (also what ``--json`` writes).
+
+    Resumes from ``<out>.partial.jsonl`` if it was written with the same settings (DataError
+    if with others, unless ``force``, which starts over)."""
+    plan = plan_eval(settings, scenes, out_csv, limit=limit, force=force)
+    sets, done, partial = plan.sets, plan.done, plan.partial
     key = settings.key()
-    done = _load_partial(partial, key)
     todo = [s for s in sets if set_id(s) not in done]
     if progress:
         progress(len(sets) - len(todo), len(sets))
-    with open(partial, "a") as f:
+    about = asdict(settings)
+    with open(partial, "w" if force else "a") as f:
 
         def keep(result: dict) -> None:
             done[result["set"]] = result
-            f.write(json.dumps({"settings": key, "result": result}) + "\n")
+            line = {"format": PARTIAL_FORMAT, "settings": key, "about": about, "result": result}
+            f.write(json.dumps(line) + "\n")
             f.flush()
             if progress:
                 progress(len([s for s in sets if set_id(s) in done]), len(sets))
@@ -391,12 +542,7 @@ def _default_dataset() -> str:
 def write_variant_csvs(results: list[dict], out_csv: Path) -> list[Path]:
     """The refined multi-view rows to ``out_csv``; the other variants beside it."""
     paths = []
-    for variant in VARIANTS:
-        path = (
-            out_csv
-            if variant == "multi_view_refined"
-            else out_csv.with_name(f"{out_csv.stem}.{variant.replace('_', '-')}{out_csv.suffix}")
-        )
+    for variant, path in variant_paths(out_csv).items():
         rows = [
             ResultRow(
                 r["scene_id"],
@@ -409,7 +555,12 @@ def write_variant_csvs(results: list[dict], out_csv: Path) -> list[Path]:
             for r in results
             for row in r[variant]
         ]
-        write_results(path, rows)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+        try:  # a complete file or the old one, never half of one
+            write_results(tmp, rows)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
         paths.append(path)
     return paths
 

@@ -4,9 +4,11 @@
 :func:`add_train_arguments` for the exact parser arguments):
 
 - ``dataset`` (Path or None: the sample scenes), ``split`` (str or None): objects to train on;
-- ``out`` (Path or None): weights file (default ``<dataset>/correspondence_model.pt``);
-  the resumable training checkpoint is ``<out>.ckpt``;
+- ``out`` (Path or None): weights file (default ``<dataset>/correspondence_model.pt``, but
+  never the shipped sample scenes' model: there ``--out`` is required); the resumable training
+  checkpoint is ``<out>.ckpt``;
 - ``resume`` (bool): continue from ``<out>.ckpt``;
+- ``force`` (bool): replace an existing ``<out>`` / ``<out>.ckpt`` (otherwise refused);
 - ``steps``, ``batch_size``, ``lr``, ``lr_keys``, ``res``, ``seed``, ``save_every``, ``val_every``,
   ``val_size``, ``pool_size``, ``render_per_step`` (numbers; None = default);
 - ``threads`` (int): torch threads (default 1, leaving cores to others);
@@ -24,9 +26,20 @@ from pathlib import Path
 from episurf_viz.paths import sample_scenes_path
 
 
+def _resolution(text: str) -> int:
+    """An argparse type: a network resolution, a multiple of 16 pixels (16 to 1024)."""
+    from episurf_viz.checks import int_range
+
+    v = int_range(16, 1024, what="a resolution")(text)
+    if v % 16:
+        raise argparse.ArgumentTypeError(f"expected a multiple of 16 pixels, got {v}")
+    return v
+
+
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
     from core.train_config import TrainConfig
+    from episurf_viz import checks
 
     d = TrainConfig()
     p.add_argument("--dataset", type=Path, default=None, help="BOP dataset (default: samples)")
@@ -35,41 +48,110 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         "--out",
         type=Path,
         default=None,
-        help="weights file (default: <dataset>/correspondence_model.pt); checkpoint: <out>.ckpt",
+        help="weights file (default: <dataset>/correspondence_model.pt; required for the shipped "
+        "sample scenes, whose model it would replace); checkpoint: <out>.ckpt",
     )
     p.add_argument("--resume", action="store_true", help="continue from <out>.ckpt")
-    p.add_argument("--steps", type=int, default=None, help=f"training steps ({d.steps})")
-    p.add_argument("--batch-size", type=int, default=None, help=f"crops per step ({d.batch_size})")
-    p.add_argument("--lr", type=float, default=None, help=f"peak learning rate ({d.lr})")
+    p.add_argument("--force", action="store_true", help="replace an existing <out> and <out>.ckpt")
+    p.add_argument("--steps", type=checks.count, default=None, help=f"training steps ({d.steps})")
+    p.add_argument(
+        "--batch-size", type=checks.count, default=None, help=f"crops per step ({d.batch_size})"
+    )
+    p.add_argument(
+        "--lr", type=checks.positive_float, default=None, help=f"peak learning rate ({d.lr})"
+    )
     p.add_argument(
         "--lr-keys",
-        type=float,
+        type=checks.positive_float,
         default=None,
         help=f"peak learning rate of the key models ({d.lr_keys})",
     )
-    p.add_argument("--res", type=int, default=None, help=f"network resolution, px ({d.res})")
-    p.add_argument("--seed", type=int, default=None, help=f"seed ({d.seed})")
     p.add_argument(
-        "--save-every", type=int, default=None, help=f"checkpoint interval ({d.save_every})"
+        "--res", type=_resolution, default=None, help=f"network resolution, px, 16k ({d.res})"
     )
     p.add_argument(
-        "--val-every", type=int, default=None, help=f"validation interval ({d.val_every})"
+        "--seed", type=checks.seed, default=None, help=f"seed, 0 to {checks.SEED_MAX} ({d.seed})"
     )
-    p.add_argument("--val-size", type=int, default=None, help=f"held-out crops ({d.val_size})")
     p.add_argument(
-        "--pool-size", type=int, default=None, help=f"rendered samples reused ({d.pool_size})"
+        "--save-every",
+        type=checks.count,
+        default=None,
+        help=f"checkpoint interval, >= 1 ({d.save_every})",
+    )
+    p.add_argument(
+        "--val-every",
+        type=checks.count,
+        default=None,
+        help=f"validation interval, >= 1 ({d.val_every})",
+    )
+    p.add_argument(
+        "--val-size", type=checks.count, default=None, help=f"held-out crops ({d.val_size})"
+    )
+    p.add_argument(
+        "--pool-size",
+        type=checks.count0,
+        default=None,
+        help=f"rendered samples reused, 0 or >= --batch-size ({d.pool_size})",
     )
     p.add_argument(
         "--render-per-step",
-        type=int,
+        type=checks.count0,
         default=None,
         help=f"new renders per step ({d.render_per_step})",
     )
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1)")
+    p.add_argument("--threads", type=checks.count, default=1, help="torch CPU threads (1)")
     p.add_argument(
-        "--max-minutes", type=float, default=None, help="stop and save after this wall time"
+        "--max-minutes",
+        type=checks.positive_float,
+        default=None,
+        help="stop and save after this wall time",
     )
     p.add_argument("--log", type=Path, default=None, help="append progress lines to this file")
+
+
+def check_train_outputs(args: argparse.Namespace, dataset_root: Path) -> Path:
+    """The weights file ``train`` writes, after checking every file it writes (DataError):
+    the shipped model is never the default, an existing weights file or training checkpoint
+    is replaced only with ``--force`` (``--resume`` continues its own checkpoint), and the
+    folders of ``--out`` and ``--log`` must be writable."""
+    from core.errors import DataError
+    from episurf_viz.checks import check_output_file
+
+    force = bool(getattr(args, "force", False))
+    resume = bool(getattr(args, "resume", False))
+    out = getattr(args, "out", None)
+    if out is None:
+        out = Path(dataset_root) / "correspondence_model.pt"
+        shipped = sample_scenes_path() / "correspondence_model.pt"
+        if out.resolve() == shipped.resolve():
+            raise DataError(
+                f"--out is required: the default {out} is the model shipped with the sample "
+                "scenes; pass --out FILE for the new model"
+            )
+    ckpt = out.with_name(out.name + ".ckpt")  # core.training.checkpoint_path, without torch
+    resuming = resume and ckpt.is_file()
+    check_output_file(out, "--out", force=force, exists_ok=resuming)
+    if ckpt.exists() and not (resume or force):
+        raise DataError(
+            f"--out {out}: a training checkpoint {ckpt} exists; pass --resume to continue it "
+            "or --force to start over"
+        )
+    check_output_file(ckpt, "--out (its checkpoint)", force=True)
+    log = getattr(args, "log", None)
+    if log is not None:
+        check_output_file(Path(log), "--log", force=True)  # appended to, never replaced
+    return out
+
+
+def check_train_config(cfg) -> None:
+    """Cross-checks of training parameters argparse cannot make one option at a time."""
+    from core.errors import DataError
+
+    if 0 < cfg.pool_size < cfg.batch_size:
+        raise DataError(
+            f"--pool-size {cfg.pool_size} is smaller than --batch-size {cfg.batch_size}: each "
+            "step draws its batch from the pool (use 0 for fresh renders every step)"
+        )
 
 
 _FIELDS = (
@@ -91,20 +173,23 @@ def train_command(args: argparse.Namespace) -> int:
     """Run training as the ``train`` command does (see the module docstring)."""
     threads = int(getattr(args, "threads", 1) or 1)
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's software rasteriser
+    from core.bop import BopDataset
+
+    dataset = BopDataset(getattr(args, "dataset", None) or sample_scenes_path(), args.split)
+    out = check_train_outputs(args, dataset.root)
     import torch
     from tqdm import tqdm
 
-    from core.bop import BopDataset
     from core.training import TrainConfig, TrainEvent, train
 
     torch.set_num_threads(threads)
-    dataset = BopDataset(getattr(args, "dataset", None) or sample_scenes_path(), args.split)
-    out = getattr(args, "out", None) or (dataset.root / "correspondence_model.pt")
     cfg = TrainConfig()
     for name in _FIELDS:
         v = getattr(args, name, None)
         if v is not None:
             setattr(cfg, name, v)
+    check_train_config(cfg)
+    dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
     log_path = getattr(args, "log", None)
     bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)
 
