@@ -1,64 +1,398 @@
-"""The single-view fallback for one-crop sets (SurfEmb's method).
+"""The single-view fallback for one-crop sets: SurfEmb's pose estimation, as the reference does it.
 
-2D-3D correspondences are drawn from the mask and p(c | u); random triplets of them
-give P3P hypotheses (up to 4 each); hypotheses are pruned by how many of a fixed
-set of drawn correspondences they reproject within 3 % of the crop; the best
-``sv_n_scored`` are scored with SurfEmb's score and the winner is refined.
+The reference is ``estimate_pose`` of the authors' ``surfemb/pose_est.py``, called by
+EpiSurfEmb's ``scripts/infer_multiview.py`` for sets of one crop with ``alpha=1``,
+``max_poses=20_000`` and ``max_pose_evaluations=5_000``. Everything happens at
+1/``downsample`` of the crop resolution (d = 3, floor: a 224 px crop gives s = 74), with
+the intrinsics of that image (pixel centres stay pixel centres) and with the mask logits
+and the queries average-pooled over d x d pixels:
+
+1. Correspondences: the joint distribution over (low-res pixel u, surface sample c) is
+   ``p(u, c) ∝ (sigmoid(mask logit_u) * softmax_c(q_u · k_c))^alpha``, the softmax over all
+   N samples. ``n_draws`` sets of 4 correspondences are drawn from it (the 2D points are
+   the integer low-res pixel positions).
+2. Hypotheses: P3P on the first three correspondences of each set; OpenCV's AP3P, which the
+   reference calls with all four, returns every root (the 4th point only orders them), and
+   the reference picks one of them uniformly at random. Sets without a root are dropped.
+3. Pruning, on the first three correspondences: (a) their largest pairwise 2D distance is
+   at least ``dist_2d_min * s``; (b) the depth of the object origin lies in
+   ``(f d_obj / (s depth_near), f d_obj / (s depth_far))`` (f: low-res focal length, d_obj:
+   the object diameter); (c) their normals face the camera (``n_cam · p_cam < 0``, all 3).
+4. The first ``n_scored`` survivors, in draw order, are scored with the multi-view score
+   (:func:`core.stages.score_stage`, one view) and the best is refined
+   (:func:`core.stages.refine_stage`).
+
+How it is computed here: with ``alpha = 1`` the joint distribution factorises exactly,
+``p(u) ∝ sigmoid(logit_u)`` (the softmax sums to one) and ``p(c | u) = softmax_c(q_u · k_c)``;
+for any alpha, ``p(u) ∝ exp(alpha log sigmoid(logit_u) + LSE_c(alpha q_u·k_c) - alpha
+LSE_c(q_u·k_c))`` and ``p(c | u) ∝ exp(alpha q_u · k_c)``. Pixels are drawn by inverse CDF
+from p(u), then c per draw by a two-level inverse CDF over the samples (block sums per
+distinct drawn pixel, then the entries of the chosen block): the same distribution as the
+reference's (s*s x N) table, without building it. P3P is batched over all draws
+(:mod:`core.p3p`), and the root is chosen with a uniform from the run's generator.
+
+Deviations, each a :class:`SingleViewConfig` field (defaults: the reference): ``prune``
+(False: score the first ``n_scored`` solved draws unpruned, the reference's debug switch),
+``root_choice="fourth_point"`` (the root that best reprojects the 4th correspondence,
+among roots with the three points in front, instead of a uniform choice). Not reproduced:
+the spurious poses OpenCV's AP3P returns for complex roots (see :mod:`core.p3p`).
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, fields
+
 import numpy as np
 import torch
+import torch.nn.functional as Fnn
 
 from core.config import EstimatorConfig
 from core.crops import CropSet
-from core.geometry import pixel_rays, project, transform_points
+from core.geometry import scale_intrinsics
+from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
 from core.problem import Problem
-from core.sampling import c_logits, sample_inverse_cdf, sample_u1
+from core.sampling import sample_inverse_cdf
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
 from core.trace import MaskSamples, Result, Trace
 
+ROOT_CHOICES = ("random", "fourth_point")
 
-def single_view_hypotheses(
-    problem: Problem, n_hyp: int, generator: torch.Generator, inlier_frac: float = 0.03
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """P3P hypotheses ``world_T_obj`` (H, 4, 4) with inlier counts (H,), plus the u and c drawn.
+
+@dataclass(frozen=True)
+class SingleViewConfig:
+    """Parameters of the single-view fallback; defaults are the reference's (module doc).
+
+    Attributes:
+        n_draws: sets of 4 correspondences drawn (reference ``max_poses``: 20,000).
+        n_scored: surviving hypotheses scored, the first in draw order
+            (``max_pose_evaluations``: 5,000).
+        alpha: exponent of the joint correspondence distribution (1.0 in EpiSurfEmb's
+            script; SurfEmb's own default is 1.5).
+        downsample: d, the resolution divisor (``down_sample_scale``: 3).
+        dist_2d_min: pruning (a): minimum largest pairwise low-res pixel distance of the
+            first three correspondences, as a fraction of the low-res side (0.1).
+        depth_near, depth_far: pruning (b): the object origin's depth must lie in
+            ``(f d_obj / (s depth_near), f d_obj / (s depth_far))`` (20 and 0.5: the
+            object's projected diameter between 1/20 and 2 crop sides).
+        prune: apply pruning (a)-(c) (True; the reference's ``do_prune``).
+        root_choice: ``"random"``: one P3P root uniformly at random (the reference);
+            ``"fourth_point"``: the root with the smallest reprojection error of the 4th
+            correspondence among those with all three points in front (not the reference).
+        chunk: draws processed at once when sampling c (bounds memory only).
+    """
+
+    n_draws: int = 20_000
+    n_scored: int = 5_000
+    alpha: float = 1.0
+    downsample: int = 3
+    dist_2d_min: float = 0.1
+    depth_near: float = 20.0
+    depth_far: float = 0.5
+    prune: bool = True
+    root_choice: str = "random"
+    chunk: int = 8192
+
+    def __post_init__(self) -> None:
+        if self.root_choice not in ROOT_CHOICES:
+            raise ValueError(f"root_choice must be one of {ROOT_CHOICES}, got {self.root_choice!r}")
+        if self.n_draws < 1 or self.n_scored < 1 or self.downsample < 1 or self.chunk < 1:
+            raise ValueError("n_draws, n_scored, downsample and chunk must be positive")
+
+    @staticmethod
+    def from_estimator(cfg: EstimatorConfig) -> SingleViewConfig:
+        """The fallback's parameters from an :class:`EstimatorConfig`.
+
+        ``sv_n_hypotheses`` gives ``n_draws`` and ``sv_n_scored`` gives ``n_scored``; any
+        other field ``f`` is read from ``cfg.sv_<f>`` where the config has it (defaults
+        otherwise).
+        """
+        names = {"n_draws": "sv_n_hypotheses", "n_scored": "sv_n_scored"}
+        kw = {}
+        for f in fields(SingleViewConfig):
+            name = names.get(f.name, f"sv_{f.name}")
+            if hasattr(cfg, name):
+                kw[f.name] = getattr(cfg, name)
+        return SingleViewConfig(**kw)
+
+
+@dataclass
+class LowRes:
+    """The crop at 1/d resolution, as the reference sees it.
+
+    Attributes:
+        K: (3, 3) float64 low-res intrinsics; ``s``: low-res side (floor(r / d)).
+        log_mask: (s*s,) float32 ``log sigmoid`` of the average-pooled mask logits.
+        queries: (s*s, E) float32 average-pooled queries (pixel index ``y * s + x``).
+    """
+
+    K: torch.Tensor
+    s: int
+    log_mask: torch.Tensor
+    queries: torch.Tensor
+
+
+def low_res(problem: Problem, downsample: int, view: int = 0) -> LowRes:
+    """Average-pool the mask logits and queries of ``view`` by ``downsample`` (floor)."""
+    r, E, d = problem.r, problem.E, downsample
+    logits = Fnn.avg_pool2d(problem.mask_logits[view][None, None], d)[0, 0]  # (s, s)
+    s = logits.shape[-1]
+    q = problem.queries[view].reshape(r, r, E).permute(2, 0, 1)[None]
+    q_low = Fnn.avg_pool2d(q, d)[0].permute(1, 2, 0).reshape(s * s, E).contiguous()
+    return LowRes(
+        K=scale_intrinsics(problem.K[view], 1.0 / d),
+        s=s,
+        log_mask=Fnn.logsigmoid(logits).reshape(-1),
+        queries=q_low,
+    )
+
+
+def pixel_log_weights(low: LowRes, keys: torch.Tensor, alpha: float) -> torch.Tensor:
+    """log p(u) up to a constant, (s*s,) float64, of the joint distribution's pixel marginal.
+
+    ``alpha log sigmoid(logit_u) + LSE_c(alpha q_u · k_c) - alpha LSE_c(q_u · k_c)``; the
+    last two terms cancel for alpha = 1 (not computed then).
+    """
+    w = alpha * low.log_mask.double()
+    if alpha != 1.0:
+        rows = max(1, (1 << 22) // keys.shape[0])
+        for sl in torch.arange(low.queries.shape[0], device=keys.device).split(rows):
+            dots = low.queries[sl] @ keys.T
+            w[sl] += (logsumexp(alpha * dots) - alpha * logsumexp(dots)).double()
+    return w
+
+
+def sample_rows_two_level(
+    q: torch.Tensor,
+    keys: torch.Tensor,
+    row: torch.Tensor,
+    u: torch.Tensor,
+    scale: float = 1.0,
+    block: int = 128,
+    chunk: int = 8192,
+) -> torch.Tensor:
+    """Draw one column per draw from ``p(c | row) ∝ exp(scale * q[row] · keys[c])``.
+
+    Two-level inverse CDF without an (n_draws x N) table: the block sums (``block`` keys a
+    block) are computed once per distinct row, then for each draw the block is found from
+    them and the key within the block from the block's recomputed entries.
+
+    Args:
+        q: (U, E) float32 row vectors (e.g. the queries of the distinct drawn pixels).
+        keys: (N, E) float32.
+        row: (D,) int64 row of each draw; u: (D,) float64 uniforms in [0, 1).
+        scale: factor on the logits (alpha).
 
     Returns:
-        poses (H, 4, 4), inliers (H,), u1 views (3 n_hyp,), u1 pixels (3 n_hyp, 2).
+        (D,) int64 key indices.
     """
-    view, pix = sample_u1(problem, 3 * n_hyp, generator)
-    u = torch.rand(3 * n_hyp, 1, generator=generator, dtype=torch.float64).to(problem.device)
-    c_idx = torch.cat(
-        [
-            sample_inverse_cdf(c_logits(problem, view[s], pix[s]), u[s])[0]
-            for s in torch.arange(3 * n_hyp).split(2048)
-        ]
-    )[:, 0]
-    c = problem.points[c_idx].double()
-    _, d = pixel_rays(problem.K[0], problem.cam_T_world[0], pix.double())
-    d_cam = d @ problem.cam_T_world[0, :3, :3].T  # back to the camera frame
-    T_cam, valid = p3p(d_cam.reshape(n_hyp, 3, 3), c.reshape(n_hyp, 3, 3))
-    T_cam, valid = T_cam.reshape(-1, 4, 4), valid.reshape(-1)
-    T_cam = T_cam[valid]
-    in_front = T_cam[:, 2, 3] > 0
-    T_cam = T_cam[in_front]
-    # inliers among a fixed subset of the drawn correspondences
-    m = min(1000, 3 * n_hyp)
-    uv_ref, c_ref = pix[:m].double(), c[:m]
-    tol = inlier_frac * problem.r
-    inl = torch.cat(
-        [
-            ((project(problem.K[0], transform_points(T, c_ref)) - uv_ref).norm(dim=-1) < tol).sum(
-                -1
-            )
-            for T in T_cam.split(4096)
-        ]
+    N = keys.shape[0]
+    U = q.shape[0]
+    block = min(block, N)
+    nb, tail = -(-N // block), N % block
+    dev = keys.device
+    m = torch.empty(U, device=dev)
+    cb = torch.empty(U, nb, dtype=torch.float64, device=dev)
+    rows = max(1, (1 << 22) // N)
+    for sl in torch.arange(U, device=dev).split(rows):
+        lg = scale * (q[sl] @ keys.T)  # (b, N)
+        mx = lg.amax(-1, keepdim=True)
+        p = (lg - mx).clamp_min_(EXP_FLOOR).exp_()
+        sums = p[:, : N - tail].reshape(len(sl), -1, block).sum(-1)
+        if tail:
+            sums = torch.cat([sums, p[:, N - tail :].sum(-1, keepdim=True)], dim=1)
+        m[sl] = mx[:, 0]
+        cb[sl] = torch.cumsum(sums.double(), dim=-1)
+    out = torch.empty(row.shape[0], dtype=torch.int64, device=dev)
+    ar = torch.arange(block, device=dev)
+    for sl in torch.arange(row.shape[0], device=dev).split(chunk):
+        r_, c = row[sl], cb[row[sl]]  # (b,), (b, nb)
+        target = u[sl] * c[:, -1]
+        j = torch.searchsorted(c, target[:, None], right=True)[:, 0].clamp_max(nb - 1)
+        before = torch.where(j > 0, c.gather(1, (j - 1).clamp_min(0)[:, None])[:, 0], 0.0)
+        width = c.gather(1, j[:, None])[:, 0] - before
+        frac = ((target - before) / width.clamp_min(1e-300)).clamp(0.0, 1.0)
+        cols = j[:, None] * block + ar  # (b, block)
+        inside = cols < N
+        kc = keys[cols.clamp_max(N - 1)]  # (b, block, E)
+        lg = scale * torch.einsum("be,bke->bk", q[r_], kc)
+        p = (lg - m[r_][:, None]).clamp_min_(EXP_FLOOR).exp_().masked_fill_(~inside, 0.0)
+        inner = torch.cumsum(p.double(), dim=-1)
+        i = torch.searchsorted(inner, (frac * inner[:, -1])[:, None], right=True)[:, 0]
+        out[sl] = (j * block + i.clamp_max(block - 1)).clamp_max(N - 1)
+    return out
+
+
+def sample_correspondences(
+    low: LowRes, keys: torch.Tensor, n: int, alpha: float, generator: torch.Generator, chunk: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` sets of 4 (pixel, sample) pairs from the joint distribution (module doc, 1.).
+
+    Uniforms come from ``generator`` (CPU, float64): first 4n for the pixels, then 4n for
+    the samples.
+
+    Returns:
+        pix (n, 4) int64 flat low-res pixel indices ``y * s + x`` and c_idx (n, 4) int64.
+    """
+    dev = keys.device
+    u_pix = torch.rand(1, 4 * n, generator=generator, dtype=torch.float64).to(dev)
+    u_c = torch.rand(4 * n, generator=generator, dtype=torch.float64).to(dev)
+    w = pixel_log_weights(low, keys, alpha)
+    pix = sample_inverse_cdf(w[None], u_pix)[0][0]  # (4n,)
+    distinct, row = torch.unique(pix, return_inverse=True)
+    c_idx = sample_rows_two_level(low.queries[distinct], keys, row, u_c, alpha, chunk=chunk)
+    return pix.reshape(n, 4), c_idx.reshape(n, 4)
+
+
+def choose_roots(
+    T: torch.Tensor,
+    valid: torch.Tensor,
+    u: torch.Tensor,
+    choice: str = "random",
+    K: torch.Tensor | None = None,
+    uv4: torch.Tensor | None = None,
+    p4: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One P3P root per draw.
+
+    Args:
+        T: (n, 4, 4, 4) cam_T_obj candidates; valid: (n, 4) bool.
+        u: (n,) float64 uniforms (``"random"``: root ``floor(u k)`` of the k valid ones).
+        choice: ``"random"`` or ``"fourth_point"`` (needs K (3, 3), the 4th pixel uv4 (n, 2)
+            and its object point p4 (n, 3); only roots with positive depths are eligible,
+            which the caller encodes in ``valid``).
+
+    Returns:
+        cam_T_obj (n, 4, 4) float64 (identity where none) and solved (n,) bool.
+    """
+    n = T.shape[0]
+    k = valid.sum(-1)
+    solved = k > 0
+    if choice == "random":
+        pick = (u * k).floor().long().clamp_max((k - 1).clamp_min(0))  # 0-based rank
+        rank = valid.long().cumsum(-1) - 1  # (n, 4) rank of each valid root
+        sel = valid & (rank == pick[:, None])
+    else:
+        X = T[..., :3, :3] @ p4[:, None, :, None] + T[..., :3, 3:]  # (n, 4, 3, 1)
+        proj = (K @ X)[..., 0]
+        uv = proj[..., :2] / proj[..., 2:].clamp_min(1e-12)
+        err = ((uv - uv4[:, None]) ** 2).sum(-1).masked_fill(~valid, math.inf)
+        sel = torch.nn.functional.one_hot(err.argmin(-1), 4).bool() & valid
+    idx = sel.float().argmax(-1)
+    out = T[torch.arange(n, device=T.device), idx]
+    eye = torch.eye(4, dtype=T.dtype, device=T.device)
+    return torch.where(solved[:, None, None], out, eye), solved
+
+
+def prune_masks(
+    uv: torch.Tensor,
+    pts: torch.Tensor,
+    normals: torch.Tensor,
+    cam_T_obj: torch.Tensor,
+    K: torch.Tensor,
+    s: int,
+    diameter: float,
+    cfg: SingleViewConfig,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The reference's three pruning tests (module doc, 3.) on the first three correspondences.
+
+    Args:
+        uv: (n, 3, 2) low-res pixel positions (x, y); pts, normals: (n, 3, 3) object frame.
+        cam_T_obj: (n, 4, 4) the hypotheses; K: (3, 3) low-res intrinsics; s: low-res side.
+        diameter: object diameter, mm.
+
+    Returns:
+        spread_ok, depth_ok, facing_ok: (n,) bool each.
+    """
+    uv = uv.double()
+    spread = (uv[:, :, None] - uv[:, None, :]).norm(dim=-1).amax(dim=(1, 2))
+    spread_ok = spread >= cfg.dist_2d_min * s
+    f = float(K[0, 0])
+    z = cam_T_obj[:, 2, 3]
+    depth_ok = (z > f * diameter / (s * cfg.depth_near)) & (z < f * diameter / (s * cfg.depth_far))
+    R, t = cam_T_obj[:, :3, :3], cam_T_obj[:, :3, 3]
+    n_cam = normals.double() @ R.transpose(1, 2)
+    p_cam = pts.double() @ R.transpose(1, 2) + t[:, None]
+    facing_ok = ((n_cam * p_cam).sum(-1) < 0).all(-1)
+    return spread_ok, depth_ok, facing_ok
+
+
+@dataclass
+class SingleViewDraws:
+    """Every draw of the fallback and what became of it (draw order).
+
+    Attributes:
+        low: the low-res inputs; ``pix``: (n, 4, 2) int64 low-res pixel positions (x, y);
+        c_idx: (n, 4) int64 surface samples.
+        cam_T_obj: (n, 4, 4) float64 the chosen P3P root (identity where none); solved (n,).
+        spread_ok, depth_ok, facing_ok: (n,) bool pruning tests (a)-(c) (False where unsolved).
+        keep: (n,) bool solved and (unless ``prune`` is off) passing all three tests.
+        scored: (H,) int64 the draws scored (the first ``n_scored`` kept ones).
+        world_T_obj: (H, 4, 4) float64 their poses (mm).
+    """
+
+    low: LowRes
+    pix: torch.Tensor
+    c_idx: torch.Tensor
+    cam_T_obj: torch.Tensor
+    solved: torch.Tensor
+    spread_ok: torch.Tensor
+    depth_ok: torch.Tensor
+    facing_ok: torch.Tensor
+    keep: torch.Tensor
+    scored: torch.Tensor
+    world_T_obj: torch.Tensor
+
+
+def single_view_hypotheses(
+    problem: Problem, cfg: SingleViewConfig, generator: torch.Generator, view: int = 0
+) -> SingleViewDraws:
+    """Steps 1-3 of the module doc: draws, P3P roots, pruning, the hypotheses to score.
+
+    Random draws, all from ``generator``: the pixel and sample uniforms
+    (:func:`sample_correspondences`), then one uniform per draw for the root choice.
+    """
+    low = low_res(problem, cfg.downsample, view)
+    n, s = cfg.n_draws, low.s
+    pix_flat, c_idx = sample_correspondences(low, problem.keys, n, cfg.alpha, generator, cfg.chunk)
+    u_root = torch.rand(n, generator=generator, dtype=torch.float64).to(problem.device)
+    pix = torch.stack([pix_flat % s, pix_flat // s], dim=-1)  # (n, 4, 2) x, y
+    uv = pix.double()
+    pts = problem.points[c_idx].double()  # (n, 4, 3)
+    rays = torch.cat([uv, torch.ones_like(uv[..., :1])], -1) @ torch.linalg.inv(low.K).T
+    bearings = rays / rays.norm(dim=-1, keepdim=True)
+    # the reference's AP3P keeps roots that put a point behind the camera; "fourth_point"
+    # considers only roots with all three points in front
+    T, valid = p3p(bearings[:, :3], pts[:, :3], keep_behind=cfg.root_choice == "random")
+    cam_T_obj, solved = choose_roots(T, valid, u_root, cfg.root_choice, low.K, uv[:, 3], pts[:, 3])
+    spread_ok, depth_ok, facing_ok = prune_masks(
+        uv[:, :3],
+        pts[:, :3],
+        problem.normals[c_idx[:, :3]],
+        cam_T_obj,
+        low.K,
+        s,
+        problem.diameter,
+        cfg,
     )
-    poses = problem.world_T_cam[0] @ T_cam
-    return poses, inl, view, pix
+    spread_ok, depth_ok, facing_ok = (m & solved for m in (spread_ok, depth_ok, facing_ok))
+    keep = solved & spread_ok & depth_ok & facing_ok if cfg.prune else solved
+    scored = keep.nonzero()[:, 0][: cfg.n_scored]
+    world_T_obj = problem.world_T_cam[view] @ cam_T_obj[scored]
+    return SingleViewDraws(
+        low=low,
+        pix=pix,
+        c_idx=c_idx,
+        cam_T_obj=cam_T_obj,
+        solved=solved,
+        spread_ok=spread_ok,
+        depth_ok=depth_ok,
+        facing_ok=facing_ok,
+        keep=keep,
+        scored=scored,
+        world_T_obj=world_T_obj,
+    )
 
 
 def estimate_single_view(
@@ -72,18 +406,33 @@ def estimate_single_view(
     say: Progress,
     syms: np.ndarray,
     vertices: np.ndarray,
+    sv_cfg: SingleViewConfig | None = None,
 ) -> Result:
-    """Single-view SurfEmb on a one-crop set (hypotheses, scoring, refinement)."""
+    """SurfEmb's single-view method on a one-crop set: hypotheses, scoring, refinement.
+
+    Args:
+        problem: the prepared one-view problem; crops: its crop set (for the result's errors).
+        cfg: estimator parameters (scoring, refinement; ``sv_*`` fields, see
+            :meth:`SingleViewConfig.from_estimator`).
+        sv_cfg: the fallback's parameters (default: from ``cfg``).
+        syms: (S, 4, 4) symmetry transforms; vertices: (P, 3) mesh vertices, mm (errors).
+
+    Returns:
+        the :class:`~core.trace.Result` (``world_T_obj`` mm, method ``"single_view"``); the
+        trace gets the drawn pixels (crop coordinates of the low-res pixel centres, all 4 of
+        every draw) as :class:`~core.trace.MaskSamples`, then the stages' artifacts.
+    """
+    sv = sv_cfg or SingleViewConfig.from_estimator(cfg)
     say("single-view hypotheses")
     with timed(timings, "pnp_hypotheses", problem.device):
-        poses, inl, view, pix = single_view_hypotheses(problem, cfg.sv_n_hypotheses, gen)
-        poses = poses[torch.topk(inl, min(cfg.sv_n_scored, len(inl))).indices]
-    if len(poses) == 0:
-        raise RuntimeError("single view: no valid P3P hypothesis (check the mask and model)")
+        draws = single_view_hypotheses(problem, sv, gen)
+    if len(draws.scored) == 0:
+        raise RuntimeError("single view: no P3P hypothesis survived (check the mask and model)")
     if trace.active:
-        trace.emit(MaskSamples(view=to_np(view), pix=to_np(pix)))
+        crop_pix = draws.pix.reshape(-1, 2) * sv.downsample + (sv.downsample - 1) // 2
+        trace.emit(MaskSamples(view=np.zeros(len(crop_pix), dtype=np.int64), pix=to_np(crop_pix)))
     poses, total, best, maps = score_stage(
-        problem, poses, cfg, trace, gt, timings, gen, say, sort=True
+        problem, draws.world_T_obj, cfg, trace, gt, timings, gen, say, sort=True
     )
     world_T_obj = refine_stage(problem, poses[best], maps, cfg, trace, gt, timings, gen, say)
     result = make_result(
