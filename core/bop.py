@@ -550,7 +550,8 @@ def _load_mesh(path: Path) -> trimesh.Trimesh:
     try:
         mesh = trimesh.load(path, process=False, force="mesh")
     except Exception as e:  # trimesh raises many kinds of errors for broken files
-        raise DataError(f"unreadable mesh {path}: {e}") from None
+        reason = " ".join(str(e).split())[:200] or type(e).__name__
+        raise DataError(f"unreadable mesh {path}: {reason}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise DataError(f"{path}: expected a triangle mesh")
     if not np.all(np.isfinite(mesh.vertices)):

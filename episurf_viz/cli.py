@@ -160,9 +160,9 @@ def summary_lines(sr) -> list[str]:
 
 
 def _check_scene_inputs(args: argparse.Namespace) -> None:
-    """What ``scene`` reads, checked before torch is imported and before the estimate: the
-    dataset's files for the chosen instance (cameras, GT, models info, meshes, images) and the
-    model file's presence. DataError (one line) on the first problem."""
+    """What ``scene`` reads, checked before the estimate (and the dataset before torch is
+    imported): the dataset's files for the chosen instance (cameras, GT, models info, mesh)
+    and the model file (read weights-only). DataError (one line) on the first problem."""
     from core.bop import BopDataset
     from core.crops import select_instance
 
@@ -181,6 +181,13 @@ def _check_scene_inputs(args: argparse.Namespace) -> None:
             raise DataError(f"--model {args.model} is a folder; expected a model file or 'oracle'")
         if not path.is_file():
             raise DataError(f"--model {args.model}: no such file (use 'oracle' or a checkpoint)")
+    from episurf_viz.scene_run import resolve_model_spec
+
+    spec = resolve_model_spec(args.model, ds)
+    if spec != "oracle":  # a model file is read (weights only) before the crops are built
+        from core.models.checkpoint import load_model_file
+
+        load_model_file(spec, ds, device=args.device)
 
 
 def _check_ports_free(*ports_options: tuple[int, str]) -> None:
@@ -563,7 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         with _interrupts_raise():
             return int(args.func(args) or 0)
     except DataError as e:
-        print(f"episurf-viz: error: {e}", file=sys.stderr)
+        print(f"episurf-viz: error: {' '.join(str(e).split())}", file=sys.stderr)  # one line
         return 2
     except KeyboardInterrupt:
         print("episurf-viz: interrupted", file=sys.stderr)
