@@ -4,9 +4,10 @@ For B triplets of 2D-3D correspondences the distances along the three bearing
 rays solve a quartic; its roots come from the eigenvalues of the companion
 matrix (batched ``torch.linalg.eigvals``), each real root gives one candidate
 pose, found by aligning the object points to the recovered camera points
-(Kabsch). Up to 4 poses per triplet; candidates that are complex or inconsistent
-(law-of-cosines residual) are flagged invalid, and so are, unless ``keep_behind``,
-those that put a point behind the camera.
+(congruent triangles: the rotation between their orthonormal frames). Up to 4 poses
+per triplet; candidates that are complex or inconsistent (law-of-cosines residual) are
+flagged invalid, and so are, unless ``keep_behind``, those that put a point behind the
+camera.
 
 Relation to OpenCV's ``solveP3P(..., flags=SOLVEPNP_AP3P)`` (what SurfEmb calls): AP3P
 returns every root of its own quartic, including poses that put one or two of the points
@@ -14,15 +15,19 @@ behind the camera (signed depths; the third point is always in front). ``keep_be
 returns the same set of poses (tests/test_single_view.py checks it against OpenCV). Two
 differences remain, both numerical artefacts of OpenCV's solver: AP3P also returns the
 real parts of complex root pairs when they fall in [-1, 1] (poses that do not reproject
-the points; about 1 in 10,000 solutions on random triplets), and it may drop or duplicate
+the points; about 1 in 20,000 solutions on random triplets), and it may drop or duplicate
 near-double roots. With 4 points OpenCV only sorts the same roots by reprojection error.
+Where the two solvers' numerics part (measured on 2,000 single-view draws of sample scene
+000001, oracle model): for collinear image points (0.3 % of draws at integer low-res pixel
+positions) AP3P returns poses that do not reproject them while this solver returns exact
+solutions; for distant objects Grunert's quartic can be ill-conditioned and lose a root pair
+that AP3P finds (1 draw in 2,000). Roots are polished (Newton on the quartic, then on the
+three distance equations) and kept when the triangle's sides match to 1e-6 (relative).
 """
 
 from __future__ import annotations
 
 import torch
-
-from core.geometry import kabsch
 
 
 def p3p(
@@ -102,7 +107,8 @@ def p3p(
     valid = near_real & consistent & torch.isfinite(s).all(-1) & (s.abs() > 0).all(-1)
     if not keep_behind:
         valid = valid & (s > 0).all(-1)
-    T = kabsch(p[:, None].expand(B, 4, 3, 3), X)
+    T = _align_triangles(p[:, None].expand(B, 4, 3, 3), X)
+    valid = valid & torch.isfinite(T).all(-1).all(-1)
     return T, valid
 
 
@@ -147,3 +153,24 @@ def _refine_distances(
         ok = ok & (residual(t).abs().amax(-1) < f.abs().amax(-1))
         s = torch.where(ok[..., None], t, s)
     return s
+
+
+def _frame(P: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) orthonormal frame (columns) of triangles P (..., 3, 3): the first edge,
+    the in-plane normal to it, the plane normal. NaN for degenerate triangles."""
+    e1 = P[..., 1, :] - P[..., 0, :]
+    e1 = e1 / e1.norm(dim=-1, keepdim=True)
+    n = torch.linalg.cross(e1, P[..., 2, :] - P[..., 0, :])
+    n = n / n.norm(dim=-1, keepdim=True)
+    return torch.stack([e1, torch.linalg.cross(n, e1), n], dim=-1)
+
+
+def _align_triangles(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """``dst_T_src`` (..., 4, 4) mapping triangles src (..., 3, 3) onto congruent dst."""
+    R = _frame(dst) @ _frame(src).transpose(-1, -2)
+    t = dst.mean(-2) - (R @ src.mean(-2)[..., None])[..., 0]
+    T = torch.zeros(*src.shape[:-2], 4, 4, dtype=src.dtype, device=src.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T

@@ -35,7 +35,8 @@ Deviations, each a :class:`SingleViewConfig` field (defaults: the reference): ``
 (False: score the first ``n_scored`` solved draws unpruned, the reference's debug switch),
 ``root_choice="fourth_point"`` (the root that best reprojects the 4th correspondence,
 among roots with the three points in front, instead of a uniform choice). Not reproduced:
-the spurious poses OpenCV's AP3P returns for complex roots (see :mod:`core.p3p`).
+the spurious poses OpenCV's AP3P returns for complex roots and for collinear image points
+(see :mod:`core.p3p`, which also says where its Grunert solver and AP3P part numerically).
 """
 
 from __future__ import annotations
