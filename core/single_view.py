@@ -76,7 +76,7 @@ class SingleViewConfig:
             first three correspondences, as a fraction of the low-res side (0.1).
         depth_near, depth_far: pruning (b): the object origin's depth must lie in
             ``(f d_obj / (s depth_near), f d_obj / (s depth_far))`` (20 and 0.5: the
-            object's projected diameter between 1/20 and 2 crop sides).
+            object's projected diameter between half a crop side and 20 crop sides).
         prune: apply pruning (a)-(c) (True; the reference's ``do_prune``).
         root_choice: ``"random"``: one P3P root uniformly at random (the reference);
             ``"fourth_point"``: the root with the smallest reprojection error of the 4th
