@@ -187,7 +187,18 @@ def estimate_pose(
         out = model.infer(crops.views, obj_id)
         keys = model.keys(obj_id, torch.as_tensor(surface.points, device=dev))
     with timed(timings, "prepare", dev):
-        problem = prepare_problem(crops, out, keys, surface, info.diameter, cfg, gen, dev)
+        problem = prepare_problem(
+            crops,
+            out,
+            keys,
+            surface,
+            info.diameter,
+            cfg,
+            gen,
+            dev,
+            mesh=mesh,
+            keys_at=lambda pts: model.keys(obj_id, pts),
+        )
     syms = symmetry_transforms(info)
     gt = (
         GroundTruth.from_crops(crops, syms, np.asarray(mesh.vertices), dev)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+import trimesh
 
 from core.config import EstimatorConfig
 from core.crops import CropSet
@@ -34,6 +36,9 @@ class Problem:
         u2_base: (V, r*r) float32 ``log sigmoid(mask) - lse``, the c-independent part of
             log p(u2 | u1, c); -inf below the mask floor (never drawn as u2).
         diameter: object diameter, mm (for scale-aware steps).
+        mesh: the object's mesh (mm), for refinement's per-pixel surface points.
+        keys_at: the model's key function, points (n, 3) object frame mm -> keys (n, E)
+            float32 on the device (refinement's keys at those points).
     """
 
     obj_id: int
@@ -54,6 +59,8 @@ class Problem:
     lse: torch.Tensor
     u2_base: torch.Tensor
     diameter: float
+    mesh: trimesh.Trimesh | None = None
+    keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None
 
     @property
     def device(self) -> torch.device:
@@ -96,8 +103,13 @@ def prepare_problem(
     config: EstimatorConfig,
     generator: torch.Generator,
     device: torch.device | str = "cpu",
+    mesh: trimesh.Trimesh | None = None,
+    keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> Problem:
-    """Move model outputs and cameras to ``device`` and cache per-pixel terms."""
+    """Move model outputs and cameras to ``device`` and cache per-pixel terms.
+
+    ``mesh`` and ``keys_at`` (see :class:`Problem`) are needed by refinement only.
+    """
     dev = torch.device(device)
     V, r = out.mask_logits.shape[0], out.mask_logits.shape[-1]
     f64 = dict(dtype=torch.float64, device=dev)
@@ -133,4 +145,6 @@ def prepare_problem(
         lse=lse,
         u2_base=u2_base,
         diameter=diameter,
+        mesh=mesh,
+        keys_at=keys_at,
     )

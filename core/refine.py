@@ -1,29 +1,28 @@
-"""Stage 6: multi-view pose refinement (BFGS on axis-angle + translation, autograd gradients).
+"""Stage 6: multi-view pose refinement, as the reference (``pose_refine.py:refine_pose``) does it.
 
-Maximises, averaged over views, the correspondence score of the surface samples
-visible at the initial pose (queries and mask logits sampled bilinearly at
-their projections) plus, with more than one view, the part of the mask score
-inside the rendered mask:
+At the initial pose the object is rendered in every view at crop resolution (here: exact ray
+casting through the pixel centres, what the reference's OpenGL rasteriser samples); every
+pixel showing the object gives a surface point ``c_i`` (object frame, mm) and its key
+``k_i = key_model(c_i)``. Per view, once, a normaliser image
 
-    J = mean_v [ mean_i log p(c_i | u_i) / log N + mean_i log sigmoid(mask(u_i)) / log 2 ]
+    D_v(u) = logsumexp over 4,096 random keys of (q_u · k_j) + log(N / 4,096) - log sigmoid(m_u)
 
-With a single view the mask term is left out (SurfEmb's single-view refinement):
-alone, it rewards shrinking the projection into the mask's interior, i.e. moving
-the object away from the camera, which depth from one view cannot resist (measured:
-translation errors of 15-40 mm along the ray with the learned model, against 2-20 mm
-before refinement). Several views pin the depth, and there the term helps.
-Samples projecting outside the crop (or behind the camera) score
-:data:`OUTSIDE_LOG_P`; the mask logits are extended by their border values.
+(the mask term only when masks are used). The objective, maximised over the pose, is the mean
+over all points of all views (views weighted by their visible pixels), in nats,
 
-with ``log p(c_i | u) = q(u) · k_i - lse(u)``. The softmax denominator ``lse`` is
-the per-pixel image the problem already holds (estimated from 2,048 keys),
-sampled bilinearly like the queries. (The reference code re-estimated it from
-4,096 keys at every evaluation; sampling the cached image gives the same
-objective up to interpolation at a small fraction of the cost on a CPU.)
+    J(x) = mean_i [ q(u_i) · k_i - D(u_i) ]  ~  mean_i [ log p(c_i | u_i) + log p(u_i in M) ],
 
-The pose is ``world_T_obj(θ) = [exp(ω) R0 | t0 + τ d / 10]`` with ``θ = (ω, τ)``
-and the diameter ``d`` (so both halves of θ are about unit scale); every
-iterate is recorded.
+with ``u_i`` the projection of ``c_i`` at pose ``x`` and ``q``, ``D`` sampled bilinearly there
+(``grid_sample``, ``align_corners=False``, border padding). The parameters are the reference's:
+``x = (rotation vector of world_R_obj, world_t_obj in mm)``; scipy's BFGS minimises ``-J`` to
+convergence (its default limits), autograd gradients; every iterate is recorded.
+
+The reference omits the constant ``log(N / 4,096)`` (it moves neither the optimum nor the
+iterates; here ``J`` estimates a log-probability in nats). The objective is evaluated in
+float64 (the reference: float32, whose rounding noise often stops scipy's line search at the
+first step with sharp distributions). Options (named in :class:`core.config.EstimatorConfig`):
+an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
+behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
 """
 
 from __future__ import annotations
@@ -36,155 +35,199 @@ import torch
 import torch.nn.functional as Fnn
 from torch.nn.utils.rnn import pad_sequence
 
-from core.geometry import axis_angle_to_matrix, project, transform_points
+from core.crops import ray_cast_coords
+from core.errors import DataError
+from core.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project, transform_points
+from core.numerics import logsumexp
 from core.problem import Problem
-from core.splat import visible_sample_mask
 
 OUTSIDE_LOG_P = -2.0
-"""``log p(c | u) / log N`` of a sample projecting outside the crop or behind the camera: no
-evidence, scored as twice as unlikely as a uniform guess (zero padding would score it 0, the
-best possible value, and refinement would push the object out of view)."""
+"""With ``outside_penalty``: ``log p(c | u) / log N`` of a point projecting off the crop or
+behind the camera (twice as unlikely as a uniform guess); not the reference."""
 
 
-VISIBLE_DEPTH_TOL = 0.02
-"""Depth tolerance of the visibility test, as a fraction of the object's diameter."""
+def pixel_points(problem: Problem, world_T_obj: torch.Tensor) -> list[torch.Tensor]:
+    """The surface point seen through every pixel centre at a pose, per view.
 
+    Args:
+        world_T_obj: (4, 4) pose, mm.
 
-def visible_samples(
-    problem: Problem, world_T_obj: torch.Tensor, max_per_view: int, generator: torch.Generator
-) -> list[torch.Tensor]:
-    """Indices of surface samples visible at a pose, per view (at most ``max_per_view``).
-
-    Visibility is a depth test against a gap-free z-buffer at crop resolution
-    (:func:`core.splat.visible_sample_mask`, tolerance ``VISIBLE_DEPTH_TOL`` x diameter).
+    Returns:
+        V tensors (n_v, 3) float32, object frame, mm (n_v: the object's pixels in view v).
     """
-    cam_T_obj = (problem.cam_T_world @ world_T_obj).float()  # (V, 4, 4)
-    vis = visible_sample_mask(
-        problem.points,
-        problem.normals,
-        cam_T_obj,
-        problem.K,
-        problem.r,
-        problem.r,
-        depth_tol=VISIBLE_DEPTH_TOL * problem.diameter,
-    )  # (V, N)
+    if problem.mesh is None:
+        raise DataError("refinement needs the object's mesh: prepare_problem(..., mesh=...)")
+    T = world_T_obj.detach().cpu().double().numpy()
     out = []
-    for idx in (row.nonzero()[:, 0] for row in vis):
-        if len(idx) > max_per_view:
-            pick = torch.randperm(len(idx), generator=generator)[:max_per_view]
-            idx = idx[pick.to(idx.device)]
-        out.append(idx)
+    for v in range(problem.V):
+        cam_T_obj = problem.cam_T_world[v].cpu().numpy() @ T
+        K = problem.K[v].cpu().numpy()
+        mask, coords = ray_cast_coords(problem.mesh, cam_T_obj, K, problem.r, problem.r)
+        out.append(torch.as_tensor(coords[mask], device=problem.device))
     return out
 
 
 class RefineObjective:
-    """The refinement objective J(θ) of a problem around an initial pose (see module doc)."""
+    """The refinement objective ``J(x)`` of a problem around an initial pose (module doc).
+
+    All views are evaluated in one padded batch. The normaliser image ``D`` is a constant of
+    the objective; it is computed lazily, before each evaluation, at the pixels that the
+    bilinear lookups of that evaluation read (the reference computes the whole image once:
+    the same values wherever they are read, a fraction of the work).
+
+    Attributes:
+        pts: (V, n, 3) float64, the surface points rendered at the start pose (zero-padded);
+            ``keys``: (V, n, E) float32 their keys; ``real``: (V, n) bool, not padding.
+        img: (V, E + 1, r, r) per view: the queries and ``D`` (NaN until computed), in
+            ``dtype`` (float64 by default; the reference: float32).
+        x0: (6,) float64 start parameters (rotation vector, translation mm).
+    """
 
     def __init__(
         self,
         problem: Problem,
         world_T_obj0: torch.Tensor,
-        max_points_per_view: int,
         generator: torch.Generator,
-        mask_term: bool | None = None,
+        denominator_keys: int = 4096,
+        mask_term: bool = True,
+        outside_penalty: bool = False,
+        dtype: torch.dtype = torch.float64,
     ):
-        """``mask_term``: include the mask score (default: with more than one view)."""
-        self.p = problem
-        self.mask_term = problem.V > 1 if mask_term is None else mask_term
-        self.T0 = world_T_obj0.to(torch.float64)
-        self.visible = visible_samples(problem, self.T0, max_points_per_view, generator)
-        V, r, E = problem.V, problem.r, problem.E
-        # one image per view with channels: E queries, the lse, the mask logit
+        """``dtype``: of the sampled images and the objective (see ``refine_float64``)."""
+        if problem.keys_at is None:
+            raise DataError("refinement needs the key model: prepare_problem(..., keys_at=...)")
+        p = self.p = problem
+        self.outside_penalty = outside_penalty
+        self.mask_term = mask_term
+        T0 = world_T_obj0.to(torch.float64)
+        self.x0 = torch.cat([matrix_to_axis_angle(T0[:3, :3]), T0[:3, 3]]).cpu().numpy()
+        pts = pixel_points(problem, T0)
+        lengths = torch.tensor([len(c) for c in pts], device=p.device)
+        self.n_points = int(lengths.sum())
+        self.pts = pad_sequence(pts, batch_first=True).double()  # (V, n, 3)
+        self.real = torch.arange(self.pts.shape[1], device=p.device) < lengths[:, None]
+        with torch.no_grad():
+            keys = p.keys_at(self.pts.reshape(-1, 3).float()) if self.n_points else None
+        self.keys = (
+            keys.reshape(p.V, -1, p.E) if keys is not None else p.keys.new_zeros(p.V, 0, p.E)
+        ).to(dtype)
+        n = min(denominator_keys, p.N)
+        # one random key subset per view, as the reference; log(N / n) makes D an estimate
+        # of the full normaliser
+        self.sub_keys = [
+            p.keys[torch.randperm(p.N, generator=generator)[:n].to(p.device)] for _ in range(p.V)
+        ]
+        self.offset = math.log(p.N / n)
+        V, r, E = p.V, p.r, p.E
+        denom = torch.full((V, r, r, 1), math.nan, device=p.device)
         self.img = (
-            torch.cat(
-                [
-                    problem.queries.reshape(V, r, r, E),
-                    problem.lse.reshape(V, r, r, 1),
-                    problem.mask_logits.reshape(V, r, r, 1),
-                ],
-                dim=-1,
-            )
+            torch.cat([p.queries.reshape(V, r, r, E), denom], -1)
             .permute(0, 3, 1, 2)
+            .to(dtype)
             .contiguous()
         )
-        self.t_scale = problem.diameter / 10.0
-        self.set_samples(self.visible)
 
-    def set_samples(self, visible: list[torch.Tensor]) -> None:
-        """Use these surface samples (indices, one tensor per view; any lengths).
+    def _fill_denominators(self, grid: torch.Tensor) -> None:
+        """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
 
-        They are padded to one (V, n) batch; views without samples are left out of the mean.
+        The pixel position is recomputed from the grid as ``grid_sample`` does, and a margin
+        of one pixel on each side covers rounding.
         """
-        self.visible = visible
-        lengths = torch.tensor([len(i) for i in visible], device=self.p.device)  # (V,)
-        idx = pad_sequence(visible, batch_first=True)  # (V, n), zero-padded
-        self.real = torch.arange(idx.shape[1], device=idx.device) < lengths[:, None]  # (V, n)
-        self.used = lengths > 0  # (V,)
-        self.count = lengths.clamp_min(1)
-        self.pts = self.p.points[idx].double()  # (V, n, 3) object frame, mm
-        self.keys = self.p.keys[idx]  # (V, n, E)
+        p, r = self.p, self.p.r
+        u = ((grid.detach()[:, 0] + 1) * r - 1) / 2  # (V, n, 2)
+        u = torch.nan_to_num(u, nan=0.0, posinf=r, neginf=-r).clamp(0, r - 1).floor().long()
+        hit = torch.zeros(p.V, r * r, device=u.device)
+        hit.scatter_(1, u[..., 1] * r + u[..., 0], 1.0)  # padding points too: a NaN read
+        # anywhere poisons the gradient; need[p] = any hit in p - 2 ... p + 1 (floor - 1 ... + 2)
+        need = Fnn.max_pool2d(Fnn.pad(hit.reshape(p.V, 1, r, r), (2, 1, 2, 1)), 4, stride=1)
+        D = self.img[:, p.E]  # (V, r, r), a view into img
+        todo = (need.reshape(p.V, r, r) > 0) & torch.isnan(D)
+        if not bool(todo.any()):
+            return
+        for v in range(p.V):
+            flat = todo[v].reshape(-1).nonzero()[:, 0]
+            if len(flat) == 0:
+                continue
+            q = p.queries[v, flat]  # (m, E)
+            d = logsumexp(q @ self.sub_keys[v].T, dim=-1) + self.offset
+            if self.mask_term:
+                d = d - p.log_mask[v, flat]
+            D[v].view(-1)[flat] = d.to(D.dtype)
 
-    def pose(self, theta: torch.Tensor) -> torch.Tensor:
-        """world_T_obj (4, 4) float64 for parameters θ (6,)."""
-        T = torch.eye(4, dtype=torch.float64, device=theta.device)
-        T = T.clone()
-        R = axis_angle_to_matrix(theta[:3]) @ self.T0[:3, :3]
-        t = self.T0[:3, 3] + theta[3:] * self.t_scale
-        return torch.cat([torch.cat([R, t[:, None]], 1), T[3:]], 0)
+    def pose(self, x: torch.Tensor) -> torch.Tensor:
+        """world_T_obj (4, 4) float64 for parameters ``x`` (6,): rotation vector, t in mm."""
+        R = axis_angle_to_matrix(x[:3])
+        bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=x.dtype, device=x.device)
+        return torch.cat([torch.cat([R, x[3:, None]], 1), bottom], 0)
 
-    def value(self, theta: torch.Tensor) -> torch.Tensor:
-        """J(θ), a differentiable scalar (higher is better); all views in one batch."""
+    def value(self, x: torch.Tensor) -> torch.Tensor:
+        """J(x), a differentiable float64 scalar in nats (higher is better)."""
         p = self.p
-        if not bool(self.used.any()):
-            return torch.zeros((), dtype=torch.float64, device=theta.device)
-        x_cam = transform_points(p.cam_T_world @ self.pose(theta), self.pts)  # (V, n, 3)
+        if self.n_points == 0:
+            return torch.zeros((), dtype=torch.float64, device=x.device)
+        x_cam = transform_points(p.cam_T_world @ self.pose(x), self.pts)  # (V, n, 3)
         uv = project(p.K, x_cam)  # (V, n, 2)
-        grid = (uv / (p.r - 1) * 2 - 1).float()[:, None]  # (V, 1, n, 2)
-        s = Fnn.grid_sample(self.img, grid, align_corners=True, padding_mode="border")[:, :, 0]
-        q, lse, lg = s[:, : p.E], s[:, p.E], s[:, p.E + 1]  # (V, E, n), (V, n), (V, n)
-        log_p = (q.transpose(1, 2) * self.keys).sum(-1) - lse  # (V, n)
-        seen = (x_cam[..., 2] > 0) & (uv >= 0).all(-1) & (uv <= p.r - 1).all(-1)
-        log_p = torch.where(seen, log_p, log_p.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
-        term = torch.where(self.real, log_p, 0.0).sum(-1) / self.count / math.log(p.N)
-        if self.mask_term:
-            mask = torch.where(self.real, Fnn.logsigmoid(lg), 0.0).sum(-1) / self.count
-            term = term + mask / math.log(2)
-        return term[self.used].mean().double()
+        grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(self.img.dtype)[:, None]  # (V, 1, n, 2)
+        self._fill_denominators(grid.float())
+        s = Fnn.grid_sample(self.img, grid, align_corners=False, padding_mode="border")[:, :, 0]
+        term = (s[:, : p.E].transpose(1, 2) * self.keys).sum(-1) - s[:, p.E]  # (V, n)
+        if self.outside_penalty:
+            seen = (x_cam[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv <= p.r - 0.5).all(-1)
+            term = torch.where(seen, term, term.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))
+        return torch.where(self.real, term, 0.0).double().sum() / self.n_points
 
 
 def refine_pose(
     problem: Problem,
     world_T_obj0: torch.Tensor,
-    max_iter: int = 40,
-    max_points_per_view: int = 1000,
+    max_iter: int = 0,
     generator: torch.Generator | None = None,
+    denominator_keys: int = 4096,
+    mask_term: bool = True,
+    outside_penalty: bool = False,
+    float64: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Refine one pose; returns the iterates' poses (I, 4, 4) and objectives (I,), start first."""
+    """Refine one pose with BFGS on the objective of the module doc.
+
+    Args:
+        world_T_obj0: (4, 4) start pose (mm).
+        max_iter: BFGS iteration limit; 0 = scipy's default (to convergence, the reference).
+        generator: for the normalisers' key subsets (default: seed 0).
+        denominator_keys, mask_term, outside_penalty: see :class:`RefineObjective`.
+        float64: evaluate the objective in float64. The reference evaluates it in float32,
+            whose rounding noise often ends scipy's line search at the first step ("precision
+            loss") with sharp distributions.
+
+    Returns:
+        The iterates' poses ``world_T_obj`` (I, 4, 4) and objectives ``J`` (I,) in nats,
+        start first, the last being the refined pose.
+    """
     gen = generator or torch.Generator().manual_seed(0)
-    obj = RefineObjective(problem, world_T_obj0, max_points_per_view, gen)
+    dtype = torch.float64 if float64 else torch.float32
+    obj = RefineObjective(
+        problem, world_T_obj0, gen, denominator_keys, mask_term, outside_penalty, dtype
+    )
     dev = problem.device
 
     def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-        theta = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
-        J = obj.value(theta)
-        (grad,) = torch.autograd.grad(J, theta)
+        xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
+        J = obj.value(xt)
+        (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
+        grad = torch.zeros_like(xt) if grad is None else grad
         return -J.item(), -grad.cpu().numpy()
 
-    x0 = np.zeros(6)
-    thetas, values = [x0], [-fun(x0)[0]]
+    xs, values = [obj.x0.copy()], [-fun(obj.x0)[0]]
 
     def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
-        thetas.append(np.array(intermediate_result.x))
+        xs.append(np.array(intermediate_result.x))
         values.append(-float(intermediate_result.fun))
 
+    options = {"maxiter": max_iter} if max_iter > 0 else {}
     scipy.optimize.minimize(
-        fun, x0, jac=True, method="BFGS", callback=callback, options={"maxiter": max_iter}
+        fun, obj.x0, jac=True, method="BFGS", callback=callback, options=options
     )
     with torch.no_grad():
         poses = np.stack(
-            [
-                obj.pose(torch.tensor(t, dtype=torch.float64, device=dev)).cpu().numpy()
-                for t in thetas
-            ]
+            [obj.pose(torch.tensor(x, dtype=torch.float64, device=dev)).cpu().numpy() for x in xs]
         )
     return poses, np.asarray(values)

@@ -1,14 +1,29 @@
-"""Stage 5: SurfEmb's pose score averaged over views, with a point-splat z-buffer.
+"""Stage 5: SurfEmb's pose score averaged over views, computed as the reference computes it.
 
-Per view, at 1/``d`` of the crop resolution (d = 3): queries are average-pooled,
-mask log-probabilities max-pooled; each hypothesis is rendered by splatting the
-surface samples. With ``M̂`` the rendered mask and ``c_u`` the visible sample at
-pixel ``u``:
+The reference is ``score_poses`` of the authors' ``pose_est.py`` (EpiSurfEmb and SurfEmb),
+called once per view and averaged (``scripts/infer_multiview.py``). Per view, at 1/``d`` of
+the crop resolution (d = 3, floor: a 224 px crop gives s = 74):
 
-- mask score ``s_M = mean over all pixels of log p(M̂_u | I)``;
-- correspondence score ``s_C = mean over u in M̂ of log p(c_u | u, I)``, the
-  image of these log-probabilities max-pooled over 3x3 pixels first;
-- view score ``s = s_M / log 2 + s_C / log N``, averaged over views.
+- mask maps: ``log sigmoid(±logit)`` max-pooled by d (stride d), then each map max-pooled
+  again over 3x3 pixels (stride 1, padding 1);
+- queries average-pooled by d; ``log p(c | u) = q_u · k_c - logsumexp_j(q_u · k_j)`` over
+  **all** N surface samples;
+- correspondence map: for every sample c, ``log p(c | u')`` max-pooled over the 3x3 pixels
+  u' around u, i.e. ``P(u, c) = max_{u' in 3x3(u)} log p(c | u')``;
+- rendering: every surface sample is projected and rounded to a pixel; per pixel the
+  nearest sample (smallest camera z) is visible; samples off the image are ignored;
+- with ``M̂`` the rendered pixels and ``c_u`` the visible sample at pixel ``u``:
+  ``s_M = mean over all s*s pixels of (log_m[u] if u in M̂ else log_not_m[u])``,
+  ``s_C = mean over u in M̂ of P(u, c_u)`` (``-inf`` when nothing renders),
+  view score ``s_M / log 2 + s_C / log N``; the estimate's score is the mean over views.
+
+How it is computed here without the reference's (s*s, N) tables (5,476 x 70,000 floats per
+view): the normaliser ``logsumexp_j`` is computed exactly, over all keys, only at the pixels
+that some hypothesis renders or neighbours (the only ones ``P`` ever reads), and ``P(u, c_u)``
+is evaluated at each rendered pixel from the 9 neighbouring queries. Same numbers, a fraction
+of the work. Options (see :class:`core.config.EstimatorConfig`): ``score_lse_keys`` > 0
+estimates the normaliser from a random subset of keys, ``score_cull_backfaces`` drops
+back-facing samples before rendering (both faster, neither the reference's).
 """
 
 from __future__ import annotations
@@ -20,7 +35,8 @@ import torch
 import torch.nn.functional as Fnn
 
 from core.geometry import scale_intrinsics
-from core.problem import Problem, logsumexp_subset
+from core.numerics import logsumexp
+from core.problem import Problem
 from core.splat import splat_visible
 
 
@@ -30,9 +46,14 @@ class ScoreMaps:
 
     Attributes:
         K: (V, 3, 3) float32 intrinsics at low resolution; ``s``: low-res side.
-        log_m, log_not_m: (V, s*s) max-pooled log sigmoid(±mask logit).
-        q: (V, s*s, E) average-pooled queries; ``lse``: (V, s*s) their log-softmax
-            denominators.
+        log_m, log_not_m: (V, s*s) pooled log sigmoid(±mask logit) (d x d, then 3x3).
+        q: (V, s*s, E) average-pooled queries.
+        lse: (V, s*s) float32 ``logsumexp_j(q_u · k_j)``; NaN where not computed yet (filled
+            on demand by :func:`fill_lse`, for the pixels that scoring reads).
+        nbr: (s*s, 9) int64 the 3x3 neighbourhood of each pixel (row-major, itself at 4),
+            ``s*s`` (a padding row) where a neighbour is off the image.
+        key_idx: indices of the keys the normaliser is estimated from, or None (all keys).
+        cull_backfaces: render without back-facing samples (not the reference).
     """
 
     K: torch.Tensor
@@ -41,90 +62,173 @@ class ScoreMaps:
     log_not_m: torch.Tensor
     q: torch.Tensor
     lse: torch.Tensor
+    nbr: torch.Tensor
+    key_idx: torch.Tensor | None = None
+    cull_backfaces: bool = False
+
+
+def neighbours3x3(s: int, device: torch.device | str = "cpu") -> torch.Tensor:
+    """(s*s, 9) flat indices of the 3x3 neighbourhood of each pixel of an s x s image.
+
+    Off-image neighbours get ``s*s`` (one past the last pixel: a padding row).
+    """
+    y, x = torch.meshgrid(torch.arange(s), torch.arange(s), indexing="ij")
+    d = torch.tensor([-1, 0, 1])
+    ny = y.reshape(-1, 1, 1) + d.reshape(1, 3, 1)  # (s*s, 3, 1)
+    nx = x.reshape(-1, 1, 1) + d.reshape(1, 1, 3)  # (s*s, 1, 3)
+    inside = (ny >= 0) & (ny < s) & (nx >= 0) & (nx < s)
+    flat = torch.where(inside, ny * s + nx, s * s)
+    return flat.reshape(s * s, 9).to(device)
 
 
 def score_maps(
-    problem: Problem, downsample: int, lse_keys: int, mask_floor: float, generator
+    problem: Problem,
+    downsample: int,
+    lse_keys: int = 0,
+    generator: torch.Generator | None = None,
+    cull_backfaces: bool = False,
 ) -> ScoreMaps:
-    """Pool the model outputs to 1/``downsample`` resolution and cache per-pixel terms.
+    """Pool the model outputs to 1/``downsample`` resolution (floor), as the reference does.
 
-    The softmax denominator is estimated (from ``lse_keys`` keys) where the pooled mask
-    probability is at least ``mask_floor``; elsewhere it is ``log N``, a zero query's value.
+    Args:
+        downsample: d (3).
+        lse_keys: 0 = the normaliser over all keys (reference); otherwise estimated from this
+            many random keys (drawn here, once, from ``generator``).
+        cull_backfaces: see :class:`ScoreMaps`.
     """
     V, r, E, d = problem.V, problem.r, problem.E, downsample
     logits = problem.mask_logits[:, None]  # (V, 1, r, r)
-    pool = dict(kernel_size=d, stride=d, ceil_mode=True)
-    log_m = Fnn.max_pool2d(Fnn.logsigmoid(logits), **pool)[:, 0]
-    log_not_m = Fnn.max_pool2d(Fnn.logsigmoid(-logits), **pool)[:, 0]
-    s = log_m.shape[-1]
+    pooled = [
+        Fnn.max_pool2d(Fnn.max_pool2d(Fnn.logsigmoid(lg), d), 3, stride=1, padding=1)[:, 0]
+        for lg in (logits, -logits)
+    ]
+    s = pooled[0].shape[-1]
     q = problem.queries.reshape(V, r, r, E).permute(0, 3, 1, 2)
-    q_low = Fnn.avg_pool2d(q, **pool).permute(0, 2, 3, 1).reshape(V, s * s, E).contiguous()
-    use = log_m.reshape(V, -1) >= math.log(mask_floor)
-    lse = torch.full((V, s * s), math.log(problem.N), device=problem.device)
-    lse[use] = logsumexp_subset(q_low[use], problem.keys, lse_keys, generator)
+    q_low = Fnn.avg_pool2d(q, d).permute(0, 2, 3, 1).reshape(V, s * s, E).contiguous()
+    key_idx = None
+    if lse_keys and lse_keys < problem.N:
+        key_idx = torch.randperm(problem.N, generator=generator)[:lse_keys].to(problem.device)
     return ScoreMaps(
         K=scale_intrinsics(problem.K, 1.0 / d).float(),
         s=s,
-        log_m=log_m.reshape(V, -1),
-        log_not_m=log_not_m.reshape(V, -1),
+        log_m=pooled[0].reshape(V, -1),
+        log_not_m=pooled[1].reshape(V, -1),
         q=q_low,
-        lse=lse,
+        lse=torch.full((V, s * s), math.nan, device=problem.device),
+        nbr=neighbours3x3(s, problem.device),
+        key_idx=key_idx,
+        cull_backfaces=cull_backfaces,
     )
 
 
-def max_pool3x3(img: torch.Tensor) -> torch.Tensor:
-    """3x3 max filter (stride 1, same size) of images (B, H, W), separable; -inf pads."""
-    out = img.clone()
-    out[:, :, 1:] = torch.maximum(out[:, :, 1:], img[:, :, :-1])
-    out[:, :, :-1] = torch.maximum(out[:, :, :-1], img[:, :, 1:])
-    rows = out.clone()
-    out[:, 1:] = torch.maximum(out[:, 1:], rows[:, :-1])
-    out[:, :-1] = torch.maximum(out[:, :-1], rows[:, 1:])
+def fill_lse(problem: Problem, maps: ScoreMaps, view: int, pixels: torch.Tensor) -> None:
+    """Compute ``maps.lse[view]`` at ``pixels`` (flat indices) where it is still NaN."""
+    todo = pixels[torch.isnan(maps.lse[view, pixels])]
+    if len(todo) == 0:
+        return
+    keys, offset = problem.keys, 0.0
+    if maps.key_idx is not None:
+        keys, offset = keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
+    q = maps.q[view, todo]
+    rows = max(1, (1 << 22) // keys.shape[0])  # ~16 MB blocks: bounded memory
+    lse = torch.cat([logsumexp(c @ keys.T, dim=-1) for c in q.split(rows)])
+    maps.lse[view, todo] = lse + offset
+
+
+def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:
+    """3x3 dilation of a flat (s*s,) bool image."""
+    img = m.reshape(1, 1, s, s).float()
+    return (Fnn.max_pool2d(img, 3, stride=1, padding=1) > 0).reshape(-1)
+
+
+def render_low(
+    problem: Problem, maps: ScoreMaps, view: int, cam_T_obj: torch.Tensor
+) -> torch.Tensor:
+    """(b, s*s) int32 index of the visible surface sample per low-res pixel, -1 where none.
+
+    ``cam_T_obj``: (b, 4, 4) float32 poses in camera ``view``.
+    """
+    rend = splat_visible(
+        problem.points,
+        problem.normals if maps.cull_backfaces else None,
+        cam_T_obj,
+        maps.K[view],
+        maps.s,
+        maps.s,
+    )
+    return rend.index.reshape(cam_T_obj.shape[0], -1).to(torch.int32)
+
+
+def corr_log_p(
+    problem: Problem, maps: ScoreMaps, view: int, pix: torch.Tensor, c_idx: torch.Tensor
+) -> torch.Tensor:
+    """``P(u, c) = max over the 3x3 pixels u' around u of log p(c | u')`` (the reference's
+    max-pooled correspondence map read at (u, c)).
+
+    Args:
+        pix: (n,) flat low-res pixel indices u; c_idx: (n,) surface-sample indices c.
+            ``maps.lse`` must be filled at every neighbour of ``pix`` (see :func:`fill_lse`).
+
+    Returns:
+        (n,) float32.
+    """
+    E = maps.q.shape[-1]
+    q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
+    lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])  # off-image: -inf
+    q9 = q_pad[maps.nbr].reshape(-1, 9 * E)  # (s*s, 9 E): each pixel's neighbourhood, one row
+    lse9 = lse_pad[maps.nbr]  # (s*s, 9)
+    out = torch.empty(len(pix), device=pix.device)
+    for a in range(0, len(pix), 1 << 16):  # blocks of 64 K pixels stay in cache
+        p_, c_ = pix[a : a + (1 << 16)], c_idx[a : a + (1 << 16)]
+        qn = torch.index_select(q9, 0, p_).reshape(-1, 9, E)  # (b, 9, E)
+        k = torch.index_select(problem.keys, 0, c_)  # (b, E)
+        lp = torch.bmm(qn, k[:, :, None])[..., 0] - torch.index_select(lse9, 0, p_)  # (b, 9)
+        out[a : a + len(p_)] = lp.amax(dim=-1)
     return out
 
 
 def score_poses(
     problem: Problem, maps: ScoreMaps, world_T_obj: torch.Tensor, chunk: int = 100
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mask and correspondence scores of pose hypotheses in every view.
-
-    The correspondence log-probability image of a hypothesis (``log p(c_u | u)`` at each
-    rendered pixel) is max-pooled over 3x3 pixels before averaging over the rendered mask,
-    which makes the score robust to sub-pixel misalignment at 1/3 resolution.
+    """Mask and correspondence scores (``s_M``, ``s_C`` of the module doc) of hypotheses.
 
     Args:
-        world_T_obj: (H, 4, 4) hypotheses.
+        world_T_obj: (H, 4, 4) hypotheses (mm).
+        chunk: hypotheses rendered at once (bounds memory; results do not depend on it).
 
     Returns:
-        mask_score (H, V) and corr_score (H, V) (``s_M``, ``s_C`` above).
+        mask_score (H, V) and corr_score (H, V) in nats per pixel; ``corr_score`` is -inf in
+        a view where the hypothesis renders no pixel.
     """
-    H, V, s = world_T_obj.shape[0], problem.V, maps.s
+    H, V = world_T_obj.shape[0], problem.V
     dev = problem.device
     mask_score = torch.empty(H, V, device=dev)
     corr_score = torch.empty(H, V, device=dev)
-    floor = -math.log(problem.N)  # a view where nothing renders scores like a uniform guess
     for v in range(V):
         cam_T_obj = (problem.cam_T_world[v] @ world_T_obj).float()
+        idx = torch.cat(
+            [render_low(problem, maps, v, T) for T in cam_T_obj.split(chunk)]
+        )  # (H, s*s)
+        rendered = idx >= 0
+        need = _dilate3x3(rendered.any(0), maps.s).nonzero()[:, 0]
+        fill_lse(problem, maps, v, need)
+        mask_score[:, v] = torch.where(rendered, maps.log_m[v], maps.log_not_m[v]).mean(-1)
         for start in range(0, H, chunk):
             sl = slice(start, start + chunk)
-            rend = splat_visible(problem.points, problem.normals, cam_T_obj[sl], maps.K[v], s, s)
-            idx = rend.index.reshape(rend.index.shape[0], -1)  # (b, s*s)
-            m = idx >= 0
-            mask_score[sl, v] = torch.where(m, maps.log_m[v], maps.log_not_m[v]).mean(-1)
+            m = rendered[sl]
             b_i, p_i = m.nonzero(as_tuple=True)
-            k = torch.index_select(problem.keys, 0, idx[b_i, p_i])  # (n, E)
-            lp = (k * torch.index_select(maps.q[v], 0, p_i)).sum(-1)
-            lp = lp - torch.index_select(maps.lse[v], 0, p_i)
-            img = torch.full(m.shape, -math.inf, device=dev)
-            img[b_i, p_i] = lp
-            img = max_pool3x3(img.reshape(-1, s, s)).reshape(m.shape)
-            total = torch.where(m, img, 0.0).sum(-1)
+            lp = corr_log_p(problem, maps, v, p_i, idx[sl][b_i, p_i].long())
+            total = torch.zeros(m.shape[0], device=dev).index_add_(0, b_i, lp)
             count = m.sum(-1)
-            corr_score[sl, v] = torch.where(count > 0, total / count.clamp_min(1), floor)
+            corr_score[sl, v] = torch.where(
+                count > 0, total / count.clamp_min(1), torch.tensor(-math.inf, device=dev)
+            )
     return mask_score, corr_score
 
 
-def combine_scores(problem: Problem, mask_score: torch.Tensor, corr_score: torch.Tensor):
-    """Per-view totals (H, V) and their mean over views (H,)."""
+def combine_scores(
+    problem: Problem, mask_score: torch.Tensor, corr_score: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-view totals ``s_M / log 2 + s_C / log N`` (H, V) and their mean over views (H,)."""
     per_view = mask_score / math.log(2) + corr_score / math.log(problem.N)
     return per_view, per_view.mean(dim=-1)

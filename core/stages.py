@@ -46,7 +46,9 @@ class GroundTruth:
     eval_points: torch.Tensor
 
     @staticmethod
-    def from_crops(crops: CropSet, syms: np.ndarray, vertices: np.ndarray, device) -> GroundTruth:
+    def from_crops(
+        crops: CropSet, syms: np.ndarray, vertices: np.ndarray, device
+    ) -> GroundTruth | None:
         v0 = crops.views[0]
         if crops.world_T_obj is None or v0.obj_coords is None:
             return None
@@ -98,7 +100,9 @@ def score_stage(
     """
     say("score hypotheses")
     with timed(timings, "score", problem.device):
-        maps = score_maps(problem, cfg.score_downsample, cfg.score_lse_keys, cfg.mask_floor, gen)
+        maps = score_maps(
+            problem, cfg.score_downsample, cfg.score_lse_keys, gen, cfg.score_cull_backfaces
+        )
         ms, cs = score_poses(problem, maps, poses, cfg.score_chunk)
         per_view, total = combine_scores(problem, ms, cs)
         if sort:
@@ -133,22 +137,28 @@ def refine_stage(
 ) -> torch.Tensor:
     """Stage 6: refine a pose (4, 4) if the config asks for it; returns the estimate.
 
-    The refined pose is kept only if its stage-5 score (``maps``, from
-    :func:`score_stage`) is not below the start's. The refinement objective sees the
-    mask only inside the rendered silhouette (and, in one view, not at all), so it can
-    drift along the viewing ray, most of all in a single view; the score's mask term
-    covers every pixel and catches that.
+    As the reference, the refined pose is the estimate. With ``cfg.refine_keep_if_better``
+    (not the reference) it is kept only if its stage-5 score (``maps``, from
+    :func:`score_stage`) is not below the start's. The stage-5 scores of the start and the
+    end are recorded either way.
     """
     if not cfg.refine:
         return world_T_obj
     say("refine")
     with timed(timings, "refine", problem.device):
         traj, obj = refine_pose(
-            problem, world_T_obj, cfg.refine_max_iter, cfg.refine_points, generator=gen
+            problem,
+            world_T_obj,
+            cfg.refine_max_iter,
+            generator=gen,
+            denominator_keys=cfg.refine_denominator_keys,
+            mask_term=cfg.refine_mask_term,
+            outside_penalty=cfg.refine_outside_penalty,
+            float64=cfg.refine_float64,
         )
         ends = torch.tensor(traj[[0, -1]], dtype=torch.float64, device=problem.device)
         _, (s0, s1) = combine_scores(problem, *score_poses(problem, maps, ends))
-        accepted = bool(s1 >= s0)
+        accepted = bool(s1 >= s0) if cfg.refine_keep_if_better else True
     if trace.active:
         err = gt.pose_err(torch.tensor(traj, device=problem.device)) if gt is not None else None
         trace.emit(

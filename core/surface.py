@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-DEFAULT_N_SURFACE = 20_000
+DEFAULT_N_SURFACE = 70_000
 
 _log = logging.getLogger(__name__)
 _unwritable_noticed: set[Path] = set()

@@ -174,11 +174,13 @@ class Refinement:
     """Stage 6: the refinement trajectory, start first.
 
     Attributes:
-        poses: (I, 4, 4) world_T_obj per iterate; ``objective``: (I,) (higher is better).
+        poses: (I, 4, 4) world_T_obj per iterate; ``objective``: (I,) the refinement
+            objective J (:mod:`core.refine`): mean over the points rendered at the start pose,
+            all views, of log p(c | u) + log p(u in mask), in nats (higher is better).
         pose_err: (I,) error against GT, mm (or None).
         score_start, score_end: the stage-5 pose score of the first and last iterate.
-        accepted: whether the last iterate became the estimate (its score is not below the
-            start's); otherwise the estimate stays at the start pose.
+        accepted: whether the last iterate became the estimate (always, as the reference,
+            unless ``refine_keep_if_better`` asked to keep it only if its score does not drop).
     """
 
     poses: np.ndarray

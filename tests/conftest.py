@@ -12,6 +12,16 @@ from core.bop import BopDataset  # noqa: E402
 from episurf_viz.paths import sample_scenes_path  # noqa: E402
 
 
+def _fast_test_config():
+    from core.config import fast_config
+
+    return fast_config(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
+
+
+#: Reduced sample counts and the speed preset, for tests of mechanics (not of fidelity).
+FAST_TEST_CONFIG = _fast_test_config()
+
+
 @pytest.fixture(scope="session")
 def sample_dataset() -> BopDataset:
     return BopDataset(sample_scenes_path())
@@ -31,20 +41,20 @@ def scene_run_fast():
     (probe peaks at the true surface point, the estimate on the GT), which only a
     perfect model guarantees. ``scene_run_learned`` is the same run with the default
     (committed learned) model."""
-    from core.config import EstimatorConfig
     from episurf_viz.scene_run import run_scene
 
-    cfg = EstimatorConfig(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
     return run_scene(
-        1, model="oracle", config=cfg, draws=4, command="episurf-viz scene 000001 --model oracle"
+        1,
+        model="oracle",
+        config=FAST_TEST_CONFIG,
+        draws=4,
+        command="episurf-viz scene 000001 --model oracle",
     )
 
 
 @pytest.fixture(scope="session")
 def scene_run_learned():
     """``scene_run_fast`` with the default model (the committed learned one)."""
-    from core.config import EstimatorConfig
     from episurf_viz.scene_run import run_scene
 
-    cfg = EstimatorConfig(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
-    return run_scene(1, config=cfg, draws=4, command="episurf-viz scene 000001")
+    return run_scene(1, config=FAST_TEST_CONFIG, draws=4, command="episurf-viz scene 000001")
