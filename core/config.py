@@ -118,4 +118,12 @@ def fast_config(**overrides) -> EstimatorConfig:
     return EstimatorConfig(**{**FAST_OVERRIDES, **overrides})
 
 
+#: ``--preset`` choices: ``paper`` (the reference's computation) and ``fast``.
 PRESETS = {"paper": EstimatorConfig, "fast": fast_config}
+
+
+def preset_config(name: str, **overrides) -> EstimatorConfig:
+    """The config of a preset (``paper`` or ``fast``) with ``overrides`` (e.g. ``seed``)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return PRESETS[name](**overrides)

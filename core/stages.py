@@ -119,6 +119,8 @@ def score_stage(
                 per_view_total=to_np(per_view),
                 best=best,
                 pose_err=gt.pose_err(poses) if gt is not None else None,
+                per_view_mask=to_np(ms),
+                per_view_corr=to_np(cs),
             )
         )
     return poses, total, best, maps

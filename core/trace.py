@@ -158,6 +158,9 @@ class Hypotheses:
         poses: (H, 4, 4) world_T_obj; ``mask_score``, ``corr_score``, ``total``: (H,)
             averaged over views; ``per_view_total``: (H, V); ``best``: index of the winner.
         pose_err: (H,) symmetric max surface error against GT, mm (or None).
+        per_view_mask, per_view_corr: (H, V) the reference's per-view terms ``s_M`` and
+            ``s_C`` in nats per pixel (:data:`SCORE_DEFINITION`; ``s_C`` is -inf in a view
+            where the hypothesis renders nothing), or None in older traces.
     """
 
     poses: np.ndarray
@@ -167,6 +170,24 @@ class Hypotheses:
     per_view_total: np.ndarray
     best: int
     pose_err: np.ndarray | None = None
+    per_view_mask: np.ndarray | None = None
+    per_view_corr: np.ndarray | None = None
+
+
+SCORE_DEFINITION = """\
+Pose score (stage 5, SurfEmb's, as the reference computes it), per view at 1/3 resolution:
+- s_M = mean over all pixels u of log p(M(u) | I): log sigmoid(+logit) where the hypothesis
+  renders, log sigmoid(-logit) elsewhere (max over each 3x3 block of crop pixels, then
+  over 3x3 neighbours);
+- s_C = mean over rendered pixels u of max over the 3x3 pixels u' around u of
+  log p(c_u | u'), c_u the visible surface sample, log p from a softmax over all samples;
+- view score s_M / log 2 + s_C / log N; the total is the mean over views."""
+
+REFINE_DEFINITION = """\
+Refinement objective (stage 6, as the reference's refine_pose): the mean, over the surface
+points seen through every pixel at the start pose in all views, of
+q(u) . k_c - logsumexp_4096(q(u) . k) + log sigmoid(mask(u)) ~ log p(c | u) + log p(u in M),
+in nats, u the point's projection (bilinear lookups); BFGS maximises it."""
 
 
 @dataclass

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from core.bop import BopDataset
-from core.config import EstimatorConfig
+from core.config import EstimatorConfig, preset_config
 from core.crops import CropSet, gt_crop_set
 from core.errors import DataError
 from core.estimate import estimate_pose
@@ -78,19 +78,20 @@ def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, 
 
 def run_bench(
     dataset: Path | None = None,
+    preset: str = "paper",
     repeats: int = 3,
     device: str = "cpu",
     scaling: bool = True,
     viewer: bool = True,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Benchmark the estimator; returns the JSON-able report."""
+    """Benchmark the estimator at a preset's parameters; returns the JSON-able report."""
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise DataError(f"repeats must be a whole number of at least 1, got {repeats!r}")
     ds = BopDataset(dataset or sample_scenes_path())
     crops = gt_crop_set(ds, 1)
     model = OracleModel(ds)
-    cfg = EstimatorConfig()
+    cfg = preset_config(preset)
     say(
         f"scene 000001, object {crops.obj_id}, {len(crops)} views, crop {crops.res} px, "
         f"device {device}, {torch.get_num_threads()} threads, {repeats} runs per setting"
@@ -113,6 +114,7 @@ def run_bench(
         "total_with_memory_trace_s": traced["total_s"],
         "peak_rss_mb": _peak_rss_mb(),
         "params": {
+            "preset": preset,
             **cfg.to_dict(),
             "views": len(crops),
             "res": crops.res,

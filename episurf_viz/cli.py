@@ -39,6 +39,17 @@ def _dataset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
 
 
+def _preset_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--preset",
+        choices=("paper", "fast"),
+        default="paper",
+        help="estimator parameters: paper (default: what the reference computes) or fast "
+        "(20,000 surface samples, an estimated score normaliser, back-face culling, at most "
+        "40 BFGS iterations; see README)",
+    )
+
+
 def _model_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
@@ -217,6 +228,7 @@ def cmd_scene(args: argparse.Namespace) -> int:
         _check_ports_free((args.port, "--port"), (args.rerun_port, "--rerun-port"))
     _check_scene_inputs(args)
 
+    from core.config import preset_config
     from episurf_viz.scene_run import run_scene
 
     bar, say = _stage_bar("estimating")
@@ -231,6 +243,7 @@ def cmd_scene(args: argparse.Namespace) -> int:
             seed=args.seed,
             device=args.device,
             draws=args.draws,
+            config=preset_config(args.preset, seed=args.seed),
             progress=say,
         )
     finally:
@@ -304,6 +317,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     report = run_bench(
         args.dataset,
+        preset=args.preset,
         repeats=args.repeats,
         device=args.device,
         scaling=not args.no_scaling,
@@ -339,6 +353,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         views=args.views,
         seed=args.seed,
         diagnostics=not args.no_diagnostics,
+        preset=args.preset,
     )
     plan = plan_eval(settings, args.scenes, args.out, limit=args.limit, force=args.force)
     for path, option in [*plan.outputs(), *outputs[1:]]:
@@ -441,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--instance", type=checks.index, default=None, help="instance by GT index (>= 0)"
     )
     _model_arg(p)
+    _preset_arg(p)
     p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
     p.add_argument(
         "--device",
@@ -467,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
     _dataset_arg(p)
+    _preset_arg(p)
     p.add_argument(
         "--repeats", type=checks.count, default=3, help="runs per setting, >= 1 (median)"
     )
@@ -486,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--scenes", type=checks.index, nargs="*", default=None, help="scene ids (default all)"
     )
     _model_arg(p)
+    _preset_arg(p)
     p.add_argument("--views", type=checks.count, default=4, help="views per group (>= 1)")
     p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
     p.add_argument("--out", type=Path, default=Path("results.csv"), help="BOP results CSV")

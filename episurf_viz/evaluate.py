@@ -31,7 +31,7 @@ import torch
 
 from core.allocator import keep_freed_memory
 from core.bop import BopDataset
-from core.config import EstimatorConfig
+from core.config import EstimatorConfig, preset_config
 from core.crops import CropSet, make_crop_set
 from core.errors import DataError
 from core.estimate import estimate_pose
@@ -60,12 +60,13 @@ class EvalSettings:
     views: int
     seed: int
     diagnostics: bool
+    preset: str = "paper"
     config: str = ""
     model_digest: str = ""
 
     def __post_init__(self) -> None:
         if not self.config:
-            cfg = EstimatorConfig(seed=self.seed).to_dict()
+            cfg = preset_config(self.preset, seed=self.seed).to_dict()
             object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
         if not self.model_digest:
             object.__setattr__(self, "model_digest", _model_digest(self.model))
@@ -120,7 +121,7 @@ class SetEvaluator:
         self.s = settings
         self.ds = BopDataset(settings.dataset, split=settings.split)
         self.model = load_model(settings.model, self.ds, seed=settings.seed)
-        self.cfg = EstimatorConfig(seed=settings.seed)
+        self.cfg = EstimatorConfig.from_dict(json.loads(settings.config))
         self._renderers: dict[tuple[int, int], Any] = {}
 
     def _renderer(self, w: int, h: int):
@@ -526,6 +527,7 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
             "command": (
                 f"episurf-viz scene {r['scene_id']:06d}{dataset_arg} --group {r['group_id']} "
                 f"--instance {r['gt_id']} --seed {settings.seed} --model {settings.model}"
+                + (f" --preset {settings.preset}" if settings.preset != "paper" else "")
             ),
         }
         for r in worst[:10]

@@ -43,6 +43,8 @@ import numpy as np
 import viser
 
 from core.trace import (
+    REFINE_DEFINITION,
+    SCORE_DEFINITION,
     Correspondences,
     Draw,
     Hypotheses,
@@ -114,6 +116,12 @@ def _write_new(path: Path, data: bytes) -> Path:
             return target
         except FileExistsError:
             continue
+
+
+def _definition_md(text: str) -> str:
+    """A definition from core.trace as markdown (its first line bold, the rest as written)."""
+    first, *rest = text.splitlines()
+    return f"**{first}**  \n" + "\n".join(rest)
 
 
 def _fmt(v: float | None, unit: str = "", digits: int = 2) -> str:
@@ -491,6 +499,8 @@ class ViserDebugger:
             g["hyp_prev"].on_click(self._locked(lambda: self._step_slider("hyp_slider", -1)))
             g["hyp_next"].on_click(self._locked(lambda: self._step_slider("hyp_slider", 1)))
             g["hyp_info"] = gui.add_markdown("")
+            with gui.add_folder("What the score is", expand_by_default=False):
+                gui.add_markdown(_definition_md(SCORE_DEFINITION))
         with tabs.add_tab("Refinement", icon=viser.Icon.TRENDING_UP):
             n_it = len(self.refine.poses) if self.refine is not None else 1
             g["refine_slider"] = gui.add_slider(
@@ -504,6 +514,8 @@ class ViserDebugger:
             g["refine_slider"].on_update(self._locked(self._on_refine_slider))
             g["refine_play"] = gui.add_checkbox("Play refinement", False)
             g["refine_info"] = gui.add_markdown("")
+            with gui.add_folder("What the objective is", expand_by_default=False):
+                gui.add_markdown(_definition_md(REFINE_DEFINITION))
         with gui.add_folder("Layers", expand_by_default=False):
             for node, (label, _stages) in LAYERS.items():
                 key = f"show_{node}"
@@ -916,6 +928,14 @@ class ViserDebugger:
             f"mask {hp.mask_score[i]:.3f} · corr {hp.corr_score[i]:.3f} · "
             f"total **{hp.total[i]:.3f}**",
         ]
+        if hp.per_view_mask is not None:
+            md.append("| view | s_M (nats) | s_C (nats) | s_M/log 2 + s_C/log N |")
+            md.append("|---|---|---|---|")
+            for v in range(hp.per_view_mask.shape[1]):
+                md.append(
+                    f"| {v} | {hp.per_view_mask[i, v]:.3f} | {hp.per_view_corr[i, v]:.3f} | "
+                    f"{hp.per_view_total[i, v]:.3f} |"
+                )
         if hp.pose_err is not None:
             md.append(
                 f"pose error {hp.pose_err[i]:.1f} mm ({100 * hp.pose_err[i] / self.diam:.1f} %)"
@@ -935,9 +955,12 @@ class ViserDebugger:
         i = int(np.clip(i, 0, len(rf.poses) - 1))
         if move_estimate:
             self._set_pose(self.handles["est_mesh"], rf.poses[i])
-        md = [f"**iterate {i}** of {len(rf.poses) - 1}: objective {rf.objective[i]:.4f}"]
+        md = [
+            f"**iterate {i}** of {len(rf.poses) - 1}: objective {rf.objective[i]:.4f} nats/point"
+        ]
         md.append(f"start {rf.objective[0]:.4f} → end {rf.objective[-1]:.4f}")
         verdict = "kept" if rf.accepted else "**rejected** (estimate stays at the start pose)"
+        # the reference always keeps the refined pose (refine_keep_if_better: the guard)
         md.append(f"pose score {rf.score_start:.4f} → {rf.score_end:.4f}: refinement {verdict}")
         if rf.pose_err is not None:
             md.append(f"pose error {rf.pose_err[i]:.2f} mm (start {rf.pose_err[0]:.2f} mm)")

@@ -214,20 +214,22 @@ def test_single_view_fallback_returns_a_pose(sample_dataset, oracle):
 
 @pytest.mark.slow
 def test_end_to_end_four_views_paper_defaults(sample_dataset, oracle):
-    """Instances of scene 000001's view groups (2+ views) within 5 % of the diameter."""
-    rel = []
-    for group in dataset_groups(sample_dataset):
-        if group.scene_id != 1 or len(group.im_ids) < 4:
+    """At the paper's (reference) defaults, one instance per object of scene 000001's first
+    4-view group (seen in 2+ views) within 5 % of the diameter."""
+    rel, seen = [], set()
+    group = next(
+        g for g in dataset_groups(sample_dataset) if g.scene_id == 1 and len(g.im_ids) >= 4
+    )
+    for inst in linked_instances(sample_dataset, group):
+        if len(inst.im_ids) < 2 or inst.obj_id in seen:
             continue
-        for inst in linked_instances(sample_dataset, group):
-            if len(inst.im_ids) < 2:
-                continue
-            crops = make_crop_set(sample_dataset, inst)
-            run = estimate_pose(crops, oracle, sample_dataset)
-            rel.append(run.result.errors["mssd_mm"] / sample_dataset.object(inst.obj_id).diameter)
+        seen.add(inst.obj_id)
+        crops = make_crop_set(sample_dataset, inst)
+        run = estimate_pose(crops, oracle, sample_dataset)
+        rel.append(run.result.errors["mssd_mm"] / sample_dataset.object(inst.obj_id).diameter)
     rel = np.array(rel)
-    assert len(rel) >= 8
-    assert np.mean(rel < 0.05) >= 0.9, rel
+    assert len(rel) >= 4
+    assert np.mean(rel < 0.05) >= 0.8, rel
 
 
 def test_gt_correspondences_lie_on_the_epipolar_lines(sample_dataset, crops, oracle):

@@ -13,7 +13,8 @@ from episurf_viz.cli import main
 @pytest.mark.slow
 def test_eval_reports_high_ar_and_resumes(tmp_path, capsys):
     out, summary = tmp_path / "res.csv", tmp_path / "summary.json"
-    args = ["eval", "--scenes", "1", "--model", "oracle", "--out", str(out), "--json", str(summary)]
+    args = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast"]
+    args += ["--out", str(out), "--json", str(summary)]
     assert main([*args, "--limit", "1"]) == 0
     partial = out.with_name(out.name + ".partial.jsonl")
     assert len(partial.read_text().splitlines()) == 1
@@ -29,6 +30,7 @@ def test_eval_reports_high_ar_and_resumes(tmp_path, capsys):
     assert s["variants"]["single_view"]["AR"] > 0.6
     assert refined["n"] == sum(len(r) for r in [read_results(out)])
     assert set(s["per_object"]) and s["worst"][0]["command"].startswith("episurf-viz scene")
+    assert s["worst"][0]["command"].endswith("--preset fast")
     assert s["diagnostics_mean"]["c_good"] > 0.5
     # both sets are 4-view ones; the oracle puts every estimate well within 10 %
     assert s["within_10pct_mssd"]["multi_view_refined"] == {"4": [1.0, 2], "all": [1.0, 2]}

@@ -150,7 +150,16 @@ def test_hypothesis_ghost_follows_rank(dbg, scene_run_fast):
         np.testing.assert_allclose(
             _pose(dbg.handles["hyp_ghost"]), hyps.poses[order[rank]], atol=1e-6
         )
-        assert f"rank {rank}" in dbg.gui["hyp_info"].content
+        info = dbg.gui["hyp_info"].content
+        assert f"rank {rank}" in info
+        # the per-view terms shown are core's s_M, s_C and view totals, row by row
+        rows = [ln for ln in info.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+        shown = np.array([[float(c) for c in ln.strip("| ").split(" | ")[1:]] for ln in rows])
+        h = order[rank]
+        want = np.stack(
+            [hyps.per_view_mask[h], hyps.per_view_corr[h], hyps.per_view_total[h]], axis=1
+        )
+        np.testing.assert_allclose(shown, want, atol=6e-4)
     assert dbg.handles["stage_hypotheses"].visible
 
 
