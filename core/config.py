@@ -43,6 +43,8 @@ class EstimatorConfig(PlainConfig):
             masks for every set, one view included; SurfEmb's own single-view script does not).
         refine_keep_if_better: keep the refined pose only if its stage-5 score does not drop.
             The reference always keeps it (False).
+        refine_max_points: 0 = the surface point of every pixel the object covers at the start
+            pose (the reference); > 0: a random subset of at most this many per view (faster).
         refine_float64: evaluate the objective in float64. The reference uses float32, whose
             rounding noise often ends scipy's BFGS line search at the first step ("precision
             loss": no refinement at all) with sharp distributions.
@@ -87,6 +89,7 @@ class EstimatorConfig(PlainConfig):
     refine_mask_term: bool = True
     refine_keep_if_better: bool = False
     refine_float64: bool = True
+    refine_max_points: int = 0
     refine_outside_penalty: bool = False
     sv_n_hypotheses: int = 20_000
     sv_n_scored: int = 5000
@@ -108,13 +111,14 @@ FAST_OVERRIDES: dict[str, object] = {
     "score_lse_keys": 4096,
     "score_cull_backfaces": True,
     "refine_max_iter": 40,
+    "refine_max_points": 2000,
 }
 
 
 def fast_config(**overrides) -> EstimatorConfig:
     """The paper's defaults with the speed trade-offs of :data:`FAST_OVERRIDES` (then
-    ``overrides``): fewer surface samples, an estimated score normaliser, back-face culling
-    and at most 40 BFGS iterations."""
+    ``overrides``): fewer surface samples, an estimated score normaliser, back-face culling,
+    at most 40 BFGS iterations on at most 2,000 points per view."""
     return EstimatorConfig(**{**FAST_OVERRIDES, **overrides})
 
 

@@ -92,8 +92,11 @@ class RefineObjective:
         mask_term: bool = True,
         outside_penalty: bool = False,
         dtype: torch.dtype = torch.float64,
+        max_points: int = 0,
     ):
-        """``dtype``: of the sampled images and the objective (see ``refine_float64``)."""
+        """``dtype``: of the sampled images and the objective (see ``refine_float64``);
+        ``max_points``: 0 = every rendered pixel (the reference), else a random subset of at
+        most this many per view (``refine_max_points``)."""
         if problem.keys_at is None:
             raise DataError("refinement needs the key model: prepare_problem(..., keys_at=...)")
         p = self.p = problem
@@ -102,6 +105,13 @@ class RefineObjective:
         T0 = world_T_obj0.to(torch.float64)
         self.x0 = torch.cat([matrix_to_axis_angle(T0[:3, :3]), T0[:3, 3]]).cpu().numpy()
         pts = pixel_points(problem, T0)
+        if max_points > 0:
+            pts = [
+                c[torch.randperm(len(c), generator=generator)[:max_points].to(c.device)]
+                if len(c) > max_points
+                else c
+                for c in pts
+            ]
         lengths = torch.tensor([len(c) for c in pts], device=p.device)
         self.n_points = int(lengths.sum())
         self.pts = pad_sequence(pts, batch_first=True).double()  # (V, n, 3)
@@ -186,6 +196,7 @@ def refine_pose(
     mask_term: bool = True,
     outside_penalty: bool = False,
     float64: bool = True,
+    max_points: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine one pose with BFGS on the objective of the module doc.
 
@@ -193,7 +204,8 @@ def refine_pose(
         world_T_obj0: (4, 4) start pose (mm).
         max_iter: BFGS iteration limit; 0 = scipy's default (to convergence, the reference).
         generator: for the normalisers' key subsets (default: seed 0).
-        denominator_keys, mask_term, outside_penalty: see :class:`RefineObjective`.
+        denominator_keys, mask_term, outside_penalty, max_points: see
+            :class:`RefineObjective`.
         float64: evaluate the objective in float64. The reference evaluates it in float32,
             whose rounding noise often ends scipy's line search at the first step ("precision
             loss") with sharp distributions.
@@ -205,7 +217,7 @@ def refine_pose(
     gen = generator or torch.Generator().manual_seed(0)
     dtype = torch.float64 if float64 else torch.float32
     obj = RefineObjective(
-        problem, world_T_obj0, gen, denominator_keys, mask_term, outside_penalty, dtype
+        problem, world_T_obj0, gen, denominator_keys, mask_term, outside_penalty, dtype, max_points
     )
     dev = problem.device
 

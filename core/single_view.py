@@ -63,7 +63,8 @@ ROOT_CHOICES = ("random", "fourth_point")
 
 @dataclass(frozen=True)
 class SingleViewConfig:
-    """Parameters of the single-view fallback; defaults are the reference's (module doc).
+    """Parameters of the single-view fallback; defaults are the reference's (module doc),
+    taken from the ``sv_*`` fields of :class:`~core.config.EstimatorConfig` (one source).
 
     Attributes:
         n_draws: sets of 4 correspondences drawn (reference ``max_poses``: 20,000).
@@ -84,15 +85,15 @@ class SingleViewConfig:
         chunk: draws processed at once when sampling c (bounds memory only).
     """
 
-    n_draws: int = 20_000
-    n_scored: int = 5_000
-    alpha: float = 1.0
-    downsample: int = 3
-    dist_2d_min: float = 0.1
-    depth_near: float = 20.0
-    depth_far: float = 0.5
-    prune: bool = True
-    root_choice: str = "random"
+    n_draws: int = EstimatorConfig.sv_n_hypotheses
+    n_scored: int = EstimatorConfig.sv_n_scored
+    alpha: float = EstimatorConfig.sv_alpha
+    downsample: int = EstimatorConfig.sv_downsample
+    dist_2d_min: float = EstimatorConfig.sv_dist_2d_min
+    depth_near: float = EstimatorConfig.sv_depth_near
+    depth_far: float = EstimatorConfig.sv_depth_far
+    prune: bool = EstimatorConfig.sv_prune
+    root_choice: str = EstimatorConfig.sv_root_choice
     chunk: int = 8192
 
     def __post_init__(self) -> None:

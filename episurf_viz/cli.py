@@ -46,7 +46,7 @@ def _preset_arg(p: argparse.ArgumentParser) -> None:
         default="paper",
         help="estimator parameters: paper (default: what the reference computes) or fast "
         "(20,000 surface samples, an estimated score normaliser, back-face culling, at most "
-        "40 BFGS iterations; see README)",
+        "40 BFGS iterations on 2,000 points per view; see README)",
     )
 
 
