@@ -203,10 +203,6 @@ class ObjectInfo:
     symmetries_discrete: np.ndarray
     symmetries_continuous: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
-    @property
-    def is_symmetric(self) -> bool:
-        return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
-
 
 @dataclass(frozen=True)
 class Camera:

@@ -18,7 +18,7 @@ Typical use::
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -62,7 +62,6 @@ class Run:
     u1_view: torch.Tensor | None = None
     u1_pix: torch.Tensor | None = None
     uniforms: Uniforms | None = None
-    extras: dict = field(default_factory=dict)
 
     def draw(
         self,

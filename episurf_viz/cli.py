@@ -236,6 +236,7 @@ def cmd_scene(args: argparse.Namespace) -> int:
         sr = run_scene(
             args.scene_id,
             dataset=args.dataset,
+            split=args.split,
             group=args.group,
             obj_id=args.obj_id,
             instance=args.instance,

@@ -612,6 +612,3 @@ def format_summary(summary: dict[str, Any]) -> str:
         )
     return "\n".join(lines)
 
-
-def default_workers() -> int:
-    return max(1, min(4, (os.cpu_count() or 1)))

@@ -99,6 +99,7 @@ def load_model(
 def run_scene(
     scene_id: int | str,
     dataset: str | Path | None = None,
+    split: str | None = None,
     group: int | None = None,
     obj_id: int | None = None,
     instance: int | None = None,
@@ -113,11 +114,12 @@ def run_scene(
     """Select an instance, build its crops, run the estimator with a full trace.
 
     ``model``: ``oracle``, a checkpoint path, or None for the dataset's default
-    (:func:`resolve_model_spec`)."""
+    (:func:`resolve_model_spec`); ``split``: the dataset's split folder (default: ``test``,
+    ``test_primesense``)."""
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DataError(f"--device {device}: CUDA is not available on this machine")
     say = progress or (lambda _s: None)
-    ds = BopDataset(dataset or sample_scenes_path())
+    ds = BopDataset(dataset or sample_scenes_path(), split=split)
     say("select instance")
     grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
     say("crops")

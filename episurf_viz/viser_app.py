@@ -1067,6 +1067,7 @@ class ViserDebugger:
             new = run_scene(
                 kw.pop("scene_id"),
                 dataset=sr.dataset.root,
+                split=sr.dataset.split_path.name,
                 model=sr.model_spec,
                 seed=cfg.seed,
                 device=str(sr.run.problem.device),

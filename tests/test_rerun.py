@@ -398,6 +398,26 @@ def test_cli_scene_saves_a_valid_recording(tmp_path):
     assert main(["scene", "000001", "--no-serve", "--save", str(out)]) == 2  # exists
 
 
+def test_cli_scene_reads_the_split_it_is_given(tmp_path, capsys):
+    """`scene --split NAME` reads that split folder (it used to be ignored)."""
+    from episurf_viz.cli import main
+    from episurf_viz.paths import sample_scenes_path
+
+    src = sample_scenes_path()
+    ds = tmp_path / "ds"
+    shutil.copytree(src / "models", ds / "models")
+    for name in ("camera.json", "dataset_info.json"):
+        shutil.copy(src / name, ds / name)
+    shutil.copytree(src / "test" / "000001", ds / "val" / "000001")
+    out = tmp_path / "out.rrd"
+    args = ["scene", "000001", "--dataset", str(ds), "--model", "oracle", "--no-serve"]
+    assert main([*args, "--save", str(out)]) == 2  # no default split folder
+    assert "split" in capsys.readouterr().err
+    fast = ["--preset", "fast", "--draws", "1"]
+    assert main([*args, "--split", "val", *fast, "--save", str(out)]) == 0
+    check_recording(out)
+
+
 @pytest.mark.slow
 def test_scene_command_records_a_surfemb_checkpoint_run(tmp_path, capsys):
     """`episurf-viz scene 000001 --model FILE.ckpt` with a SurfEmb Lightning checkpoint for

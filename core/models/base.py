@@ -27,9 +27,6 @@ class ModelOutput:
     mask_logits: torch.Tensor
     queries: torch.Tensor
 
-    def to(self, device: torch.device | str) -> ModelOutput:
-        return ModelOutput(self.mask_logits.to(device), self.queries.to(device))
-
 
 @runtime_checkable
 class CorrespondenceModel(Protocol):
