@@ -76,16 +76,35 @@ def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, 
         dbg.stop()
 
 
+def _busy_processes(n: int) -> list:
+    """n processes that keep one core each busy (a pure-Python spin loop) until killed."""
+    import subprocess
+    import sys
+
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
 def run_bench(
     dataset: Path | None = None,
     preset: str = "paper",
+    threads: int | str = "auto",
+    load: int = 0,
     repeats: int = 3,
     device: str = "cpu",
     scaling: bool = True,
     viewer: bool = True,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Benchmark the estimator at a preset's parameters; returns the JSON-able report."""
+    """Benchmark the estimator at a preset's parameters; returns the JSON-able report.
+
+    ``threads``: torch CPU threads or ``auto`` (:func:`episurf_viz.threads.choose_threads`,
+    chosen again under load). ``load`` > 0: the estimate is timed again beside that many busy
+    processes of the benchmark's own; the report adds ``loaded_total_s`` and ``load_ratio``
+    (loaded / quiet total).
+    """
+    from episurf_viz.threads import apply_threads
+
+    thread_line = apply_threads(threads)
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise DataError(f"repeats must be a whole number of at least 1, got {repeats!r}")
     ds = BopDataset(dataset or sample_scenes_path())
@@ -111,6 +130,7 @@ def run_bench(
     report: dict[str, Any] = {
         "stages": stages,
         "total_s": total,
+        "threads": thread_line,
         "total_with_memory_trace_s": traced["total_s"],
         "peak_rss_mb": _peak_rss_mb(),
         "params": {
@@ -122,6 +142,25 @@ def run_bench(
             "threads": torch.get_num_threads(),
         },
     }
+    if load:
+        say(f"under load: {load} busy processes")
+        busy = _busy_processes(load)
+        try:
+            time.sleep(0.5)  # let them start
+            loaded_line = apply_threads(threads)
+            loaded = _time_runs(crops, model, ds, cfg, repeats, device)
+        finally:
+            for b in busy:
+                b.kill()
+                b.wait()
+            apply_threads(threads)
+        report["load"] = {
+            "processes": load,
+            "threads": loaded_line,
+            "stages": {k: v for k, v in loaded.items() if k != "total_s"},
+        }
+        report["loaded_total_s"] = loaded["total_s"]
+        report["load_ratio"] = loaded["total_s"] / total
     if viewer:
         say("viewer latency")
         report["viewer_ms"] = viewer_latency(dataset, device)
@@ -150,7 +189,13 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"{'stage':<20}{'median s':>10}"]
     for k, v in report["stages"].items():
         lines.append(f"{k:<20}{v:>10.3f}")
-    lines.append(f"{'total (no model)':<20}{report['total_s']:>10.3f}")
+    lines.append(f"{'total (no model)':<20}{report['total_s']:>10.3f}   ({report['threads']})")
+    if "load_ratio" in report:
+        lines.append(
+            f"{'under load':<20}{report['loaded_total_s']:>10.3f}   "
+            f"({report['load']['processes']} busy processes, {report['load']['threads']}; "
+            f"{report['load_ratio']:.2f}x quiet)"
+        )
     over = report["total_with_memory_trace_s"] / report["total_s"] - 1
     lines.append(
         f"{'with memory trace':<20}{report['total_with_memory_trace_s']:>10.3f}"

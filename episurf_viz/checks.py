@@ -57,6 +57,16 @@ seed = int_range(0, SEED_MAX, what="a seed")
 index = int_range(0, what="an id")
 
 
+def threads(text: str) -> int | str:
+    """An argparse type: ``auto`` or a thread count >= 1."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    return count(text)
+
+
+threads.__name__ = "threads"
+
+
 def positive_float(text: str) -> float:
     """An argparse type: a finite number > 0."""
     try:

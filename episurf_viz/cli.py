@@ -39,6 +39,16 @@ def _dataset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
 
 
+def _threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
+    p.add_argument(
+        "--threads",
+        type=checks.threads,
+        default="auto",
+        help="torch CPU threads, >= 1, or auto (default): the cores idle at the start"
+        + what,
+    )
+
+
 def _preset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset",
@@ -230,7 +240,9 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
     from core.config import preset_config
     from episurf_viz.scene_run import run_scene
+    from episurf_viz.threads import apply_threads
 
+    print(apply_threads(args.threads))
     bar, say = _stage_bar("estimating")
     try:
         sr = run_scene(
@@ -312,13 +324,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         checks.check_output_file(args.json, "--json", force=args.force)
     from episurf_viz.bench import format_report, run_bench, write_json
 
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
     report = run_bench(
         args.dataset,
         preset=args.preset,
+        threads=args.threads,
+        load=args.load,
         repeats=args.repeats,
         device=args.device,
         scaling=not args.no_scaling,
@@ -360,6 +370,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     for path, option in [*plan.outputs(), *outputs[1:]]:
         checks.check_output_file(path, option, force=args.force, exists_ok=plan.resumes)
     print(f"model: {model}")
+    from episurf_viz.threads import choose_threads
+
+    threads, line = choose_threads(args.threads, args.workers)
+    print(line)
 
     from tqdm import tqdm
 
@@ -378,6 +392,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             limit=args.limit,
             progress=progress,
             force=args.force,
+            threads=threads,
         )
     print(format_summary(summary))
     print(f"wrote {args.out} (and the single-view / multi-view variants beside it)")
@@ -465,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="cpu",
         help="torch device this machine has (cpu, cuda, cuda:1, ...)",
     )
+    _threads_arg(p)
     p.add_argument(
         "--draws", type=checks.count0, default=8, help="sample draws recorded in full (>= 0)"
     )
@@ -489,8 +505,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--repeats", type=checks.count, default=3, help="runs per setting, >= 1 (median)"
     )
     p.add_argument("--device", type=checks.device, default="cpu", help="torch device")
+    _threads_arg(p, " (again under --load)")
     p.add_argument(
-        "--threads", type=checks.count0, default=0, help="torch CPU threads (0: default)"
+        "--load",
+        type=checks.count0,
+        default=0,
+        help="also time the estimate beside N busy processes of its own (load_ratio)",
     )
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
     p.add_argument("--no-viewer", action="store_true", help="skip the viewer latency runs")
@@ -512,6 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=checks.count, default=1, help="parallel worker processes (>= 1)"
     )
+    _threads_arg(p, ", shared by the workers (workers x threads never exceeds the cores)")
     p.add_argument(
         "--limit", type=checks.count, default=None, help="only the first N instance sets (>= 1)"
     )

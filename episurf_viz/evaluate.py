@@ -254,10 +254,10 @@ def stage_diagnostics(crops: CropSet, trace: MemoryTrace, res, ds: BopDataset) -
 _WORKER: SetEvaluator | None = None
 
 
-def _init_worker(settings: EvalSettings) -> None:
+def _init_worker(settings: EvalSettings, threads: int = 1) -> None:
     global _WORKER
     keep_freed_memory()
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     _WORKER = SetEvaluator(settings)
 
 
@@ -408,8 +408,10 @@ def run_eval(
     limit: int | None = None,
     progress=None,
     force: bool = False,
+    threads: int = 1,
 ) -> dict[str, Any]:
-    """Evaluate; returns the summary (also what ``--json`` writes).
+    """Evaluate; returns the summary (also what ``--json`` writes). ``threads``: torch CPU
+    threads per worker (the caller keeps workers x threads within the cores).
 
     Resumes from ``<out>.partial.jsonl`` if it was written with the same settings (DataError
     if with others, unless ``force``, which starts over)."""
@@ -431,13 +433,13 @@ def run_eval(
                 progress(len([s for s in sets if set_id(s) in done]), len(sets))
 
         if workers <= 1 or len(todo) <= 1:
-            _init_worker(settings)
+            _init_worker(settings, threads)
             for s in todo:
                 keep(_work(s))
         else:
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(
-                workers, mp_context=ctx, initializer=_init_worker, initargs=(settings,)
+                workers, mp_context=ctx, initializer=_init_worker, initargs=(settings, threads)
             ) as pool:
                 for fut in as_completed([pool.submit(_work, s) for s in todo]):
                     keep(fut.result())

@@ -54,6 +54,7 @@ from core.trace import (
     Triplets,
 )
 from episurf_viz.scene_run import SceneRun
+from episurf_viz.threads import reapply
 from episurf_viz.viser_geom import (
     PALETTE,
     ViewGeom,
@@ -1063,6 +1064,7 @@ class ViserDebugger:
 
         button.disabled = True
         bar.visible = True
+        reapply()  # --threads auto: the cores idle now
         try:
             new = run_scene(
                 kw.pop("scene_id"),
