@@ -229,7 +229,7 @@ def test_end_to_end_four_views_paper_defaults(sample_dataset, oracle):
         rel.append(run.result.errors["mssd_mm"] / sample_dataset.object(inst.obj_id).diameter)
     rel = np.array(rel)
     assert len(rel) >= 4
-    assert np.mean(rel < 0.05) >= 0.8, rel
+    assert np.mean(rel < 0.05) >= 0.9, rel
 
 
 def test_gt_correspondences_lie_on_the_epipolar_lines(sample_dataset, crops, oracle):
