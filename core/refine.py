@@ -38,8 +38,7 @@ from torch.nn.utils.rnn import pad_sequence
 from core.crops import ray_cast_coords
 from core.errors import DataError
 from core.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project, transform_points
-from core.numerics import logsumexp
-from core.problem import Problem
+from core.problem import Problem, logsumexp_subset
 
 OUTSIDE_LOG_P = -2.0
 """With ``outside_penalty``: ``log p(c | u) / log N`` of a point projecting off the crop or
@@ -158,8 +157,7 @@ class RefineObjective:
             flat = todo[v].reshape(-1).nonzero()[:, 0]
             if len(flat) == 0:
                 continue
-            q = p.queries[v, flat]  # (m, E)
-            d = logsumexp(q @ self.sub_keys[v].T, dim=-1) + self.offset
+            d = logsumexp_subset(p.queries[v, flat], self.sub_keys[v], 0, None) + self.offset
             if self.mask_term:
                 d = d - p.log_mask[v, flat]
             D[v].view(-1)[flat] = d.to(D.dtype)

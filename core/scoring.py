@@ -35,8 +35,7 @@ import torch
 import torch.nn.functional as Fnn
 
 from core.geometry import scale_intrinsics
-from core.numerics import logsumexp
-from core.problem import Problem
+from core.problem import Problem, logsumexp_subset
 from core.splat import splat_visible
 
 
@@ -127,12 +126,9 @@ def fill_lse(problem: Problem, maps: ScoreMaps, view: int, pixels: torch.Tensor)
     if len(todo) == 0:
         return
     keys, offset = problem.keys, 0.0
-    if maps.key_idx is not None:
+    if maps.key_idx is not None:  # the subset drawn once in score_maps
         keys, offset = keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
-    q = maps.q[view, todo]
-    rows = max(1, (1 << 22) // keys.shape[0])  # ~16 MB blocks: bounded memory
-    lse = torch.cat([logsumexp(c @ keys.T, dim=-1) for c in q.split(rows)])
-    maps.lse[view, todo] = lse + offset
+    maps.lse[view, todo] = logsumexp_subset(maps.q[view, todo], keys, 0, None) + offset
 
 
 def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:

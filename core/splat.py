@@ -17,7 +17,7 @@ radius writes each sample to its (2r+1)^2 pixel neighbourhood to close holes (si
 by r pixels). For coarse scoring, render at reduced resolution with
 :func:`core.geometry.scale_intrinsics` (SurfEmb scores at 1/3 resolution).
 
-Used for multi-view pose scoring and refinement (which points are visible at a pose).
+Used for pose scoring (stage 5: which surface sample each low-resolution pixel shows).
 Performance (float32, CPU): 1,000 poses x 20,000 samples at 75 x 75 with culling take about
 0.2 s on 2 idle cores (0.35 s on one thread; a 2-thread run on a CPU shared with other work
 can be several times slower, which is OpenMP's doing, not this code's).
@@ -30,12 +30,10 @@ from typing import NamedTuple
 import torch
 
 from core.errors import DataError
-from core.geometry import camera_centre, project, transform_points
 
-__all__ = ["SplatResult", "splat_visible", "visible_sample_mask"]
+__all__ = ["SplatResult", "splat_visible"]
 
 _SENTINEL = torch.iinfo(torch.int64).max
-_MAX_TAN = 3.0  # surfaces steeper than ~72 degrees get no more depth slack than this
 
 
 class SplatResult(NamedTuple):
@@ -190,52 +188,3 @@ def splat_visible(
         index_out[s : s + b] = idx
         depth_out[s : s + b] = d.masked_fill_(empty, 0)
     return SplatResult(index_out, depth_out, index_out >= 0)
-
-
-def visible_sample_mask(
-    pts_obj: torch.Tensor,
-    normals_obj: torch.Tensor,
-    cam_T_obj: torch.Tensor,
-    K: torch.Tensor,
-    width: int,
-    height: int,
-    depth_tol: float,
-) -> torch.Tensor:
-    """Which surface samples are visible at each of B poses (a depth test, not a splat winner).
-
-    A sample is visible when it is in front of the camera, faces it, projects into the image,
-    and lies at most ``depth_tol`` (mm), plus what its surface's inclination explains, behind
-    the z-buffer at its pixel. The z-buffer is splatted with radius 1, which closes the gaps
-    between samples: at full crop resolution a z-buffer of single pixels leaves much of the
-    silhouette empty, and samples behind the front surface (occluded) show through the gaps
-    (13-29 % of the "visible" samples on the sample scenes).
-
-    Args:
-        pts_obj: (N, 3) samples, object frame (mm); normals_obj: (N, 3) outward normals.
-        cam_T_obj: (B, 4, 4) poses; K: (3, 3) or (B, 3, 3) intrinsics; width, height: image
-            size (px).
-        depth_tol: depth tolerance in mm (e.g. 2 % of the object's diameter).
-
-    Returns:
-        (B, N) bool.
-    """
-    dtype = pts_obj.dtype
-    cam_T_obj = cam_T_obj.to(dtype)
-    K = K.to(dtype).expand(cam_T_obj.shape[0], 3, 3)
-    zbuf = splat_visible(pts_obj, normals_obj, cam_T_obj, K, width, height, radius=1).depth
-    x = transform_points(cam_T_obj, pts_obj)  # (B, N, 3) camera frame
-    z = x[..., 2]
-    pix = torch.floor(project(K, x) + 0.5)  # (B, N, 2); junk where z <= 0 (masked below)
-    inside = (z > 1e-3) & (pix >= 0).all(-1) & (pix[..., 0] < width) & (pix[..., 1] < height)
-    # facing: n . (c - p) > 0, with c the camera centre in the object frame
-    to_cam = camera_centre(cam_T_obj)[:, None, :] - pts_obj  # (B, N, 3)
-    n_obj = torch.nn.functional.normalize(normals_obj.to(dtype), dim=-1)
-    cos = (to_cam * n_obj).sum(-1) / to_cam.norm(dim=-1).clamp_min(1e-9)  # (B, N)
-    # the z-buffer holds the nearest depth up to 1.5 px away: on a surface inclined by theta
-    # that is up to 1.5 px x (z / f) x tan(theta) in front of the sample itself
-    tan = (1 - cos.square()).clamp_min(0).sqrt() / cos.clamp_min(1e-3)
-    slack = depth_tol + 1.5 * z / K[:, :1, 0] * tan.clamp_max(_MAX_TAN)
-    px = pix[..., 0].clamp(0, width - 1).long()
-    py = pix[..., 1].clamp(0, height - 1).long()
-    zb = torch.gather(zbuf.reshape(zbuf.shape[0], -1), 1, py * width + px)  # (B, N)
-    return inside & (cos > 0) & (z <= zb + slack)

@@ -10,7 +10,7 @@ import trimesh
 
 from core import geometry as G
 from core.errors import DataError
-from core.splat import SplatResult, splat_visible, visible_sample_mask
+from core.splat import SplatResult, splat_visible
 
 F64 = torch.float64
 W = H = 96
@@ -264,51 +264,3 @@ def test_bad_input_raises_data_error() -> None:
         splat_visible(pts, torch.zeros(3, 3), T, K, 21, 17)
     empty = splat_visible(torch.zeros(0, 3), None, T, K, 21, 17)
     assert empty.index.shape == (1, 17, 21) and not empty.mask.any()
-
-
-def _plates() -> trimesh.Trimesh:
-    """Two 100 x 100 x 4 mm plates 40 mm apart along z: from -z, the front one hides the other."""
-    front, back = (
-        trimesh.creation.box((100.0, 100.0, 4.0)),
-        trimesh.creation.box((100.0, 100.0, 4.0)),
-    )
-    front.apply_translation((0.0, 0.0, -20.0))
-    back.apply_translation((0.0, 0.0, 20.0))
-    return trimesh.util.concatenate([front, back])
-
-
-def test_visible_sample_mask_matches_raycast_where_splat_winners_do_not() -> None:
-    """Sparse samples (under one per pixel, like 20,000 on a 224 px crop): the single-pixel
-    splat's winners include samples of the hidden plate seen through the gaps between the front
-    plate's samples; the depth test against the radius-1 z-buffer keeps almost only truly
-    visible samples, and most of them."""
-    mesh = _plates()
-    pts, nrm = (torch.from_numpy(a) for a in _sample(mesh, 6000, seed=2))
-    g = torch.Generator().manual_seed(5)
-    R = G.axis_angle_to_matrix(torch.randn(4, 3, generator=g, dtype=F64) * 0.3)  # ~17 deg tilts
-    T = G.pose_from_Rt(R, torch.tensor([0.0, 0.0, 500.0], dtype=F64).expand(4, 3))
-    tol = 2.0
-    vis = visible_sample_mask(pts, nrm, T, K96, W, H, depth_tol=tol)
-    assert vis.shape == (4, len(pts)) and vis.dtype == torch.bool
-    winners = splat_visible(pts, nrm, T, K96, W, H).index
-    for i in range(4):
-        c = G.camera_centre(T[i]).numpy()
-        occ = _occluded_by(mesh, pts.numpy(), c)
-        facing = ((c - pts.numpy()) * nrm.numpy()).sum(-1) > 0
-        pix = np.floor(G.project(K96, G.transform_points(T[i], pts)).numpy() + 0.5)
-        inside = ((pix >= 0) & (pix < W)).all(-1)
-        truly = facing & inside & (occ < 0.05)
-        v = vis[i].numpy()
-        assert (occ[v] > tol).mean() < 0.01, (occ[v] > tol).mean()
-        assert (v & truly).sum() / truly.sum() > 0.8
-        w = np.unique(winners[i][winners[i] >= 0].numpy())
-        assert (occ[w] > tol).mean() > 0.1  # what the depth test is for
-
-
-def test_visible_sample_mask_excludes_samples_off_image_or_behind() -> None:
-    pts = torch.tensor([[0.0, 0.0, 0.0], [400.0, 0.0, 0.0], [0.0, 0.0, -600.0]], dtype=F64)
-    nrm = torch.tensor([[0.0, 0.0, -1.0]] * 3, dtype=F64)  # facing a camera looking along +z
-    T = torch.eye(4, dtype=F64)[None].clone()
-    T[0, 2, 3] = 500.0
-    vis = visible_sample_mask(pts, nrm, T, K96, W, H, depth_tol=1.0)[0]
-    assert vis.tolist() == [True, False, False]  # off the image (x = 240 px); behind the camera
