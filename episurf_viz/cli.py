@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import os
 import shutil
 import signal
 import sys
@@ -16,6 +15,7 @@ from pathlib import Path
 from core.allocator import keep_freed_memory
 from core.errors import DataError
 from episurf_viz import checks
+from episurf_viz.cli_args import dataset_arg, model_arg, preset_arg, threads_arg
 from episurf_viz.paths import sample_scenes_path
 from episurf_viz.versions import version_text
 
@@ -27,47 +27,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D102 (argparse's signature)
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
-
-
-def _dataset_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--dataset",
-        type=Path,
-        default=None,
-        help="BOP dataset folder (default: the shipped sample scenes)",
-    )
-    p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
-
-
-def _threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
-    p.add_argument(
-        "--threads",
-        type=checks.threads,
-        default="auto",
-        help="torch CPU threads, >= 1, or auto (default): the cores idle at the start"
-        + what,
-    )
-
-
-def _preset_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--preset",
-        choices=("paper", "fast"),
-        default="paper",
-        help="estimator parameters: paper (default: what the reference computes) or fast "
-        "(20,000 surface samples, an estimated score normaliser, back-face culling, at most "
-        "40 BFGS iterations on 2,000 points per view; see README)",
-    )
-
-
-def _model_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--model",
-        default=None,
-        help="correspondence model: 'oracle' (from the GT), a checkpoint file (SurfEmb .ckpt or "
-        "'episurf-viz train' output), or by default the dataset's correspondence_model.pt "
-        "(the sample scenes ship a learned one), else 'oracle'",
-    )
 
 
 def _open_dataset(args: argparse.Namespace):
@@ -341,77 +300,6 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
-    """BOP metrics over every multi-view group; the paper's table and the worst cases."""
-    import json
-
-    from core.bop import BopDataset
-    from episurf_viz.evaluate import EvalSettings, format_summary, plan_eval, run_eval
-    from episurf_viz.scene_run import resolve_model_spec
-
-    # output folders first (cheap), then the inputs, then whether the outputs may be replaced
-    outputs = [(args.out, "--out")] + ([(args.json, "--json")] if args.json is not None else [])
-    for path, option in outputs:
-        checks.check_output_file(path, option, force=True)
-    if args.json is not None and args.json.resolve() == args.out.resolve():
-        raise DataError(f"--json {args.json}: the same file as --out")
-    ds_path = str((args.dataset or sample_scenes_path()).resolve())
-    model = resolve_model_spec(args.model, BopDataset(ds_path, split=args.split))
-    settings = EvalSettings(
-        dataset=ds_path,
-        split=args.split,
-        model=model,
-        views=args.views,
-        seed=args.seed,
-        diagnostics=not args.no_diagnostics,
-        preset=args.preset,
-    )
-    plan = plan_eval(settings, args.scenes, args.out, limit=args.limit, force=args.force)
-    for path, option in [*plan.outputs(), *outputs[1:]]:
-        checks.check_output_file(path, option, force=args.force, exists_ok=plan.resumes)
-    print(f"model: {model}")
-    from episurf_viz.threads import choose_threads
-
-    threads, line = choose_threads(args.threads, args.workers)
-    print(line)
-
-    from tqdm import tqdm
-
-    with tqdm(desc="instance sets", unit="set") as bar:
-
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
-
-        summary = run_eval(
-            settings,
-            args.scenes,
-            args.out,
-            workers=args.workers,
-            limit=args.limit,
-            progress=progress,
-            force=args.force,
-            threads=threads,
-        )
-    print(format_summary(summary))
-    print(f"wrote {args.out} (and the single-view / multi-view variants beside it)")
-    if args.json is not None:
-        _write_text_atomic(args.json, json.dumps(summary, indent=2))
-        print(f"wrote {args.json}")
-    return 0
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 class _VersionAction(argparse.Action):
     """``--version``: print :func:`version_text` as it is (argparse's own rewraps lines)."""
 
@@ -451,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_make_scenes)
 
     p = sub.add_parser("info", help="list a dataset's objects, scenes and multi-view groups")
-    _dataset_arg(p)
+    dataset_arg(p)
     p.add_argument(
         "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
     )
@@ -460,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("scene", help="estimate one instance's pose and show every stage")
     p.add_argument("scene_id", type=checks.scene_id, help="scene id, e.g. 000001")
-    _dataset_arg(p)
+    dataset_arg(p)
     p.add_argument(
         "--group", type=checks.index, default=None, help="view group, >= 0 (default: first 4-view)"
     )
@@ -471,8 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument(
         "--instance", type=checks.index, default=None, help="instance by GT index (>= 0)"
     )
-    _model_arg(p)
-    _preset_arg(p)
+    model_arg(p)
+    preset_arg(p)
     p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
     p.add_argument(
         "--device",
@@ -480,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="cpu",
         help="torch device this machine has (cpu, cuda, cuda:1, ...)",
     )
-    _threads_arg(p)
+    threads_arg(p)
     p.add_argument(
         "--draws", type=checks.count0, default=8, help="sample draws recorded in full (>= 0)"
     )
@@ -499,13 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_scene)
 
     p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
-    _dataset_arg(p)
-    _preset_arg(p)
+    dataset_arg(p)
+    preset_arg(p)
     p.add_argument(
         "--repeats", type=checks.count, default=3, help="runs per setting, >= 1 (median)"
     )
     p.add_argument("--device", type=checks.device, default="cpu", help="torch device")
-    _threads_arg(p, " (again under --load)")
+    threads_arg(p, " (again under --load)")
     p.add_argument(
         "--load",
         type=checks.count0,
@@ -518,31 +406,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
     p.set_defaults(func=cmd_bench)
 
+    from episurf_viz.eval_command import add_eval_arguments, eval_command
+
     p = sub.add_parser("eval", help="BOP metrics (AR) on every multi-view group, worst cases")
-    _dataset_arg(p)
-    p.add_argument(
-        "--scenes", type=checks.index, nargs="*", default=None, help="scene ids (default all)"
-    )
-    _model_arg(p)
-    _preset_arg(p)
-    p.add_argument("--views", type=checks.count, default=4, help="views per group (>= 1)")
-    p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
-    p.add_argument("--out", type=Path, default=Path("results.csv"), help="BOP results CSV")
-    p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
-    p.add_argument(
-        "--workers", type=checks.count, default=1, help="parallel worker processes (>= 1)"
-    )
-    _threads_arg(p, ", shared by the workers (workers x threads never exceeds the cores)")
-    p.add_argument(
-        "--limit", type=checks.count, default=None, help="only the first N instance sets (>= 1)"
-    )
-    p.add_argument("--no-diagnostics", action="store_true", help="skip the stage diagnostics")
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="overwrite existing --out/--json files and discard an earlier partial run",
-    )
-    p.set_defaults(func=cmd_eval)
+    add_eval_arguments(p)
+    p.set_defaults(func=eval_command)
 
     from episurf_viz.train import add_train_arguments, train_command
 
