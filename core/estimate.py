@@ -147,6 +147,7 @@ def _draw_artifact(
         ray2_dir=to_np(b.d2[i]),
         c_err=c_err,
         x_err=x_err,
+        valid=to_np(b.valid[i]).astype(bool),
     )
 
 

@@ -90,6 +90,9 @@ class Draw:
         ray1_origin, ray1_dir: (3,) world ray of u1; ``ray2_origin``, ``ray2_dir``: (C, K, 3).
         c_err: (C,) symmetry-aware distance of c to the GT surface point of u1, mm (or None).
         x_err: (C, K) distance of x to the GT 3D point of u1, mm (or None).
+        valid: (C, K) bool, core's validity of each (u2, x) (``DrawBatch.valid``: a u2 could
+            be drawn and its triangulation is finite and in front of both cameras); None in
+            traces written before it was carried (viewers then treat every x as invalid).
     """
 
     index: int
@@ -108,6 +111,7 @@ class Draw:
     ray2_dir: np.ndarray
     c_err: np.ndarray | None = None
     x_err: np.ndarray | None = None
+    valid: np.ndarray | None = None
 
 
 @dataclass

@@ -63,7 +63,7 @@ def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, 
     import socket
 
     from episurf_viz.scene_run import run_scene
-    from episurf_viz.viser_app import ViserDebugger
+    from episurf_viz.viser import ViserDebugger
 
     sr = run_scene(1, dataset=dataset, device=device, command="episurf-viz bench")
     with socket.socket() as s:  # a free port for the throwaway server

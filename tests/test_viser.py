@@ -15,8 +15,9 @@ import torch
 
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, Refinement, Triplets
-from episurf_viz.viser_app import ViserDebugger, unique_path
-from episurf_viz.viser_geom import ViewGeom, heat_colors, pose_of_handle
+from episurf_viz.view import style
+from episurf_viz.viser import PANELS, ViserDebugger, pose_of_handle, unique_path
+from episurf_viz.viser.geom import ViewGeom
 
 torch.set_num_threads(1)
 
@@ -71,6 +72,25 @@ def test_view_geometry_round_trip(scene_run_fast):
     np.testing.assert_allclose(h[:2] / h[2], [c, c], atol=1e-6)
 
 
+def _check_heat(colors: np.ndarray, p: np.ndarray) -> None:
+    """The heat map of p(c|u1) by its definition (not by the code that draws it): the
+    likeliest sample hottest, samples under 1e-3 of it coldest, 10^-1.5 of it the middle
+    anchor, and hotter colours never on less likely samples."""
+    colors = np.asarray(colors, dtype=np.int64)
+    top = int(np.argmax(p))
+    assert tuple(colors[top]) == (255, 230, 40)
+    cold = p < 1e-3 * p.max()
+    assert cold.any() and (colors[cold] == (30, 20, 70)).all()
+    lut = style.HEAT_LUT.astype(np.int64)
+    idx = np.argmin(np.abs(colors[:, None] - lut[None]).sum(-1), axis=1)  # position in the map
+    order = np.argsort(p, kind="stable")
+    assert (np.diff(idx[order]) >= 0).all()
+    with np.errstate(divide="ignore"):
+        mid = np.abs(np.log10(p / p.max()) + 1.5) < 0.002
+    if mid.any():
+        assert np.abs(colors[mid] - (30, 150, 140)).max() <= 3
+
+
 def test_draw_slider_moves_u1_and_heat(dbg):
     draws = dbg.draws
     assert len(draws) >= 2
@@ -89,7 +109,7 @@ def test_draw_slider_moves_u1_and_heat(dbg):
     d = draws[1]
     assert dbg.current_draw is d
     np.testing.assert_allclose(pos1, dbg.geoms[d.view].plane_points(d.pix[None])[0], atol=1e-4)
-    np.testing.assert_array_equal(heat1, heat_colors(d.p_c))
+    _check_heat(heat1, d.p_c)
     # the u1 marker lies on the ray of u1
     r = pos1 - d.ray1_origin
     assert np.linalg.norm(np.cross(r / np.linalg.norm(r), d.ray1_dir)) < 1e-5
@@ -124,6 +144,46 @@ def test_draw_slider_covers_every_draw_of_the_run(dbg, scene_run_fast):
     dbg.gui["draw_next"].value = True
     assert dbg.current_draw.index == k + 1
     s.value = 0
+
+
+def test_draw_nodes_show_the_view_model(dbg):
+    """Contract: what the draws stage shows is the view model's DrawView, node by node."""
+    for k in (0, 1, 2):
+        dbg.gui["draw_slider"].value = k
+        dv = dbg.current
+        assert dv.index == k and dv.draw is dbg.vm.draw_artifact(k)
+        ok = dv.valid
+        assert ok.any()
+        h = dbg.handles
+        np.testing.assert_allclose(np.asarray(h["x"].points), dv.x[ok], atol=1e-3)
+        np.testing.assert_array_equal(np.asarray(h["x"].colors), dv.x_colors[ok])
+        np.testing.assert_array_equal(np.asarray(h["u2"].colors), dv.x_colors[ok])
+        rays = np.asarray(h["rays2"].points)
+        np.testing.assert_allclose(rays, dv.rays2[ok], atol=1e-2)
+        np.testing.assert_allclose(np.asarray(h["ray1"].points)[0], dv.ray1, atol=1e-2)
+        np.testing.assert_array_equal(np.asarray(h["heat"].colors), dv.p_c_colors)
+        np.testing.assert_array_equal(np.asarray(h["c"].colors), dv.c_colors)
+        _, _, cols = dv.line_points(None)
+        np.testing.assert_array_equal(np.asarray(h["u2_density"].colors), cols)
+    # one c's distribution instead of the mean over c
+    dbg.gui["draw_c"].value = "c1"
+    _, _, cols = dbg.current.line_points(1)
+    np.testing.assert_array_equal(np.asarray(dbg.handles["u2_density"].colors), cols)
+    dbg.gui["draw_c"].value = "all c"
+
+
+def test_result_colours_use_the_one_error_scale(dbg, scene_run_fast):
+    """The x cloud: core's valid correspondences, coloured on the shared error scale."""
+    corr = scene_run_fast.trace.one(Correspondences)
+    cloud = dbg.handles["cloud"]
+    np.testing.assert_allclose(np.asarray(cloud.points), corr.x[corr.valid], atol=1e-3)
+    want = style.err_colors(corr.x_err[corr.valid], dbg.diam)
+    np.testing.assert_array_equal(np.asarray(cloud.colors), want)
+    at5 = np.abs(corr.x_err[corr.valid] / dbg.diam - 0.05) < 1e-3
+    assert at5.any()
+    assert (
+        np.abs(np.asarray(cloud.colors)[at5].astype(int) - (255, 220, 0)).max(axis=1) <= 6
+    ).all()
 
 
 def test_play_toggle_advances_draws(dbg):
@@ -183,18 +243,42 @@ def test_refinement_slider_moves_estimate(dbg, scene_run_fast):
         assert dbg.stage == "refinement"
         np.testing.assert_allclose(_pose(dbg.handles["est_mesh"]), ref.poses[i], atol=1e-6)
     dbg.gui["refine_slider"].value = 0
-    dbg.gui["stage"].value = "result"  # leaving refinement puts the estimate back
+    dbg.gui["stage"].value = "Result"  # leaving refinement puts the estimate back
     np.testing.assert_allclose(
         _pose(dbg.handles["est_mesh"]), scene_run_fast.run.result.world_T_obj, atol=1e-6
     )
     assert dbg.handles["cloud"].visible and dbg.handles["est_mesh"].visible
 
 
-def test_stage_dropdown_and_layers(dbg):
-    dbg.gui["stage"].value = "masks"
+def test_one_stage_control(dbg):
+    """The Stage buttons are the one control: choosing a panel shows its panel only and its
+    3D stage; a panel's own slider enters that stage and the buttons follow."""
+    want = {
+        "Masks": "masks",
+        "Draw": "draws",
+        "Probe": "draws",
+        "Triplet": "triplets",
+        "Hypothesis": "hypotheses",
+        "Refinement": "refinement",
+        "Result": "result",
+    }
+    assert dict(PANELS) == want
+    for label, stage in want.items():
+        dbg.gui["stage"].value = label  # a click on the button
+        assert dbg.stage == stage and dbg.panel == label
+        assert [k for k, f in dbg.panels.items() if f.visible] == [label]
+        for st in ("masks", "draws", "triplets", "hypotheses"):
+            assert dbg.handles[f"stage_{st}"].visible == (st == stage)
+    dbg.gui["hyp_slider"].value = 2
+    assert dbg.stage == "hypotheses" and dbg.gui["stage"].value == "Hypothesis"
+    assert dbg.panels["Hypothesis"].visible and not dbg.panels["Result"].visible
+
+
+def test_stage_buttons_and_layers(dbg):
+    dbg.gui["stage"].value = "Masks"
     assert dbg.handles["stage_masks"].visible and not dbg.handles["stage_draws"].visible
     assert "1500 u1s" in dbg.gui["stage_info"].content
-    dbg.gui["stage"].value = "result"
+    dbg.gui["stage"].value = "Result"
     dbg.gui["show_gt_mesh"].value = False
     assert not dbg.handles["gt_mesh"].visible
     dbg.gui["show_gt_mesh"].value = True
@@ -224,8 +308,8 @@ def test_probe_peaks_at_true_surface_point(dbg, scene_run_fast):
     g["probe_y"].value = y
     d = dbg.current_draw
     assert d.index == -1 and d.view == 0 and tuple(int(t) for t in d.pix) == (x, y)
-    assert dbg.stage == "draws"
-    np.testing.assert_array_equal(np.asarray(dbg.handles["heat"].colors), heat_colors(d.p_c))
+    assert dbg.stage == "draws" and dbg.panel == "Probe"
+    _check_heat(np.asarray(dbg.handles["heat"].colors), d.p_c)
     syms = torch.tensor(symmetry_transforms(sr.dataset.object(sr.crops.obj_id)))
     peak = torch.tensor(dbg.surface[int(np.argmax(d.p_c))], dtype=torch.float64)
     true = torch.tensor(v0.obj_coords[y, x], dtype=torch.float64)
@@ -244,13 +328,15 @@ def test_click_on_frustum_probes_that_pixel(dbg):
     event = SimpleNamespace(
         ray_origin=tuple(o), ray_direction=tuple((q - o) / np.linalg.norm(q - o))
     )
-    dbg._frustum_click_cb(view)(event)
+    dbg.frustum_click_cb(view)(event)
     d = dbg.current_draw
     assert d.view == view and tuple(int(t) for t in d.pix) == pix
     assert int(dbg.gui["probe_x"].value) == pix[0] and int(dbg.gui["probe_y"].value) == pix[1]
 
 
 def test_callbacks_thread_safe(dbg):
+    """Probes and rank changes from several threads leave one consistent state: the nodes
+    show the draw the debugger says it shows, the ghost the rank its slider says."""
     errors: list[BaseException] = []
 
     def worker(k: int) -> None:
@@ -269,6 +355,16 @@ def test_callbacks_thread_safe(dbg):
     for t in ts:
         t.join(timeout=60)
     assert not errors
+    dv = dbg.current
+    assert dv.index == -1 and tuple(int(t) for t in dv.pix) == (102, 110)
+    ok = dv.valid
+    np.testing.assert_allclose(np.asarray(dbg.handles["x"].points), dv.x[ok], atol=1e-3)
+    pos = dbg.geoms[dv.view].plane_points(dv.pix[None])[0]
+    np.testing.assert_allclose(np.asarray(dbg.handles["u1"].position), pos, atol=1e-4)
+    rank = int(dbg.gui["hyp_slider"].value)
+    np.testing.assert_allclose(
+        _pose(dbg.handles["hyp_ghost"]), dbg.vm.hypotheses.poses[rank], atol=1e-6
+    )
 
 
 def test_save_scene_never_overwrites(dbg, tmp_path):
@@ -289,9 +385,15 @@ def test_save_scene_never_overwrites(dbg, tmp_path):
 
 
 def test_time_step(dbg):
+    """The latency measurement really steps the draw slider and probes (n of each)."""
+    s = dbg.gui["draw_slider"]
+    s.value = 0
     t = dbg.time_step(n=3)
-    assert t["n"] == 3
-    assert 0 < t["step_ms"] < 2000 and 0 < t["probe_ms"] < 2000
+    assert int(s.value) == 3  # three steps taken
+    assert dbg.current.index == -1  # the last action was a live probe
+    for k in ("step_ms", "probe_ms", "step_max_ms", "probe_max_ms"):
+        assert np.isfinite(t[k]) and 0 < t[k] < 2000, k
+    assert t["step_max_ms"] >= t["step_ms"] and t["probe_max_ms"] >= t["probe_ms"]
 
 
 @pytest.mark.slow
@@ -347,7 +449,16 @@ def test_browser_renders_scene(scene_run_fast):
         with open("/tmp/viser_screenshot.png", "wb") as f:
             f.write(png)
         assert not browser.is_blank(png, region=(0, 0, 1200, 1000), min_colors=200)
-        for word in ("Stage", "Draw", "Probe", "Triplet", "Hypothesis", "Refinement", "MSSD"):
+        for word in (
+            "Stage",
+            "Draw",
+            "Probe",
+            "Triplet",
+            "Hypothesis",
+            "Refinement",
+            "Result",
+            "MSSD",
+        ):
             assert word in text, word
     finally:
         d.stop()

@@ -1,0 +1,75 @@
+"""rerun: the recording's default layout (big 3D world view, plots and text, crops)."""
+
+from __future__ import annotations
+
+import numpy as np
+import rerun.blueprint as rrb
+
+from episurf_viz.view import RunView
+
+
+def _oblique(away: np.ndarray) -> np.ndarray:
+    """Unit direction 40 degrees above the table, on the side of ``away`` (world z up)."""
+    flat = np.array([away[0], away[1], 0.0])
+    if np.linalg.norm(flat) < 1e-6:
+        flat = np.array([1.0, 0.0, 0.0])
+    flat /= np.linalg.norm(flat)
+    el = np.deg2rad(40.0)
+    return np.cos(el) * flat + np.array([0.0, 0.0, np.sin(el)])
+
+
+def build_blueprint(vm: RunView) -> rrb.Blueprint:
+    """The default layout: big 3D world view, plots and text on the right, crops below."""
+    sc = vm.scene
+    n = len(sc.cameras)
+    target = sc.ref_pose[:3, 3]
+    cams = np.stack([c.world_T_cam[:3, 3] for c in sc.cameras])
+    eye = target + 2.5 * sc.diameter * _oblique(cams.mean(axis=0) - target)
+    hidden = [f"- world/cams/v{i}/full/**" for i in range(n)]
+    world = rrb.Spatial3DView(
+        origin="world",
+        name="world (mm)",
+        contents=["+ $origin/**", *hidden],
+        eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0, 0, 1]),
+    )
+    surface = rrb.Spatial3DView(
+        origin="world/draw/surface", name="p(c|u1) on the surface (object frame)"
+    )
+    plots = rrb.Tabs(
+        surface,
+        rrb.BarChartView(origin="plots/draw/p_u2", name="p(u2|u1,c0)"),
+        rrb.TimeSeriesView(origin="plots/triplet/snr", name="triplet SNR"),
+        rrb.TimeSeriesView(origin="plots/triplet/pose_err_mm", name="triplet error"),
+        rrb.TimeSeriesView(origin="plots/hypothesis/score", name="hypothesis scores"),
+        rrb.TimeSeriesView(origin="plots/hypothesis/pose_err_mm", name="hypothesis error"),
+        rrb.TextLogView(origin="info/hypothesis", name="hypotheses"),
+        rrb.TimeSeriesView(origin="plots/refine/objective", name="refine objective"),
+        rrb.TimeSeriesView(origin="plots/refine/pose_err_mm", name="refine error"),
+    )
+    side = rrb.Vertical(
+        rrb.Tabs(
+            rrb.TextDocumentView(origin="info/summary", name="summary"),
+            rrb.TextDocumentView(origin="info/config", name="config"),
+        ),
+        plots,
+        row_shares=[1, 1],
+    )
+    crops = rrb.Horizontal(
+        *[rrb.Spatial2DView(origin=f"world/cams/v{i}/crop", name=f"crop v{i}") for i in range(n)],
+        name="crops",
+    )
+    fulls = rrb.Horizontal(
+        *[rrb.Spatial2DView(origin=f"world/cams/v{i}/full", name=f"image v{i}") for i in range(n)],
+        name="full images",
+    )
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(world, side, column_shares=[2, 1]),
+            rrb.Tabs(crops, fulls),
+            row_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="draw", state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"),
+        collapse_panels=False,
+    )
