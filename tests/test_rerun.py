@@ -22,17 +22,16 @@ from rerun.chunk import RrdReader
 
 from core.errors import DataError
 from core.trace import Correspondences, Hypotheses, MemoryTrace, Refinement, Triplets
-from episurf_viz import rerun_sink
-from episurf_viz.rerun_sink import (
-    N_TRIPLETS,
+from episurf_viz.rerun import (
     check_recording,
-    hypothesis_order,
     recording_id,
     rerun_binary,
     serve_recording,
     write_recording,
 )
+from episurf_viz.rerun import recording as rerun_recording
 from episurf_viz.versions import dependency_versions
+from episurf_viz.view import build_view, style
 
 TIMELINES = {"draw", "triplet", "hypothesis", "refine_iter"}
 
@@ -150,7 +149,7 @@ def test_every_stage_is_recorded(scene_run_fast, rrd):
         assert rows[(f"/{ent}", None)] == 1, ent
     assert rows[("/world/corr", None)] == 1
 
-    n_trip = min(N_TRIPLETS, len(sr.trace.one(Triplets).snr))
+    n_trip = len(sr.trace.one(Triplets).snr)
     for ent in ("world/triplet/x", "world/triplet/c_pose", "world/triplet/c_gt"):
         assert rows[(f"/{ent}", "triplet")] == n_trip, ent
     assert rows[("/world/triplet/pose", "triplet")] == n_trip
@@ -187,14 +186,18 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
                 np.testing.assert_allclose(got[i], [d.pix + 0.5], atol=1e-4)
             else:
                 assert got[i] == []
-    # hypotheses ranked by total score: rank 0 is the best
+    # hypotheses ranked by total score: rank 0 is core's winner, totals never increase
     hyp = sr.trace.one(Hypotheses)
-    order = hypothesis_order(hyp)
-    assert hyp.total[order[0]] == hyp.total.max()
     trans = _column(rrd, "/world/hypothesis", "Transform3D:translation", "hypothesis")
-    np.testing.assert_allclose(trans[0][0], hyp.poses[order[0]][:3, 3], rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(trans[0][0], hyp.poses[hyp.best][:3, 3], rtol=1e-5, atol=1e-3)
     totals = _column(rrd, "/plots/hypothesis/score/total", "Scalars:scalars", "hypothesis")
-    assert [totals[r][0] for r in range(len(order))] == pytest.approx(hyp.total[order])
+    shown = np.array([totals[r][0] for r in range(len(hyp.total))])
+    assert shown[0] == pytest.approx(hyp.total[hyp.best])
+    assert (np.diff(shown) <= 0).all()
+    assert sorted(shown) == pytest.approx(sorted(hyp.total))  # every hypothesis, once
+    for r in (1, len(shown) // 2, len(shown) - 1):  # each rank's pose is its score's
+        h = int(np.flatnonzero(hyp.total == shown[r])[0])
+        np.testing.assert_allclose(trans[r][0], hyp.poses[h][:3, 3], rtol=1e-5, atol=1e-3)
     # refinement objective per iterate
     ref = sr.trace.one(Refinement)
     obj = _column(rrd, "/plots/refine/objective", "Scalars:scalars", "refine_iter")
@@ -202,7 +205,7 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
     # valid correspondences only
     corr = sr.trace.one(Correspondences)
     pts = _static(rrd, "/world/corr", "Points3D:positions")
-    assert len(pts) == int((corr.valid & np.isfinite(corr.x).all(axis=1)).sum())
+    np.testing.assert_allclose(np.array(pts), corr.x[corr.valid], atol=1e-3)
     # reproducibility info
     assert _static(rrd, "/__properties/episurf", "command") == [sr.command]
     versions = json.loads(_static(rrd, "/__properties/episurf", "versions")[0])
@@ -213,6 +216,51 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
     assert sr.command in _static(rrd, "/info/summary", "TextDocument:text")[0]
     assert RrdReader(rrd).recordings()[0].recording_id == recording_id(sr)
     assert _static(rrd, "/__properties/write", "complete") == [True]
+
+
+def _colors(packed: list[int]) -> np.ndarray:
+    """rerun's packed 0xRRGGBBAA colours -> (N, 3) uint8 RGB."""
+    c = np.asarray(packed, dtype=np.uint64)
+    return np.stack([(c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255], axis=1).astype(np.uint8)
+
+
+def test_recording_shows_the_view_model(scene_run_fast, rrd):
+    """Contract: per draw, what the recording holds (read back from the file) is the view
+    model's: valid x's and their error colours, u2s, p(u2) points, rays, p(c|u1) colours."""
+    vm = build_view(scene_run_fast)
+    dvs = vm.traced_views()
+    x = _column(rrd, "/world/draw/x", "Points3D:positions", "draw")
+    xc = _column(rrd, "/world/draw/x", "Points3D:colors", "draw")
+    ray1 = _column(rrd, "/world/draw/ray1", "LineStrips3D:strips", "draw")
+    rays2 = _column(rrd, "/world/draw/ray2", "LineStrips3D:strips", "draw")
+    heat = _column(rrd, "/world/draw/surface/p_c", "Points3D:colors", "draw")
+    for i, dv in enumerate(dvs):
+        ok = dv.valid
+        np.testing.assert_allclose(np.array(x[i]), dv.x[ok], atol=1e-3)
+        np.testing.assert_array_equal(_colors(xc[i]), dv.x_colors[ok])
+        np.testing.assert_allclose(np.array(ray1[i][0]), dv.ray1, atol=1e-2)
+        np.testing.assert_allclose(np.array(rays2[i]), dv.rays2[ok], atol=1e-2)
+        np.testing.assert_array_equal(_colors(heat[i]), dv.p_c_colors)
+        views, pix, cols = dv.line_points(None)
+        start = 0
+        for v, p in zip(views, pix, strict=True):
+            base = f"/world/cams/v{v}/crop"
+            got = _column(rrd, f"{base}/p_u2", "Points2D:positions", "draw")[i]
+            np.testing.assert_allclose(np.array(got).reshape(-1, 2), p + 0.5, atol=1e-4)
+            gc = _column(rrd, f"{base}/p_u2", "Points2D:colors", "draw")[i]
+            np.testing.assert_array_equal(_colors(gc), cols[start : start + len(p)])
+            start += len(p)
+            u2 = _column(rrd, f"{base}/u2", "Points2D:positions", "draw")[i]
+            sel = ok & (dv.u2_view == v)
+            np.testing.assert_allclose(np.array(u2).reshape(-1, 2), dv.u2_pix[sel] + 0.5, atol=1e-4)
+    # the same error scale as the viser debugger: 5 % of the diameter is yellow
+    assert tuple(style.err_colors(np.array([0.05 * vm.scene.diameter]), vm.scene.diameter)[0]) == (
+        255,
+        220,
+        0,
+    )
+    cloud_c = _colors(_static(rrd, "/world/corr", "Points3D:colors"))
+    np.testing.assert_array_equal(cloud_c, vm.scene.cloud_colors)
 
 
 def test_same_run_writes_the_same_content(scene_run_fast, tmp_path):
@@ -276,9 +324,9 @@ def test_ctrl_c_still_leaves_a_valid_file(scene_run_fast, tmp_path, monkeypatch)
     def interrupt(rec, ctx):
         raise KeyboardInterrupt
 
-    stages = rerun_sink.STAGES
-    cut = stages.index(rerun_sink._log_draws) + 1
-    monkeypatch.setattr(rerun_sink, "STAGES", (*stages[:cut], interrupt, *stages[cut:]))
+    stages = rerun_recording.STAGES
+    cut = stages.index(rerun_recording.log_draws) + 1
+    monkeypatch.setattr(rerun_recording, "STAGES", (*stages[:cut], interrupt, *stages[cut:]))
     path = tmp_path / "partial.rrd"
     with pytest.raises(KeyboardInterrupt):
         write_recording(scene_run_fast, path)
@@ -296,7 +344,7 @@ def test_a_failure_leaves_no_file(scene_run_fast, tmp_path, monkeypatch):
     def boom(rec, ctx):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(rerun_sink, "STAGES", (*rerun_sink.STAGES[:3], boom))
+    monkeypatch.setattr(rerun_recording, "STAGES", (*rerun_recording.STAGES[:3], boom))
     with pytest.raises(RuntimeError):
         write_recording(scene_run_fast, tmp_path / "x.rrd")
     assert list(tmp_path.iterdir()) == []
