@@ -24,55 +24,14 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import nn
 
 from core.errors import DataError
-
-
-def _first(keys: list[str], n: int = 5) -> str:
-    shown = ", ".join(keys[:n])
-    return shown + (", ..." if len(keys) > n else "")
-
-
-def state_dict_mismatch(expected: dict[str, Any], given: dict[str, Any], what: str) -> str | None:
-    """A one-line description of missing / unexpected / mis-shaped keys, or None if they match."""
-    missing = [k for k in expected if k not in given]
-    unexpected = [k for k in given if k not in expected]
-    shapes = [
-        k
-        for k in expected
-        if k in given
-        and isinstance(given[k], torch.Tensor)
-        and tuple(given[k].shape) != tuple(expected[k].shape)
-    ]
-    not_tensor = [k for k in expected if k in given and not isinstance(given[k], torch.Tensor)]
-    parts = []
-    if missing:
-        parts.append(f"{len(missing)} missing keys ({_first(missing)})")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected keys ({_first(unexpected)})")
-    if shapes:
-        shown = ", ".join(
-            f"{k} {tuple(given[k].shape)} != {tuple(expected[k].shape)}" for k in shapes[:3]
-        )
-        parts.append(
-            f"{len(shapes)} keys of the wrong shape ({shown}{', ...' if len(shapes) > 3 else ''})"
-        )
-    if not_tensor:
-        parts.append(f"{len(not_tensor)} entries that are not tensors ({_first(not_tensor)})")
-    if not parts:
-        return None
-    return f"{what}: state dict does not match the model: " + "; ".join(parts)
-
-
-def load_state_strict(model: nn.Module, state: dict[str, Any], what: str = "model") -> None:
-    """Load ``state`` into ``model``; DataError on any key or shape mismatch."""
-    if not isinstance(state, dict):
-        raise DataError(f"{what}: state dict must be a dict, got {type(state).__name__}")
-    msg = state_dict_mismatch(model.state_dict(), state, what)
-    if msg:
-        raise DataError(msg)
-    model.load_state_dict(state, strict=True)
+from core.models.compact import (  # the strict state-dict checks live with the model
+    CompactModel,
+    compact_from_dict,
+    is_compact_dict,
+    load_state_strict,
+)
 
 
 def read_file(path: str | Path, allow_pickle: bool = False) -> Any:
@@ -280,7 +239,6 @@ def load_model_file(
     Returns:
         a :class:`core.models.base.CorrespondenceModel` in eval mode.
     """
-    from core.models.compact import compact_from_dict, is_compact_dict
 
     d = read_file(path, allow_pickle=allow_pickle)
     if not isinstance(d, dict):
@@ -317,7 +275,6 @@ def load_model_file(
 
 def save_model_file(model, path: str | Path) -> None:
     """Save a compact model (its dict) or a SurfEmb model (Lightning-style dict)."""
-    from core.models.compact import CompactModel
     from core.models.surfemb import SurfEmbModel
 
     if isinstance(model, CompactModel):
