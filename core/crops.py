@@ -112,6 +112,17 @@ def crop_box(points_2d: np.ndarray, pad: float = 1.2) -> tuple[float, float, flo
     return float(centre[0] - side / 2), float(centre[1] - side / 2), side
 
 
+def project_points(
+    pts_obj: np.ndarray, cam_T_obj: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Object points (N, 3) mm -> their pixels (N, 2) under ``cam_T_obj`` (4, 4) and ``K``
+    (3, 3), and their depths (N,) mm (check them: a point at depth <= 0 has no pixel)."""
+    pts = pts_obj @ cam_T_obj[:3, :3].T + cam_T_obj[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pts @ K.T)[:, :2] / pts[:, 2:3]
+    return uv, pts[:, 2]
+
+
 def crop_affine(box: tuple[float, float, float], res: int) -> np.ndarray:
     """(3, 3) map from full-image pixel coordinates to crop pixel coordinates."""
     x0, y0, side = box
@@ -194,13 +205,12 @@ def make_crop_view(
     mesh = scene.dataset.mesh(inst.obj_id)
     if box is None:
         hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
-        pts = hull @ inst.cam_T_obj[:3, :3].T + inst.cam_T_obj[:3, 3]
-        if np.any(pts[:, 2] <= 1e-6):
+        uv, depth = project_points(np.asarray(hull), inst.cam_T_obj, cam.K)
+        if np.any(depth <= 1e-6):
             raise DataError(
                 f"{scene.path / 'scene_gt.json'}: image {im_id} instance {gt_id} field "
                 "'cam_t_m2c' puts the object (partly) behind the camera; expected it in front"
             )
-        uv = (pts @ cam.K.T)[:, :2] / pts[:, 2:3]
         box = crop_box(uv, pad)
     A = crop_affine(box, res)
     K_crop = A @ cam.K

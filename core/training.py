@@ -180,7 +180,7 @@ class TrainingRenderer:
         from core.render_gl import GLRenderer, default_material, to_pyrender_mesh
         from core.surface import sample_surface
         from core.synth.parts import Part
-        from core.synth.scenes import _environment, _part_infos
+        from core.synth.scenes import environment, part_infos
 
         self.cfg = config
         self.shadow_map = shadow_map
@@ -193,7 +193,7 @@ class TrainingRenderer:
             torch.from_numpy(sample_surface(m, config.n_surface).points) for m in self.meshes
         ]
         parts = [Part(o, f"obj_{o}", m) for o, m in zip(self.obj_ids, self.meshes, strict=True)]
-        self.infos = _part_infos(parts)
+        self.infos = part_infos(parts)
         self.hulls = [np.asarray(m.convex_hull.vertices) for m in self.meshes]
         rng = np.random.default_rng([seed, 99])
         self.materials = []  # per object: list of pyrender meshes
@@ -205,7 +205,7 @@ class TrainingRenderer:
                 mat = default_material(np.clip(grey + tint, 0, 1), rng.uniform(0.35, 0.75))
                 variants.append(to_pyrender_mesh(m, mat))
             self.materials.append(variants)
-        self.environments = [_environment(rng)[:2] for _ in range(n_environments)]
+        self.environments = [environment(rng)[:2] for _ in range(n_environments)]
         self.occluders = []
         for shape in _primitives():
             for _ in range(3):
@@ -234,9 +234,8 @@ class TrainingRenderer:
         raise RuntimeError("could not render a training sample with the target in view")
 
     def _try_sample(self, rng: np.random.Generator) -> Sample | None:
-        from core.crops import crop_affine, crop_box
-        from core.render_gl import DirectionalLight, SpotLight
-        from core.synth.scenes import look_at, sample_layout
+        from core.crops import crop_affine, crop_box, project_points
+        from core.synth.scenes import key_and_fill_lights, look_at, primesense_K, sample_layout
 
         cfg = self.cfg
         n = len(self.obj_ids)
@@ -261,19 +260,14 @@ class TrainingRenderer:
         )
         look = centre + rng.normal(0.0, [40.0, 40.0, 15.0])
         cam_T_world = look_at(eye, look, np.deg2rad(rng.normal(0.0, cfg.roll_deg)))
-        K = np.array(
-            [
-                [1075.65 * (1 + rng.normal(0, 0.01)), 0.0, 360.0 + rng.uniform(-5, 5)],
-                [0.0, 1073.90 * (1 + rng.normal(0, 0.01)), 270.0 + rng.uniform(-5, 5)],
-                [0.0, 0.0, 1.0],
-            ]
-        )
+        fx_gain, dcx = 1 + rng.normal(0, 0.01), rng.uniform(-5, 5)
+        fy_gain, dcy = 1 + rng.normal(0, 0.01), rng.uniform(-5, 5)
+        K = primesense_K(fx_gain=fx_gain, fy_gain=fy_gain, dcx=dcx, dcy=dcy)
         cam_T_objs = [cam_T_world @ T for T in world_T_objs]
         T_t = cam_T_objs[ti]
-        pts = self.hulls[t] @ T_t[:3, :3].T + T_t[:3, 3]
-        if np.any(pts[:, 2] <= 50.0):
+        uv, depth = project_points(self.hulls[t], T_t, K)
+        if np.any(depth <= 50.0):
             return None
-        uv = (pts @ K.T)[:, :2] / pts[:, 2:3]
         x0, y0, side = crop_box(uv, cfg.pad * rng.uniform(0.95, 1.12))
         x0 += rng.normal(0.0, 0.025) * side
         y0 += rng.normal(0.0, 0.025) * side
@@ -310,19 +304,10 @@ class TrainingRenderer:
             [rng.uniform(-600, 600), rng.uniform(-600, 600), rng.uniform(900, 1700)]
         )
         key_int = rng.uniform(1.4, 3.0) * float((key_pos - centre) @ (key_pos - centre))
-        Rc = cam_T_world[:3, :3]
-        fill_dir = Rc.T @ np.array([0.0, 0.0, 1.0]) + np.array([0.0, 0.0, -0.5])
-        fill_dir = fill_dir + rng.normal(0.0, 0.3, size=3)
-        lights = [
-            SpotLight(
-                Rc @ key_pos + cam_T_world[:3, 3],
-                Rc @ (centre - key_pos),
-                key_int,
-                inner_cone_deg=22.0,
-                outer_cone_deg=32.0,
-            ),
-            DirectionalLight(Rc @ fill_dir, rng.uniform(0.4, 1.4)),
-        ]
+        fill_noise = rng.normal(0.0, 0.3, size=3)
+        lights = key_and_fill_lights(
+            cam_T_world, key_pos, centre, key_int, fill_noise, rng.uniform(0.4, 1.4)
+        )
         with _shadow_map_size(self.shadow_map):
             rgb, _ = self.big.render(
                 meshes,

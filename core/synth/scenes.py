@@ -65,6 +65,54 @@ ProgressFn = Callable[[int, int], None]
 # --------------------------------------------------------------------------- poses
 
 
+def primesense_K(
+    sx: float = 1.0,
+    sy: float = 1.0,
+    fx_gain: float = 1.0,
+    fy_gain: float = 1.0,
+    dcx: float = 0.0,
+    dcy: float = 0.0,
+) -> np.ndarray:
+    """(3, 3) Primesense-like intrinsics (T-LESS's camera) for an image scaled by ``sx``,
+    ``sy`` from 720 x 540, focal lengths times ``fx_gain``, ``fy_gain``, principal point
+    shifted by ``dcx``, ``dcy`` px (callers draw the jitter, in their own order)."""
+    return np.array(
+        [
+            [PRIMESENSE_FX * sx * fx_gain, 0.0, PRIMESENSE_CX * sx + dcx],
+            [0.0, PRIMESENSE_FY * sy * fy_gain, PRIMESENSE_CY * sy + dcy],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def key_and_fill_lights(
+    cam_T_world: np.ndarray,
+    key_pos: np.ndarray,
+    target: np.ndarray,
+    key_intensity: float,
+    fill_noise: np.ndarray,
+    fill_intensity: float,
+) -> list:
+    """The two lights of every render, in the camera frame: a spot key light at ``key_pos``
+    (world, mm) aimed at ``target`` (cones 22 / 32 degrees), and a directional fill light
+    travelling roughly along the optical axis and downwards (plus ``fill_noise``, (3,))."""
+    from core.render_gl import DirectionalLight, SpotLight
+
+    R = cam_T_world[:3, :3]
+    fill_dir = R.T @ np.array([0.0, 0.0, 1.0]) + np.array([0.0, 0.0, -0.5])
+    fill_dir = fill_dir + fill_noise
+    return [
+        SpotLight(
+            R @ key_pos + cam_T_world[:3, 3],
+            R @ (target - key_pos),
+            key_intensity,
+            inner_cone_deg=22.0,
+            outer_cone_deg=32.0,
+        ),
+        DirectionalLight(R @ fill_dir, fill_intensity),
+    ]
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> np.ndarray:
     """``cam_T_world`` ``(4, 4)`` of an OpenCV camera at ``eye`` looking at ``target``.
 
@@ -140,14 +188,14 @@ def _rot_z3(a: float) -> np.ndarray:
 
 
 @dataclass
-class _PartInfo:
+class PartInfo:
     part: Part
     rests: list[np.ndarray]  # world_R_obj (3, 3) before yaw
     rest_zmin: list[float]  # min z of R @ v, mm
     rest_radius: list[float]  # max xy distance of R @ v from the object origin, mm
 
 
-def _part_infos(parts: list[Part]) -> list[_PartInfo]:
+def part_infos(parts: list[Part]) -> list[PartInfo]:
     infos = []
     for p in parts:
         rests = stable_rests(p.mesh) or [np.eye(3)]
@@ -157,7 +205,7 @@ def _part_infos(parts: list[Part]) -> list[_PartInfo]:
             vr = v @ R.T
             zmin.append(float(vr[:, 2].min()))
             rad.append(float(np.linalg.norm(vr[:, :2], axis=1).max()))
-        infos.append(_PartInfo(p, rests, zmin, rad))
+        infos.append(PartInfo(p, rests, zmin, rad))
     return infos
 
 
@@ -265,7 +313,7 @@ def _textured_quads(quads: list[np.ndarray], uv_repeat: list[float], image: np.n
     return pyrender.Mesh([prim])
 
 
-def _environment(rng: np.random.Generator, table_half: float = 800.0, room_half: float = 2200.0):
+def environment(rng: np.random.Generator, table_half: float = 800.0, room_half: float = 2200.0):
     """Table top (z = 0, facing up) and a surrounding room, both in the world frame."""
     tex, kind = table_texture(rng)
     h = table_half
@@ -308,7 +356,7 @@ class SceneLayout:
 
 
 def sample_layout(
-    rng: np.random.Generator, infos: list[_PartInfo], include: tuple[int, ...] = ()
+    rng: np.random.Generator, infos: list[PartInfo], include: tuple[int, ...] = ()
 ) -> SceneLayout:
     """4-6 parts in resting poses with random yaw, without overlap of bounding circles.
 
@@ -375,16 +423,9 @@ def sample_cameras(
         )
         target = centre + rng.normal(0.0, [15.0, 15.0, 8.0])
         poses.append(look_at(eye, target, np.deg2rad(rng.normal(0.0, 2.0))))
-        K = np.array(
-            [
-                [PRIMESENSE_FX * sx * (1 + rng.normal(0, 0.002)), 0.0, 0.0],
-                [0.0, PRIMESENSE_FY * sy * (1 + rng.normal(0, 0.002)), 0.0],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-        K[0, 2] = PRIMESENSE_CX * sx + rng.uniform(-4.0, 4.0) * sx
-        K[1, 2] = PRIMESENSE_CY * sy + rng.uniform(-4.0, 4.0) * sy
-        Ks.append(K)
+        fx_gain, fy_gain = 1 + rng.normal(0, 0.002), 1 + rng.normal(0, 0.002)
+        dcx, dcy = rng.uniform(-4.0, 4.0) * sx, rng.uniform(-4.0, 4.0) * sy
+        Ks.append(primesense_K(sx, sy, fx_gain, fy_gain, dcx, dcy))
     return poses, Ks
 
 
@@ -526,13 +567,7 @@ def make_dataset(
     Raises:
         DataError: bad arguments, or a non-empty ``out_dir`` without ``overwrite``.
     """
-    from core.render_gl import (
-        DirectionalLight,
-        GLRenderer,
-        SpotLight,
-        default_material,
-        to_pyrender_mesh,
-    )
+    from core.render_gl import GLRenderer, default_material, to_pyrender_mesh
 
     out_dir = Path(out_dir)
     if int(n_scenes) < 1 or int(n_views) < 1:
@@ -546,7 +581,7 @@ def make_dataset(
 
     parts = make_parts()
     write_models(out_dir / "models", parts)
-    infos = _part_infos(parts)
+    infos = part_infos(parts)
     by_id = {p.obj_id: p for p in parts}
 
     sx, sy = width / PRIMESENSE_W, height / PRIMESENSE_H
@@ -599,7 +634,7 @@ def make_dataset(
             # scenes show every object at least once (duplicates aside).
             featured = (2 * (scene_id - 1) % len(infos), (2 * scene_id - 1) % len(infos))
             layout = sample_layout(rng, infos, include=featured)
-            table, room, _ = _environment(rng)
+            table, room, _ = environment(rng)
             inst_meshes = []
             for obj_id in layout.obj_ids:
                 grey = rng.uniform(0.5, 0.68)
@@ -621,21 +656,12 @@ def make_dataset(
             for im_id in range(n_views):
                 cam_T_world, K = cam_T_worlds[im_id], Ks[im_id]
                 cam_T_objs = [cam_T_world @ T for T in layout.world_T_objs]
-                R = cam_T_world[:3, :3]
                 kp = key_pos + rng.normal(0.0, 80.0, size=3)
-                # Fill light travelling roughly along the optical axis, and downwards.
-                fill_dir = R.T @ np.array([0.0, 0.0, 1.0]) + np.array([0.0, 0.0, -0.5])
-                fill_dir = fill_dir + rng.normal(0.0, 0.25, size=3)
-                lights = [
-                    SpotLight(
-                        R @ kp + cam_T_world[:3, 3],
-                        R @ (layout.centre - kp),
-                        key_int * rng.uniform(0.8, 1.2),
-                        inner_cone_deg=22.0,
-                        outer_cone_deg=32.0,
-                    ),
-                    DirectionalLight(R @ fill_dir, rng.uniform(0.6, 1.2)),
-                ]
+                fill_noise = rng.normal(0.0, 0.25, size=3)
+                k_int = key_int * rng.uniform(0.8, 1.2)
+                lights = key_and_fill_lights(
+                    cam_T_world, kp, layout.centre, k_int, fill_noise, rng.uniform(0.6, 1.2)
+                )
                 rgb, depth = renderer.render(
                     [*inst_meshes, table, room],
                     [*cam_T_objs, cam_T_world, cam_T_world],
