@@ -14,7 +14,7 @@ import urllib.request
 
 import pytest
 
-from episurf_viz.rerun_sink import check_recording
+from episurf_viz.rerun import check_recording
 
 
 def _free_port() -> int:
