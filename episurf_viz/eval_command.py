@@ -39,6 +39,26 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-diagnostics", action="store_true", help="skip the stage diagnostics")
     p.add_argument(
+        "--variants",
+        default=None,
+        help="rows to compute, comma-separated (default: all): single-view, "
+        "single-view-depth, single-view-mv-refined, single-view-depth-mv-refined, multi-view, "
+        "multi-view-refined (the depth rows need the dataset's depth images)",
+    )
+    p.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run the sets as Ray tasks (pip install -e '.[cluster]'): on a local Ray instance "
+        "with --workers x --threads CPUs, or on the running cluster at ADDRESS (e.g. auto, or "
+        "HEAD_IP:6379, see README)",
+    )
+    p.add_argument(
+        "--profile", action="store_true", help="print the seconds per part of a set (mean)"
+    )
+    p.add_argument(
         "--force",
         action="store_true",
         help="overwrite existing --out/--json files and discard an earlier partial run",
@@ -50,7 +70,15 @@ def eval_command(args: argparse.Namespace) -> int:
     import json
 
     from core.bop import BopDataset
-    from episurf_viz.evaluate import EvalSettings, format_summary, plan_eval, run_eval
+    from episurf_viz.evaluate import (
+        DEPTH_VARIANTS,
+        EvalSettings,
+        format_summary,
+        list_sets,
+        parse_variants,
+        plan_eval,
+        run_eval,
+    )
     from episurf_viz.scene_run import resolve_model_spec
 
     # output folders first (cheap), then the inputs, then whether the outputs may be replaced
@@ -60,7 +88,20 @@ def eval_command(args: argparse.Namespace) -> int:
     if args.json is not None and args.json.resolve() == args.out.resolve():
         raise DataError(f"--json {args.json}: the same file as --out")
     ds_path = str((args.dataset or sample_scenes_path()).resolve())
-    model = resolve_model_spec(args.model, BopDataset(ds_path, split=args.split))
+    ds = BopDataset(ds_path, split=args.split)
+    model = resolve_model_spec(args.model, ds)
+    variants = parse_variants(args.variants)
+    if set(variants) & set(DEPTH_VARIANTS):
+        scenes = sorted({s.scene_id for s in list_sets(ds, args.scenes, args.views)})
+        no_depth = [i for i in scenes if not (ds.scene(i).path / "depth").is_dir()]
+        if no_depth and args.variants is not None:
+            raise DataError(
+                f"--variants {args.variants}: the depth rows need depth images; "
+                f"{ds.scene(no_depth[0]).path / 'depth'} does not exist"
+            )
+        if no_depth:
+            variants = tuple(v for v in variants if v not in DEPTH_VARIANTS)
+            print(f"no depth images in scene {no_depth[0]:06d}: the depth rows are left out")
     settings = EvalSettings(
         dataset=ds_path,
         split=args.split,
@@ -69,6 +110,7 @@ def eval_command(args: argparse.Namespace) -> int:
         seed=args.seed,
         diagnostics=not args.no_diagnostics,
         preset=args.preset,
+        variants=variants,
     )
     plan = plan_eval(settings, args.scenes, args.out, limit=args.limit, force=args.force)
     for path, option in [*plan.outputs(), *outputs[1:]]:
@@ -78,15 +120,20 @@ def eval_command(args: argparse.Namespace) -> int:
 
     threads, line = choose_threads(args.threads, args.workers)
     print(line)
+    if args.ray is not None:
+        where = "a local Ray instance" if args.ray == "local" else f"the Ray cluster {args.ray}"
+        print(f"backend: Ray tasks on {where}, {threads} thread(s) each")
 
     from tqdm import tqdm
 
-    with tqdm(desc="instance sets", unit="set") as bar:
+    bar: list[tqdm] = []
+    try:
 
-        def progress(done: int, total: int) -> None:
-            bar.total = total
-            bar.n = done
-            bar.refresh()
+        def progress(done: int, total: int, failed: int) -> None:
+            if not bar:  # created at the first report, so a resumed run's ETA counts new sets
+                bar.append(tqdm(desc="instance sets", unit="set", total=total, initial=done))
+            bar[0].update(done + failed - bar[0].n)
+            bar[0].set_postfix(failed=failed, refresh=True)
 
         summary = run_eval(
             settings,
@@ -97,10 +144,17 @@ def eval_command(args: argparse.Namespace) -> int:
             progress=progress,
             force=args.force,
             threads=threads,
+            ray=args.ray,
         )
-    print(format_summary(summary))
+    finally:
+        if bar:
+            bar[0].close()
+    print(format_summary(summary, profile=args.profile))
     print(f"wrote {args.out} (and the single-view / multi-view variants beside it)")
     if args.json is not None:
         write_text_atomic(args.json, json.dumps(summary, indent=2))
         print(f"wrote {args.json}")
+    if summary["failed"]:
+        print(f"{len(summary['failed'])} set(s) failed (listed above); exit code 1")
+        return 1
     return 0

@@ -15,6 +15,7 @@ parallel worker processes.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing as mp
@@ -22,7 +23,7 @@ import os
 import shlex
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,16 +34,57 @@ from core.allocator import keep_freed_memory
 from core.bop import BopDataset
 from core.config import EstimatorConfig, preset_config
 from core.crops import CropSet, make_crop_set
+from core.depth_refine import depth_refine
 from core.errors import DataError
 from core.estimate import estimate_pose
 from core.groups import LinkedInstance, dataset_groups, linked_instances
 from core.metrics import mspd, mssd, vsd
+from core.multiview_refine import refine_over_views
 from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
 from core.results_csv import ResultRow, write_results
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, MaskSamples, MemoryTrace, Triplets
 
-VARIANTS = ("single_view", "multi_view", "multi_view_refined")
+VARIANTS = (
+    "single_view",
+    "single_view_depth",
+    "single_view_mv_refined",
+    "single_view_depth_mv_refined",
+    "multi_view",
+    "multi_view_refined",
+)
+"""Every row of the table, in the paper's order (Table 1): SurfEmb single-view; + its depth
+refinement; + the multi-view refinement of each (over the linked views); the multi-view
+hypotheses (EpiSurfEmb); + multi-view refinement."""
+
+SINGLE_VIEW_VARIANTS = VARIANTS[:4]
+DEPTH_VARIANTS = ("single_view_depth", "single_view_depth_mv_refined")
+VARIANT_NAMES = {
+    "single_view": "SurfEmb single-view",
+    "single_view_depth": "  + depth refinement",
+    "single_view_mv_refined": "  + multi-view refinement",
+    "single_view_depth_mv_refined": "  + depth + multi-view ref.",
+    "multi_view": "multi-view hypotheses",
+    "multi_view_refined": "  + multi-view refinement",
+}
+
+
+def parse_variants(text: str | None) -> tuple[str, ...]:
+    """``--variants``: comma-separated names of :data:`VARIANTS` (any order; ``all``); returned
+    in the table's order. DataError naming the unknown one."""
+    if text is None or text.strip() == "all":
+        return VARIANTS
+    names = [t.strip().replace("-", "_") for t in text.split(",") if t.strip()]
+    for n in names:
+        if n not in VARIANTS:
+            raise DataError(
+                f"--variants: unknown variant {n!r}; expected some of "
+                + ", ".join(v.replace("_", "-") for v in VARIANTS)
+                + " (comma-separated) or all"
+            )
+    if not names:
+        raise DataError("--variants: expected at least one variant name")
+    return tuple(v for v in VARIANTS if v in names)
 
 
 @dataclass(frozen=True)
@@ -52,6 +94,7 @@ class EvalSettings:
     ``config`` (the estimator's parameters as JSON) and ``model_digest`` (SHA-256 of the model
     file, ``oracle`` for the oracle) are filled in from the other fields when left empty, so a
     resume notices a changed estimator default or a model file replaced at the same path.
+    ``variants``: the rows computed (:data:`VARIANTS`, the table's order).
     """
 
     dataset: str
@@ -63,6 +106,7 @@ class EvalSettings:
     preset: str = "paper"
     config: str = ""
     model_digest: str = ""
+    variants: tuple[str, ...] = VARIANTS
 
     def __post_init__(self) -> None:
         if not self.config:
@@ -70,6 +114,7 @@ class EvalSettings:
             object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
         if not self.model_digest:
             object.__setattr__(self, "model_digest", _model_digest(self.model))
+        object.__setattr__(self, "variants", tuple(v for v in VARIANTS if v in self.variants))
 
     def key(self) -> str:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
@@ -112,6 +157,30 @@ def set_id(inst: LinkedInstance) -> str:
 # --------------------------------------------------------------------------- one set
 
 
+class Profile:
+    """Seconds spent per part of a set's evaluation (``with prof("part"): ...`` adds up)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def __call__(self, part: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(part, time.perf_counter() - t0)
+
+    def add(self, part: str, seconds: float) -> None:
+        self.seconds[part] = self.seconds.get(part, 0.0) + seconds
+
+    def add_estimate(self, what: str, timings: dict[str, float], total: float) -> None:
+        """An estimate's own stage timings as ``what/<stage>`` (the rest as ``what/other``)."""
+        for stage, t in timings.items():
+            self.add(f"{what}/{stage}", t)
+        self.add(f"{what}/other", max(0.0, total - sum(timings.values())))
+
+
 class SetEvaluator:
     """Estimates and scores instance sets (one per worker process)."""
 
@@ -132,8 +201,11 @@ class SetEvaluator:
         return self._renderers[(w, h)]
 
     def run(self, inst: LinkedInstance) -> dict[str, Any]:
-        """Rows, errors and diagnostics of one set (JSON-able)."""
-        crops = make_crop_set(self.ds, inst)
+        """Rows of every variant, errors, diagnostics and the profile of one set (JSON-able)."""
+        want = set(self.s.variants)
+        prof = Profile()
+        with prof("crops"):
+            crops = make_crop_set(self.ds, inst)
         out: dict[str, Any] = {
             "set": set_id(inst),
             "scene_id": inst.scene_id,
@@ -142,35 +214,81 @@ class SetEvaluator:
             "obj_id": inst.obj_id,
             "im_ids": list(inst.im_ids),
         }
+        self._gt_depth: dict[tuple[int, int], np.ndarray] = {}
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
-        t0 = time.perf_counter()
-        run = estimate_pose(crops, self.model, self.ds, config=self.cfg, trace=trace)
-        t_multi = time.perf_counter() - t0
-        res = run.result
-        out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
-        out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
-        out["time_multi_s"] = t_multi
-        if len(crops) == 1:
-            out["single_view"] = out["multi_view_refined"]
-        else:
-            out["single_view"] = []
-            for v in crops.views:
-                one = CropSet(
-                    crops.scene_id,
-                    crops.group_id,
-                    crops.gt_id,
-                    crops.obj_id,
-                    [v],
-                    crops.world_T_obj,
-                )
-                t0 = time.perf_counter()
-                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg).result
-                out["single_view"] += self._rows(
-                    one, r1.world_T_obj, r1.score, time.perf_counter() - t0
-                )
-        if trace is not None:
-            out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
+        if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
+            t0 = time.perf_counter()
+            run = estimate_pose(crops, self.model, self.ds, config=self.cfg, trace=trace)
+            t_multi = time.perf_counter() - t0
+            what = "multi_view" if len(crops) > 1 else "single_view"
+            prof.add_estimate(f"{what} estimate", run.result.timings, t_multi)
+            res = run.result
+            out["time_multi_s"] = t_multi
+            with prof("metrics"):
+                out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
+                out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
+            if trace is not None:
+                out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
+        if want & set(SINGLE_VIEW_VARIANTS):
+            self._single_view_rows(crops, want, out, prof, run if len(crops) == 1 else None)
+        for v in VARIANTS:
+            if v not in want:
+                out.pop(v, None)
+        out["profile"] = prof.seconds
         return out
+
+    def _single_view_rows(self, crops: CropSet, want: set, out: dict, prof: Profile, run1) -> None:
+        """The single-view rows: SurfEmb's estimate from each crop alone, its depth refinement
+        and the multi-view refinement of both over the set's views (one row per crop each)."""
+        rows: dict[str, list] = {v: [] for v in SINGLE_VIEW_VARIANTS}
+        for v in crops.views:
+            one = replace(crops, views=[v])
+            if run1 is not None:  # a one-crop set: its multi-view estimate is the single-view one
+                r1, t_sv = run1, out["time_multi_s"]
+            else:
+                t0 = time.perf_counter()
+                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg)
+                t_sv = time.perf_counter() - t0
+                prof.add_estimate("single_view estimate", r1.result.timings, t_sv)
+            score = r1.result.score
+            starts = {"single_view": (r1.result.world_T_obj, t_sv)}
+            if want & set(DEPTH_VARIANTS):
+                t0 = time.perf_counter()
+                with prof("depth refinement"):
+                    world = self._depth_refined(v, r1)
+                starts["single_view_depth"] = (world, t_sv + time.perf_counter() - t0)
+            for name, (world, t) in starts.items():
+                if name in want:
+                    with prof("metrics"):
+                        rows[name] += self._rows(one, world, score, t)
+                refined = f"{name}_mv_refined"
+                if refined in want:
+                    t0 = time.perf_counter()
+                    with prof("multi-view refinement of single-view"):
+                        world_r, _ = refine_over_views(self.ds, crops, self.model, world, self.cfg)
+                    t_r = t + time.perf_counter() - t0
+                    with prof("metrics"):
+                        rows[refined] += self._rows(one, world_r, score, t_r)
+        for name, r in rows.items():
+            if name in want:
+                out[name] = r
+
+    def _depth_refined(self, v, r1) -> np.ndarray:
+        """``world_T_obj`` of a single-view estimate after SurfEmb's depth refinement."""
+        p = r1.problem
+        cam_T_obj = v.cam_T_world @ r1.result.world_T_obj
+        mesh = self.ds.mesh(p.obj_id)
+        depth_render = self._renderer(p.r, p.r).depth_only([mesh], [cam_T_obj], v.K_crop)
+        ref = depth_refine(
+            cam_T_obj,
+            p.mask_logits[0].cpu().numpy(),
+            p.queries[0].reshape(p.r, p.r, -1).cpu().numpy(),
+            v.K_crop,
+            v.K,
+            self.ds.scene(v.scene_id).depth(v.im_id),
+            depth_render,
+        )
+        return v.world_T_cam @ ref.cam_T_obj
 
     def _rows(self, crops: CropSet, world_T_obj: np.ndarray, score: float, t: float) -> list:
         """One row per view, with its errors against every GT of the object in that image."""
@@ -193,10 +311,18 @@ class SetEvaluator:
                 G = torch.tensor(g.cam_T_obj)
                 e_mssd.append(float(mssd(T, G, pts, syms)[0][0]) / info.diameter)
                 e_mspd.append(float(mspd(T, G, torch.tensor(v.K), pts, syms, w)[0]))
-                d_gt = ren.depth_only([mesh], [g.cam_T_obj], v.K)
+                key = (v.im_id, g.gt_id)
+                if key not in self._gt_depth:  # the same GT renders for every variant
+                    self._gt_depth[key] = ren.depth_only([mesh], [g.cam_T_obj], v.K)
                 e_vsd.append(
                     vsd(
-                        d_est, d_gt, depth_test, v.K, VSD_DELTA_TLESS, VSD_TAUS, info.diameter
+                        d_est,
+                        self._gt_depth[key],
+                        depth_test,
+                        v.K,
+                        VSD_DELTA_TLESS,
+                        VSD_TAUS,
+                        info.diameter,
                     ).tolist()
                 )
             rows.append(
@@ -261,8 +387,28 @@ def _init_worker(settings: EvalSettings, threads: int = 1) -> None:
     _WORKER = SetEvaluator(settings)
 
 
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split()) or "(no message)"
+    return f"{type(e).__name__}: {text}"[:300]
+
+
 def _work(inst: LinkedInstance) -> dict:
-    return _WORKER.run(inst)
+    """One set's result, or ``{"set": id, "failed": reason}`` after two tries (an exception
+    in one set never ends the run)."""
+    reason = ""
+    for _ in range(2):
+        try:
+            return _WORKER.run(inst)
+        except Exception as e:  # noqa: BLE001 (recorded with its reason, the run goes on)
+            reason = _one_line(e)
+    return {"set": set_id(inst), "failed": reason}
+
+
+def _ray_work(settings: EvalSettings, threads: int, inst: LinkedInstance) -> dict:
+    """A Ray task: one set, in a worker process that keeps its evaluator between tasks."""
+    if _WORKER is None or _WORKER.s != settings:
+        _init_worker(settings, threads)
+    return _work(inst)
 
 
 # --------------------------------------------------------------------------- the run
@@ -373,9 +519,11 @@ class EvalPlan:
     partial: Path
     resumes: bool
 
+    variants: tuple[str, ...] = VARIANTS
+
     def outputs(self) -> list[tuple[Path, str]]:
         """(path, option) of every results file the run writes."""
-        return [(p, "--out") for p in variant_paths(self.out_csv).values()]
+        return [(p, "--out") for v, p in variant_paths(self.out_csv).items() if v in self.variants]
 
 
 def plan_eval(
@@ -397,7 +545,7 @@ def plan_eval(
         raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
     partial = partial_path(out_csv)
     done, same_run = ({}, False) if force else _load_partial(partial, settings, sets)
-    return EvalPlan(sets, done, out_csv, partial, resumes=same_run)
+    return EvalPlan(sets, done, out_csv, partial, resumes=same_run, variants=settings.variants)
 
 
 def run_eval(
@@ -409,44 +557,138 @@ def run_eval(
     progress=None,
     force: bool = False,
     threads: int = 1,
+    ray: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate; returns the summary (also what ``--json`` writes). ``threads``: torch CPU
     threads per worker (the caller keeps workers x threads within the cores).
 
+    Backends: one process (``workers`` 1), a local process pool (``workers`` > 1), or Ray
+    tasks (``ray``: ``"local"`` starts a local Ray instance with ``workers x threads`` CPUs,
+    any other value is the address of a running cluster, e.g. ``"auto"`` or
+    ``"10.0.0.1:6379"``). A set that raises is tried twice, a set whose worker dies is retried
+    once; after that it is recorded in ``summary["failed"]`` (set, reason, the command that
+    reproduces it) and the run goes on. ``progress(done, total, failed)`` after every set.
+
     Resumes from ``<out>.partial.jsonl`` if it was written with the same settings (DataError
-    if with others, unless ``force``, which starts over)."""
+    if with others, unless ``force``, which starts over); failed sets are not kept there, so
+    a resumed run tries them again."""
     plan = plan_eval(settings, scenes, out_csv, limit=limit, force=force)
     sets, done, partial = plan.sets, plan.done, plan.partial
     key = settings.key()
     todo = [s for s in sets if set_id(s) not in done]
-    if progress:
-        progress(len(sets) - len(todo), len(sets))
+    by_id = {set_id(s): s for s in sets}
+    failed: dict[str, dict] = {}
+
+    def report() -> None:
+        if progress:
+            progress(len([s for s in sets if set_id(s) in done]), len(sets), len(failed))
+
+    report()
     about = asdict(settings)
     with open(partial, "w" if force else "a") as f:
 
+        def fail(sid: str, reason: str) -> None:
+            failed[sid] = {
+                "set": sid,
+                "reason": reason,
+                "command": scene_command(by_id[sid], settings),
+            }
+            report()
+
         def keep(result: dict) -> None:
+            if "failed" in result:
+                fail(result["set"], result["failed"])
+                return
             done[result["set"]] = result
             line = {"format": PARTIAL_FORMAT, "settings": key, "about": about, "result": result}
             f.write(json.dumps(line) + "\n")
             f.flush()
-            if progress:
-                progress(len([s for s in sets if set_id(s) in done]), len(sets))
+            report()
 
-        if workers <= 1 or len(todo) <= 1:
+        if ray is not None:
+            _run_ray(todo, settings, workers, threads, ray, keep, fail)
+        elif workers <= 1 or len(todo) <= 1:
             _init_worker(settings, threads)
             for s in todo:
                 keep(_work(s))
         else:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(
-                workers, mp_context=ctx, initializer=_init_worker, initargs=(settings, threads)
-            ) as pool:
-                for fut in as_completed([pool.submit(_work, s) for s in todo]):
-                    keep(fut.result())
-    results = [done[set_id(s)] for s in sets]
+            _run_pool(todo, settings, workers, threads, keep, fail)
+    results = [done[set_id(s)] for s in sets if set_id(s) in done]
+    failures = [failed[set_id(s)] for s in sets if set_id(s) in failed]
+    if not results:
+        first = failures[0]
+        raise DataError(
+            f"every one of the {len(sets)} sets failed; set {first['set']}: {first['reason']} "
+            f"(reproduce: {first['command']})"
+        )
     summary = summarize(results, settings)
-    write_variant_csvs(results, out_csv)
+    summary["failed"] = failures
+    write_variant_csvs(results, out_csv, settings.variants)
     return summary
+
+
+def _run_pool(todo, settings, workers, threads, keep, fail) -> None:
+    """Sets on a process pool. If a worker dies (the pool breaks), the sets it left unfinished
+    are run again, each in a pool of its own, so the one that kills its worker twice is
+    recorded as failed and no other set is lost."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")
+
+    def pool_of(n: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            n, mp_context=ctx, initializer=_init_worker, initargs=(settings, threads)
+        )
+
+    broken = []
+    with pool_of(workers) as pool:
+        futures = {pool.submit(_work, s): s for s in todo}
+        for fut in as_completed(futures):
+            try:
+                keep(fut.result())
+            except BrokenProcessPool:
+                broken.append(futures[fut])
+    for s in broken:
+        try:
+            with pool_of(1) as pool:
+                keep(pool.submit(_work, s).result())
+        except BrokenProcessPool:
+            fail(set_id(s), "its worker process died twice (killed, or out of memory)")
+
+
+def _run_ray(todo, settings, workers, threads, address, keep, fail) -> None:
+    """Sets as Ray tasks (see :func:`run_eval`); a task whose worker dies is retried once."""
+    try:
+        import ray
+    except ImportError:
+        raise DataError("--ray needs Ray, an optional extra: pip install -e '.[cluster]'") from None
+    started = not ray.is_initialized()
+    if started:
+        opts: dict[str, Any] = dict(
+            include_dashboard=False, log_to_driver=False, logging_level="ERROR"
+        )
+        try:
+            if address == "local":
+                ray.init(num_cpus=workers * threads, **opts)
+            else:
+                ray.init(address=address, **opts)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            where = "a local Ray instance" if address == "local" else f"Ray at {address}"
+            raise DataError(f"--ray: cannot start or reach {where} ({_one_line(e)})") from None
+    try:
+        task = ray.remote(max_retries=1, num_cpus=threads)(_ray_work)
+        refs = {task.remote(settings, threads, s): s for s in todo}
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                try:
+                    keep(ray.get(ref))
+                except ray.exceptions.RayError as e:
+                    fail(set_id(refs[ref]), _one_line(e).split("\n")[0])
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
@@ -474,13 +716,13 @@ def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
 def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str, list]:
     """Share of target estimates with MSSD below ``tol`` of the diameter, by set size.
 
-    Multi-view variants: one estimate per set (its MSSD is the same in every view);
-    ``single_view``: one estimate per crop. Returns ``{"<views>": [share, count], ...,
+    Multi-view variants: one estimate per set (its MSSD is the same in every view); the
+    single-view variants: one estimate per crop. Returns ``{"<views>": [share, count], ...,
     "all": [share, count]}``, views as the number of crops in the set.
     """
     by_views: dict[str, list[float]] = {}
     for r in results:
-        rows = r[variant] if variant == "single_view" else r[variant][:1]
+        rows = r[variant] if variant in SINGLE_VIEW_VARIANTS else r[variant][:1]
         errs = [row["mssd"][row["is_target"].index(True)] for row in rows]
         by_views.setdefault(str(len(r["im_ids"])), []).extend(errs)
         by_views.setdefault("all", []).extend(errs)
@@ -490,47 +732,79 @@ def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str
     }
 
 
-def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
-    """Average recalls per variant and object, timings, diagnostics and the worst sets."""
-    summary: dict[str, Any] = {"variants": {}, "per_object": {}, "settings": asdict(settings)}
-    for variant in VARIANTS:
-        rec = recalls(_items(results, variant))
-        summary["variants"][variant] = {
-            k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")
-        }
-    for obj in sorted({r["obj_id"] for r in results}):
-        sub = [r for r in results if r["obj_id"] == obj]
-        summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in VARIANTS}
-    summary["within_10pct_mssd"] = {v: within_mssd(results, v) for v in VARIANTS}
-    summary["sets"] = len(results)
-    summary["mean_time_multi_view_s"] = float(np.mean([r["time_multi_s"] for r in results]))
-    diags = [r["diagnostics"] for r in results if "diagnostics" in r]
-    if diags:
-        summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
-    worst = sorted(
-        results,
-        key=lambda r: (
-            -max(row["mssd"][row["is_target"].index(True)] for row in r["multi_view_refined"])
-        ),
-    )
+def scene_command(inst, settings: EvalSettings) -> str:
+    """The ``episurf-viz scene`` command that opens a set (a result dict or a
+    :class:`LinkedInstance`) in the debugger with this run's settings."""
+    get = inst.get if isinstance(inst, dict) else lambda k: getattr(inst, k)
     dataset_arg = (
         ""
         if settings.dataset == _default_dataset()
         else f" --dataset {shlex.quote(settings.dataset)}"
     )
+    return (
+        f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --group {get('group_id')} "
+        f"--instance {get('gt_id')} --seed {settings.seed} --model {settings.model}"
+        + (f" --preset {settings.preset}" if settings.preset != "paper" else "")
+    )
+
+
+def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
+    """Average recalls per variant and object, error reductions, timings, the profile,
+    diagnostics and the worst sets.
+
+    ``variants[v]``: AR, AR_VSD, AR_MSSD, AR_MSPD, n, views (crops per estimate: 1 for
+    single-view rows, the largest set for the others), ``error_reduction``: 1 - (1 - AR) /
+    (1 - AR of the best single-view row), as the paper compares (None without a single-view
+    row or when that row is perfect).
+    """
+    variants = [v for v in settings.variants if all(v in r for r in results)]
+    summary: dict[str, Any] = {"variants": {}, "per_object": {}, "settings": asdict(settings)}
+    views = max(len(r["im_ids"]) for r in results)
+    for variant in variants:
+        rec = recalls(_items(results, variant))
+        summary["variants"][variant] = {
+            k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")
+        }
+        summary["variants"][variant]["views"] = (
+            1 if variant in ("single_view", "single_view_depth") else views
+        )
+    single = [summary["variants"][v]["AR"] for v in variants if v in SINGLE_VIEW_VARIANTS[:2]]
+    best = max(single) if single else None
+    for row in summary["variants"].values():
+        row["error_reduction"] = (
+            None if best is None or best >= 1.0 else float(1 - (1 - row["AR"]) / (1 - best))
+        )
+    for obj in sorted({r["obj_id"] for r in results}):
+        sub = [r for r in results if r["obj_id"] == obj]
+        summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in variants}
+    summary["within_10pct_mssd"] = {v: within_mssd(results, v) for v in variants}
+    summary["sets"] = len(results)
+    multi = [r["time_multi_s"] for r in results if "time_multi_s" in r]
+    if multi:
+        summary["mean_time_multi_view_s"] = float(np.mean(multi))
+    profiles = [r["profile"] for r in results if "profile" in r]
+    if profiles:
+        parts = sorted({k for p in profiles for k in p})
+        summary["profile_mean_s"] = {
+            k: float(np.sum([p.get(k, 0.0) for p in profiles]) / len(profiles)) for k in parts
+        }
+        summary["mean_time_per_set_s"] = float(np.mean([sum(p.values()) for p in profiles]))
+    diags = [r["diagnostics"] for r in results if "diagnostics" in r]
+    if diags:
+        summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
+    ranked = "multi_view_refined" if "multi_view_refined" in variants else variants[-1]
+    worst = sorted(
+        results,
+        key=lambda r: -max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
+    )
+    summary["worst_by"] = ranked
     summary["worst"] = [
         {
             "set": r["set"],
             "obj_id": r["obj_id"],
             "views": len(r["im_ids"]),
-            "mssd_rel": max(
-                row["mssd"][row["is_target"].index(True)] for row in r["multi_view_refined"]
-            ),
-            "command": (
-                f"episurf-viz scene {r['scene_id']:06d}{dataset_arg} --group {r['group_id']} "
-                f"--instance {r['gt_id']} --seed {settings.seed} --model {settings.model}"
-                + (f" --preset {settings.preset}" if settings.preset != "paper" else "")
-            ),
+            "mssd_rel": max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
+            "command": scene_command(r, settings),
         }
         for r in worst[:10]
     ]
@@ -543,10 +817,14 @@ def _default_dataset() -> str:
     return str(sample_scenes_path())
 
 
-def write_variant_csvs(results: list[dict], out_csv: Path) -> list[Path]:
+def write_variant_csvs(
+    results: list[dict], out_csv: Path, variants: tuple[str, ...] = VARIANTS
+) -> list[Path]:
     """The refined multi-view rows to ``out_csv``; the other variants beside it."""
     paths = []
     for variant, path in variant_paths(out_csv).items():
+        if variant not in variants:
+            continue
         rows = [
             ResultRow(
                 r["scene_id"],
@@ -569,48 +847,61 @@ def write_variant_csvs(results: list[dict], out_csv: Path) -> list[Path]:
     return paths
 
 
-def format_summary(summary: dict[str, Any]) -> str:
-    """The paper-like table, per-object AR, timings, diagnostics and the worst sets."""
-    names = {
-        "single_view": "single-view (1 crop)",
-        "multi_view": "multi-view hypotheses",
-        "multi_view_refined": "+ multi-view refinement",
-    }
-    lines = [f"{'':<26}{'AR_VSD':>8}{'AR_MSSD':>9}{'AR_MSPD':>9}{'AR':>7}{'1-AR':>7}{'n':>6}"]
+def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
+    """The paper-like table (Table 1's layout), per-object AR, timings, diagnostics, failed
+    and worst sets; ``profile``: also the seconds per part of a set."""
+    names = VARIANT_NAMES
+    lines = [
+        f"{'':<30}{'views':>6}{'AR':>7}{'1-AR':>7}{'AR_VSD':>8}{'AR_MSSD':>9}{'AR_MSPD':>9}"
+        f"{'n':>6}{'err. red.':>11}"
+    ]
     for v, row in summary["variants"].items():
+        red = row.get("error_reduction")
         lines.append(
-            f"{names[v]:<26}{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}"
-            f"{row['AR_MSPD']:>9.3f}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}{row['n']:>6}"
+            f"{names[v]:<30}{row.get('views', ''):>6}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}"
+            f"{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}{row['AR_MSPD']:>9.3f}{row['n']:>6}"
+            + (f"{100 * red:>10.0f}%" if red is not None else f"{'-':>11}")
         )
-    lines.append(
-        "AR per object (single / multi / refined): "
-        + "; ".join(
-            f"{o}: {a['single_view']:.2f}/{a['multi_view']:.2f}/{a['multi_view_refined']:.2f}"
-            for o, a in summary["per_object"].items()
-        )
-    )
+    lines.append("(err. red.: 1 - (1-AR) / (1-AR) of the best single-view row, as in the paper)")
+    shown = list(summary["variants"])
+    short = {v: v.replace("single_view", "sv").replace("multi_view", "mv") for v in shown}
+    lines.append("AR per object: " + " / ".join(short[v] for v in shown))
+    for o, a in summary["per_object"].items():
+        lines.append(f"  object {o:>3}: " + " / ".join(f"{a[v]:.2f}" for v in shown))
     if "within_10pct_mssd" in summary:
         lines.append("MSSD < 10 % of the diameter (share of target estimates, by crops per set):")
         for v, by in summary["within_10pct_mssd"].items():
             lines.append(
-                f"  {names[v]:<24}"
+                f"  {names[v].strip():<28}"
                 + "  ".join(f"{k} views {a:.3f} (n={n})" for k, (a, n) in by.items() if k != "all")
                 + f"  all {by['all'][0]:.3f} (n={by['all'][1]})"
             )
-    lines.append(
-        f"{summary['sets']} sets; multi-view estimate "
-        f"{summary['mean_time_multi_view_s']:.1f} s on average"
-    )
+    timing = f"{summary['sets']} sets"
+    if "mean_time_multi_view_s" in summary:
+        timing += f"; multi-view estimate {summary['mean_time_multi_view_s']:.1f} s on average"
+    if "mean_time_per_set_s" in summary:
+        timing += f"; {summary['mean_time_per_set_s']:.1f} s per set in all"
+    lines.append(timing)
+    if profile and "profile_mean_s" in summary:
+        prof = summary["profile_mean_s"]
+        total = sum(prof.values()) or 1.0
+        lines.append("seconds per set, by part (mean over sets; --profile):")
+        for part, t in sorted(prof.items(), key=lambda kv: -kv[1]):
+            lines.append(f"  {part:<44}{t:>8.2f} s {100 * t / total:>5.1f} %")
     if "diagnostics_mean" in summary:
         lines.append(
             "stage diagnostics (mean over multi-view sets): "
             + ", ".join(f"{k} {v:.3f}" for k, v in summary["diagnostics_mean"].items())
         )
-    lines.append("worst sets (open one in the debugger with its command):")
+    if summary.get("failed"):
+        lines.append(f"FAILED sets ({len(summary['failed'])}; the others are in the table):")
+        for f in summary["failed"]:
+            lines.append(f"  {f['set']}: {f['reason']}   reproduce: {f['command']}")
+    by = names.get(summary.get("worst_by", "multi_view_refined"), "").strip()
+    lines.append(f"worst sets by {by} (open one in the debugger with its command):")
     for w in summary["worst"]:
         lines.append(
             f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
             f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
         )
     return "\n".join(lines)
-
