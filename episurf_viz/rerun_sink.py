@@ -5,24 +5,5 @@ Everything lives in :mod:`episurf_viz.rerun` now (a renderer of :mod:`episurf_vi
 
 from __future__ import annotations
 
-from episurf_viz.rerun import (
-    RerunServer,
-    check_recording,
-    free_port,
-    port_free,
-    recording_id,
-    rerun_binary,
-    serve_recording,
-    write_recording,
-)
-
-__all__ = [
-    "RerunServer",
-    "check_recording",
-    "free_port",
-    "port_free",
-    "recording_id",
-    "rerun_binary",
-    "serve_recording",
-    "write_recording",
-]
+from episurf_viz.rerun import *  # noqa: F403
+from episurf_viz.rerun import __all__  # noqa: F401

@@ -72,3 +72,21 @@ def scalar_series(
 def radius(scene: SceneView) -> float:
     """The base point radius of 3D markers, mm."""
     return 0.004 * scene.diameter
+
+
+def pose_track(
+    rec: rr.RecordingStream,
+    path: str,
+    timeline: str,
+    poses: np.ndarray,
+    scene: SceneView,
+    color: tuple[int, ...],
+) -> list[rr.TimeColumn]:
+    """A ghost mesh at ``path/mesh`` that follows ``poses`` (N, 4, 4) along ``timeline``
+    (sequence 0 .. N-1); returns the timeline's index column for the series beside it."""
+    steps = [rr.TimeColumn(timeline, sequence=np.arange(len(poses)))]
+    rec.set_time(timeline, sequence=0)
+    rec.log(f"{path}/mesh", mesh(scene, color))
+    rec.reset_time()
+    rec.send_columns(path, indexes=steps, columns=transform_columns(poses))
+    return steps

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
 import rerun as rr
 
-from episurf_viz.rerun.common import mesh, scalar_series, transform_columns
+from episurf_viz.rerun.common import pose_track, scalar_series
 from episurf_viz.view import RunView, style
 
 
@@ -13,11 +12,8 @@ def log_hypotheses(rec: rr.RecordingStream, vm: RunView) -> None:
     hv = vm.hypotheses
     if hv is None:
         return
-    steps = [rr.TimeColumn("hypothesis", sequence=np.arange(hv.n))]
-    rec.set_time("hypothesis", sequence=0)
-    rec.log("world/hypothesis/mesh", mesh(vm.scene, (*style.GHOST_COLOR, 140)))
-    rec.reset_time()
-    rec.send_columns("world/hypothesis", indexes=steps, columns=transform_columns(hv.poses))
+    color = (*style.GHOST_COLOR, 140)
+    steps = pose_track(rec, "world/hypothesis", "hypothesis", hv.poses, vm.scene, color)
     score = "plots/hypothesis/score"
     for name, vals in (("total", hv.total), ("mask", hv.mask), ("corr", hv.corr)):
         scalar_series(rec, f"{score}/{name}", name, steps, vals, style.SCORE_COLORS[name])

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
 import rerun as rr
 
-from episurf_viz.rerun.common import mesh, scalar_series, transform_columns
+from episurf_viz.rerun.common import pose_track, scalar_series
 from episurf_viz.view import RunView, style
 
 
@@ -13,11 +12,8 @@ def log_refinement(rec: rr.RecordingStream, vm: RunView) -> None:
     rv = vm.refinement
     if rv is None:
         return
-    steps = [rr.TimeColumn("refine_iter", sequence=np.arange(rv.n))]
-    rec.set_time("refine_iter", sequence=0)
-    rec.log("world/refine/mesh", mesh(vm.scene, (*style.REFINE_COLOR, 160)))
-    rec.reset_time()
-    rec.send_columns("world/refine", indexes=steps, columns=transform_columns(rv.poses))
+    color = (*style.REFINE_COLOR, 160)
+    steps = pose_track(rec, "world/refine", "refine_iter", rv.poses, vm.scene, color)
     scalar_series(
         rec, "plots/refine/objective", "objective", steps, rv.objective, style.REFINE_COLOR
     )

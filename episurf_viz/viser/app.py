@@ -237,7 +237,9 @@ class ViserDebugger:
             triplets.build_nodes(self)
             hypotheses.build_nodes(self)
             self._build_gui()
-            self.select(self.panel)
+            for label, folder in self.panels.items():
+                folder.visible = label == self.panel
+            self._set_stage(PANELS[self.panel])
             if self.n_draws:
                 draws.show(self, self.vm.draw(0))
             if self.vm.triplets is not None:
@@ -260,7 +262,10 @@ class ViserDebugger:
         g["stage_info"] = gui.add_markdown("")
         self.panels: dict[str, Any] = {}
         builders = {
-            "Masks": lambda: None,
+            "Masks": lambda: gui.add_markdown(
+                "Heat map over each crop: the mask probability (dark blue 0 -> yellow 1); "
+                "magenta dots: every drawn u1."
+            ),
             "Draw": lambda: draws.build_draw_gui(self),
             "Probe": lambda: draws.build_probe_gui(self),
             "Triplet": lambda: triplets.build_gui(self),
@@ -303,6 +308,34 @@ class ViserDebugger:
                 client.camera.position = tuple(pos)
                 client.camera.look_at = tuple(at)
 
+    def add_ghost(self, name: str) -> Any:
+        """A ghost of the object mesh (a pose under inspection) at scene path ``name``."""
+        vs = self.vm.scene
+        return self.server.scene.add_mesh_simple(
+            name,
+            vertices=vs.verts,
+            faces=vs.faces,
+            flat_shading=False,
+            color=style.GHOST_COLOR,
+            opacity=0.5,
+        )
+
+    def add_stepper(
+        self, key: str, label: str, noun: str, n: int | None, on_update: Callable[[], Any]
+    ) -> None:
+        """A slider ``gui[key + "_slider"]`` over ``n`` items (None: none, disabled) with
+        Previous / Next buttons (``key + "_prev"``, ``key + "_next"``; they wrap)."""
+        gui, g = self.server.gui, self.gui
+        slider = f"{key}_slider"
+        g[slider] = gui.add_slider(
+            label, 0, max((n or 1) - 1, 1), 1, 0, disabled=n is None or n < 2
+        )
+        g[slider].on_update(self.locked(on_update))
+        g[f"{key}_prev"] = gui.add_button(f"Previous {noun}", icon=viser.Icon.ARROW_LEFT)
+        g[f"{key}_next"] = gui.add_button(f"Next {noun}", icon=viser.Icon.ARROW_RIGHT)
+        g[f"{key}_prev"].on_click(self.locked(lambda: self.step_slider(slider, -1)))
+        g[f"{key}_next"].on_click(self.locked(lambda: self.step_slider(slider, 1)))
+
     def step_slider(self, name: str, step: int) -> None:
         s = self.gui[name]
         if s.disabled:
@@ -342,12 +375,14 @@ class ViserDebugger:
             panel = _PANEL_OF_STAGE[what]
         else:
             raise ValueError(f"unknown stage {what!r}; one of {', '.join(PANELS)}")
-        self.panel = panel
+        prev, self.panel = self.panel, panel
         if "stage" in self.gui and self.gui["stage"].value != panel:
             self.suppress_set(self.gui["stage"], panel)
-        for label, folder in getattr(self, "panels", {}).items():
-            folder.visible = label == panel
-        self._set_stage(PANELS[panel])
+        for label in (prev, panel):  # (only these two change)
+            if label in getattr(self, "panels", {}):
+                self.panels[label].visible = label == panel
+        if PANELS[panel] != self.stage or prev == panel:
+            self._set_stage(PANELS[panel])
 
     select_stage = select
 

@@ -60,13 +60,7 @@ def build_nodes(dbg: ViserDebugger) -> None:
 
 def build_draw_gui(dbg: ViserDebugger) -> None:
     gui, g = dbg.server.gui, dbg.gui
-    n = max(dbg.n_draws, 1)
-    g["draw_slider"] = gui.add_slider("Draw", 0, max(n - 1, 1), 1, 0, disabled=dbg.n_draws < 2)
-    g["draw_slider"].on_update(dbg.locked(lambda: _on_draw_slider(dbg)))
-    g["draw_prev"] = gui.add_button("Previous draw", icon=viser.Icon.ARROW_LEFT)
-    g["draw_next"] = gui.add_button("Next draw", icon=viser.Icon.ARROW_RIGHT)
-    g["draw_prev"].on_click(dbg.locked(lambda: dbg.step_slider("draw_slider", -1)))
-    g["draw_next"].on_click(dbg.locked(lambda: dbg.step_slider("draw_slider", 1)))
+    dbg.add_stepper("draw", "Draw", "draw", dbg.n_draws or None, lambda: _on_draw_slider(dbg))
     g["draw_play"] = gui.add_checkbox("Play draws", False)
     C = int(dbg.sr.config.n_c_per_u1)
     g["draw_c"] = gui.add_dropdown(

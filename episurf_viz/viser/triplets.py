@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-import viser
 
 from episurf_viz.view import style
 
@@ -32,25 +31,13 @@ def build_nodes(dbg: ViserDebugger) -> None:
         point_shape="circle",
         precision="float32",
     )
-    h["tri_ghost"] = sc.add_mesh_simple(
-        "/stage_triplets/ghost",
-        vertices=vs.verts,
-        faces=vs.faces,
-        flat_shading=False,
-        color=style.GHOST_COLOR,
-        opacity=0.5,
-    )
+    h["tri_ghost"] = dbg.add_ghost("/stage_triplets/ghost")
 
 
 def build_gui(dbg: ViserDebugger) -> None:
     gui, g, tv = dbg.server.gui, dbg.gui, dbg.vm.triplets
-    T = tv.n if tv is not None else 1
-    g["triplet_slider"] = gui.add_slider("Triplet", 0, max(T - 1, 1), 1, 0, disabled=tv is None)
-    g["triplet_slider"].on_update(dbg.locked(lambda: _on_slider(dbg)))
-    g["triplet_prev"] = gui.add_button("Previous triplet", icon=viser.Icon.ARROW_LEFT)
-    g["triplet_next"] = gui.add_button("Next triplet", icon=viser.Icon.ARROW_RIGHT)
-    g["triplet_prev"].on_click(dbg.locked(lambda: dbg.step_slider("triplet_slider", -1)))
-    g["triplet_next"].on_click(dbg.locked(lambda: dbg.step_slider("triplet_slider", 1)))
+    n = None if tv is None else tv.n
+    dbg.add_stepper("triplet", "Triplet", "triplet", n, lambda: _on_slider(dbg))
     g["triplet_info"] = gui.add_markdown("")
 
 
