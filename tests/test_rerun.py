@@ -32,6 +32,7 @@ from episurf_viz.rerun import (
 from episurf_viz.rerun import recording as rerun_recording
 from episurf_viz.versions import dependency_versions
 from episurf_viz.view import build_view, style
+from episurf_viz.view.summary import result_markdown
 
 TIMELINES = {"draw", "triplet", "hypothesis", "refine_iter"}
 
@@ -214,6 +215,7 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
     summary_text = _static(rrd, "/info/summary", "TextDocument:text")[0]
     assert f"torch {versions['torch']}" in summary_text
     assert sr.command in _static(rrd, "/info/summary", "TextDocument:text")[0]
+    assert result_markdown(sr) in summary_text  # the table the viser Result panel shows
     assert RrdReader(rrd).recordings()[0].recording_id == recording_id(sr)
     assert _static(rrd, "/__properties/write", "complete") == [True]
 

@@ -16,6 +16,7 @@ import torch
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, Refinement, Triplets
 from episurf_viz.view import style
+from episurf_viz.view.summary import result_markdown
 from episurf_viz.viser import PANELS, ViserDebugger, pose_of_handle, unique_path
 from episurf_viz.viser.geom import ViewGeom
 
@@ -284,6 +285,7 @@ def test_stage_buttons_and_layers(dbg):
     dbg.gui["show_gt_mesh"].value = True
     assert dbg.handles["gt_mesh"].visible
     md = dbg.gui["errors"].content
+    assert md == result_markdown(dbg.sr)  # the table the recording's summary holds
     for key in ("MSSD", "% of diam", "MSPD", "rotation", "translation", "total"):
         assert key in md
 

@@ -8,13 +8,13 @@ import rerun as rr
 
 from core.trace import Result
 from episurf_viz.view import RunView, style
-from episurf_viz.view.summary import summary_lines
+from episurf_viz.view.summary import result_markdown, summary_lines
 
 
 def summary_markdown(vm: RunView) -> str:
-    """The ``info/summary`` document: command, versions, errors, what each timeline shows."""
+    """The ``info/summary`` document: command, versions, the summary lines, the errors and
+    timings table the viser debugger shows too, what each timeline shows."""
     sr = vm.sr
-    res = sr.run.result
     out = [
         "# EpiSurfEmb run",
         f"**command:** `{sr.command}`  ",
@@ -24,18 +24,7 @@ def summary_markdown(vm: RunView) -> str:
         *[f"- {line}" for line in summary_lines(sr)],
         "",
     ]
-    if res.errors:
-        e = res.errors
-        out += [
-            "| error | value |",
-            "|---|---|",
-            f"| MSSD | {e['mssd_mm']:.3f} mm ({100 * e['mssd_mm'] / sr.diameter:.2f} % of "
-            f"diameter {sr.diameter:.1f} mm) |",
-            f"| MSPD | {e['mspd_px']:.3f} px |",
-            f"| rotation | {e['rot_deg']:.3f} deg |",
-            f"| translation | {e['trans_mm']:.3f} mm |",
-            "",
-        ]
+    out += [result_markdown(sr), ""]
     n_trip = vm.triplets.n if vm.triplets is not None else 0
     out += [
         "## Timelines",
