@@ -354,6 +354,10 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         ["eval", "--dataset", "{d}", "--scenes", "9", "--out", "{u}/r.csv"],
         ("--scenes", "000009"),
     ),
+    "eval unknown variant": (
+        ["eval", "--dataset", "{d}", "--variants", "multi-view,sideways", "--out", "{u}/r.csv"],
+        ("--variants", "'sideways'", "multi-view-refined"),
+    ),
     # output paths, checked before any work
     "eval out in a missing folder": (
         ["eval", "--dataset", "{d}", "--model", "oracle", "--out", "{u}/no/r.csv"],
