@@ -113,15 +113,3 @@ class ViewGeom:
         p_cam = self.R @ (o + t * d)
         uv = (self.K_crop @ p_cam)[:2] / (self.K_crop @ p_cam)[2]
         return uv
-
-
-def ray_segments(origins: np.ndarray, dirs: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Line segments (N, 2, 3) from ``origins`` (N, 3) along unit ``dirs`` for ``lengths`` (N,)."""
-    o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
-    return np.stack([o, o + d * np.asarray(lengths).reshape(-1, 1)], axis=1).astype(np.float32)
-
-
-def triangle_segments(p: np.ndarray) -> np.ndarray:
-    """The 3 edges (3, 2, 3) of a triangle with corners ``p`` (3, 3)."""
-    return np.stack([p[[0, 1]], p[[1, 2]], p[[2, 0]]]).astype(np.float32)
