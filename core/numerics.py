@@ -33,3 +33,12 @@ def logsumexp(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """``log sum exp(x)`` along ``dim`` (as ``torch.logsumexp``, without the slow path)."""
     e, m = exp_shifted(x, dim, exact_zeros=False)
     return (m + e.sum(dim=dim, keepdim=True).log()).squeeze(dim)
+
+
+def logsumexp_(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """:func:`logsumexp`, overwriting ``x`` with its shifted exponentials (no temporaries;
+    the same numbers)."""
+    m = x.amax(dim=dim, keepdim=True)
+    safe_m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    e = x.sub_(safe_m).clamp_min_(EXP_FLOOR).exp_()
+    return (m + e.sum(dim=dim, keepdim=True).log()).squeeze(dim)

@@ -173,7 +173,7 @@ def corr_log_p(
     lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])  # off-image: -inf
     q9 = q_pad[maps.nbr].reshape(-1, 9 * E)  # (s*s, 9 E): each pixel's neighbourhood, one row
     lse9 = lse_pad[maps.nbr]  # (s*s, 9)
-    out = torch.empty(len(pix), device=pix.device)
+    out = torch.empty(len(pix), device=pix.device, dtype=maps.q.dtype)
     for a in range(0, len(pix), 1 << 16):  # blocks of 64 K pixels stay in cache
         p_, c_ = pix[a : a + (1 << 16)], c_idx[a : a + (1 << 16)]
         qn = torch.index_select(q9, 0, p_).reshape(-1, 9, E)  # (b, 9, E)
@@ -181,6 +181,54 @@ def corr_log_p(
         lp = torch.bmm(qn, k[:, :, None])[..., 0] - torch.index_select(lse9, 0, p_)  # (b, 9)
         out[a : a + len(p_)] = lp.amax(dim=-1)
     return out
+
+
+def corr_scores(
+    problem: Problem,
+    maps: ScoreMaps,
+    view: int,
+    idx: torch.Tensor,
+    pixels: torch.Tensor,
+    block_elements: int = 1 << 20,
+) -> torch.Tensor:
+    """Sum over rendered pixels of ``P(u, c_u)`` per hypothesis (the numerator of ``s_C``).
+
+    The same quantity as :func:`corr_log_p` summed per hypothesis, organised per pixel
+    instead of per (hypothesis, pixel) pair: for each pixel u of ``pixels`` the matrix of its
+    9 neighbours' augmented queries ``[q_u', -lse_u']`` (9, E + 1) is built once and
+    multiplied with the augmented keys ``[k_c, 1]`` of the samples that the hypotheses show
+    at u (one batched matmul per block of pixels), so no neighbourhood is gathered per pair.
+    Off-image neighbours have ``-lse = -inf`` (never the max).
+
+    Args:
+        idx: (b, s*s) int32 visible sample per pixel, -1 where none (:func:`render_low`).
+        pixels: (P,) int64 flat pixels containing every rendered pixel of ``idx``; ``maps.lse``
+            must be filled at all their neighbours.
+        block_elements: bounds the (pixels, b, 9) float32 products of one block.
+
+    Returns:
+        (b,) float64 sums of ``P(u, c_u)`` (float32 terms) over each hypothesis's rendered
+        pixels.
+    """
+    E, N, b = maps.q.shape[-1], problem.N, idx.shape[0]
+    dev = idx.device
+    q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
+    lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])
+    qt = torch.cat([q_pad, -lse_pad[:, None]], 1)  # (s*s + 1, E + 1) augmented queries
+    # augmented keys, with row N = a dummy for empty pixels (finite products, masked out)
+    kt = torch.cat([problem.keys, problem.keys.new_ones(N, 1)], 1)
+    kt = torch.cat([kt, kt.new_zeros(1, E + 1)])
+    kt[N, E] = 1.0
+    total = torch.zeros(b, dtype=torch.float64, device=dev)
+    rows = max(1, block_elements // (9 * max(b, 1)))
+    for pb in pixels.split(rows):
+        q9t = qt[maps.nbr[pb]].transpose(1, 2)  # (p, E + 1, 9)
+        c = idx[:, pb].T  # (p, b) samples shown at these pixels by each hypothesis
+        shown = c >= 0
+        kc = kt[torch.where(shown, c, N).long()]  # (p, b, E + 1)
+        lp = torch.bmm(kc, q9t).amax(-1)  # (p, b) = P(u, c_u)
+        total += torch.where(shown, lp, 0.0).sum(0, dtype=torch.float64)
+    return total
 
 
 def score_poses(
@@ -206,19 +254,14 @@ def score_poses(
             [render_low(problem, maps, v, T) for T in cam_T_obj.split(chunk)]
         )  # (H, s*s)
         rendered = idx >= 0
-        need = _dilate3x3(rendered.any(0), maps.s).nonzero()[:, 0]
+        any_rendered = rendered.any(0)
+        need = _dilate3x3(any_rendered, maps.s).nonzero()[:, 0]
         fill_lse(problem, maps, v, need)
         mask_score[:, v] = torch.where(rendered, maps.log_m[v], maps.log_not_m[v]).mean(-1)
-        for start in range(0, H, chunk):
-            sl = slice(start, start + chunk)
-            m = rendered[sl]
-            b_i, p_i = m.nonzero(as_tuple=True)
-            lp = corr_log_p(problem, maps, v, p_i, idx[sl][b_i, p_i].long())
-            total = torch.zeros(m.shape[0], device=dev).index_add_(0, b_i, lp)
-            count = m.sum(-1)
-            corr_score[sl, v] = torch.where(
-                count > 0, total / count.clamp_min(1), torch.tensor(-math.inf, device=dev)
-            )
+        pixels = any_rendered.nonzero()[:, 0]
+        count = rendered.sum(-1)
+        total = torch.cat([corr_scores(problem, maps, v, i, pixels) for i in idx.split(chunk)])
+        corr_score[:, v] = torch.where(count > 0, total / count.clamp_min(1), -math.inf).float()
     return mask_score, corr_score
 
 

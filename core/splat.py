@@ -61,7 +61,7 @@ def splat_visible(
     cull_backfaces: bool = True,
     near: float = 1e-3,
     chunk_size: int | None = None,
-    max_chunk_elements: int = 1 << 19,
+    max_chunk_elements: int | None = None,
 ) -> SplatResult:
     """Render which surface sample is visible at each pixel, for B poses.
 
@@ -79,7 +79,8 @@ def splat_visible(
         chunk_size: poses rendered per chunk; default: as many as keep
             ``chunk * N * (2 radius + 1)^2 <= max_chunk_elements`` (at least 1). Peak memory is
             about 50 bytes per such element plus the outputs. Results do not depend on it.
-        max_chunk_elements: see ``chunk_size``.
+        max_chunk_elements: see ``chunk_size``; default 2^17 on CPU (the passes over a chunk
+            stay in cache: 1.5x faster than 2^19 at 70,000 samples), 2^22 elsewhere.
 
     Returns:
         :class:`SplatResult` with (B, H, W) tensors on the inputs' device; ``depth`` in the
@@ -130,8 +131,8 @@ def splat_visible(
         r = torch.arange(-radius, radius + 1, device=device)
         off = (r[:, None] * Wp + r[None, :]).reshape(-1)  # (k,) flat offsets in the padded image
     parked = radius * Wp + radius
-    # float32 holds every flat padded index exactly up to 2^24 pixels (float16: unsupported)
-    exact_float_index = dtype == torch.float64 or Hp * Wp <= (1 << 24)
+    if max_chunk_elements is None:
+        max_chunk_elements = 1 << 17 if device.type == "cpu" else 1 << 22
     if chunk_size is None:
         chunk_size = max(1, max_chunk_elements // (N * k))
 
@@ -146,36 +147,47 @@ def splat_visible(
         n_t = n_obj.transpose(0, 1)  # (3, N)
         n_dot_p = (n_obj * pts_obj).sum(-1)  # (N,)
 
+    # Keys: (depth, index) packed so that the int64 order is the lexicographic order. A
+    # positive float's bit pattern is monotonic in its value; float32 depth -> float64 is
+    # exact and leaves the low 29 mantissa bits zero, so the index fits there (one pass
+    # fewer than shifting the float32 bits). Otherwise: float32 bits << idx_bits.
+    f64_keys = idx_bits <= 29
     for s in range(0, B, chunk_size):
         T = cam_T_obj[s : s + chunk_size]
         b = T.shape[0]
         uvw = torch.matmul(K_pad[s : s + b] @ T[:, :3, :], pts_h)  # (b, 3, N); [:, 2] = cam z
         z = uvw[:, 2]
         p = uvw[:, :2] / z.clamp_min(near)[:, None]  # finite everywhere; junk where z <= near
-        p = p.floor_()
+        # clamp, then truncate: trunc(clamp(u, lo, hi)) = clamp(floor(u), lo, hi) for integer
+        # lo >= 0 and hi, so no separate floor pass
         p[:, 0].clamp_(radius, Wp - 1 - radius)
         p[:, 1].clamp_(radius, Hp - 1 - radius)
-        valid = z > near
+        pi = p.to(torch.int64)  # (b, 2, N) = floor
+        flat = torch.add(pi[:, 0], pi[:, 1], alpha=Wp)  # (b, N)
+        del pi
+        valid = None
         if use_normals:
             # front-facing: n . (p - c) <= 0 with c the camera centre in the object frame
             c_obj = -(T[:, :3, :3].transpose(1, 2) @ T[:, :3, 3:])[..., 0]  # (b, 3)
-            valid &= (c_obj @ n_t) >= n_dot_p
+            valid = (c_obj @ n_t) >= n_dot_p
+            valid &= z > near
+        elif not bool((z.amin() > near).item()):  # usually every sample is in front
+            valid = z > near
         # Invalid samples go to the padded pixel (radius, radius), whose splat stays in the
         # padding; multiplying by the mask is much faster than masked_fill / where on CPU.
-        if exact_float_index:
-            flat = torch.add(p[:, 0], p[:, 1], alpha=Wp)
-        else:
-            flat = torch.add(p[:, 0].to(torch.int64), p[:, 1].to(torch.int64), alpha=Wp)
-        if radius > 0:
-            flat = flat.sub_(parked).mul_(valid).add_(parked).to(torch.int64)  # (b, N)
-        else:
-            flat = flat.mul_(valid).to(torch.int64)  # (b, N)
-        # Keys: the bit pattern of a positive float32 is monotonic in its value, so the depth
-        # order is exact (to float32) without quantisation; 31 bits + idx_bits < 63.
+        if valid is not None:
+            if radius > 0:
+                flat = flat.sub_(parked).mul_(valid).add_(parked)
+            else:
+                flat = flat.mul_(valid)
         zf = z.float() if z.dtype != torch.float32 else z
-        key = zf.contiguous().view(torch.int32).to(torch.int64)
-        key <<= idx_bits
-        key |= point_ids
+        if f64_keys:
+            key = zf.to(torch.float64).view(torch.int64)
+            key |= point_ids
+        else:
+            key = zf.contiguous().view(torch.int32).to(torch.int64)
+            key <<= idx_bits
+            key |= point_ids
         if radius > 0:
             flat = (flat[..., None] + off).view(b, N * k)
             key = key[..., None].expand(b, N, k).reshape(b, N * k)
