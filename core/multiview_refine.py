@@ -21,7 +21,7 @@ import torch
 
 from core.bop import BopDataset
 from core.config import EstimatorConfig
-from core.crops import CropSet, crop_box, make_crop_view
+from core.crops import CropSet, crop_box, make_crop_view, project_points
 from core.models.base import CorrespondenceModel
 from core.problem import prepare_problem
 from core.refine import refine_pose
@@ -49,11 +49,9 @@ def crops_at_pose(
     hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
     views = []
     for v in crops.views:
-        cam_T_obj = v.cam_T_world @ world_T_obj
-        pts = hull @ cam_T_obj[:3, :3].T + cam_T_obj[:3, 3]
-        if np.any(pts[:, 2] <= 1e-6):
+        uv, depth = project_points(np.asarray(hull), v.cam_T_world @ world_T_obj, v.K)
+        if np.any(depth <= 1e-6):
             continue
-        uv = (pts @ v.K.T)[:, :2] / pts[:, 2:3]
         box = crop_box(uv, pad)
         views.append(make_crop_view(scene, v.im_id, v.gt_id, res=v.res, box=box))
     return dataclasses.replace(crops, views=views)
