@@ -94,8 +94,7 @@ def logsumexp_subset(
         keys, offset = keys[idx], math.log(N / n_keys)
     flat = q.reshape(-1, q.shape[-1])
     rows = max(1, chunk_elements // keys.shape[0])  # bounded memory, cache-friendly
-    kT = keys.T.contiguous()
-    out = torch.cat([logsumexp_(c @ kT, dim=-1) for c in flat.split(rows)])
+    out = torch.cat([logsumexp_(c @ keys.T, dim=-1) for c in flat.split(rows)])
     return out.reshape(q.shape[:-1]) + offset
 
 

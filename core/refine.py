@@ -145,12 +145,15 @@ class RefineObjective:
         p, r = self.p, self.p.r
         u = ((grid.detach()[:, 0] + 1) * r - 1) / 2  # (V, n, 2)
         u = torch.nan_to_num(u, nan=0.0, posinf=r, neginf=-r).clamp(0, r - 1).floor().long()
-        hit = torch.zeros(p.V, r * r, device=u.device)
-        hit.scatter_(1, u[..., 1] * r + u[..., 0], 1.0)  # padding points too: a NaN read
-        # anywhere poisons the gradient; need[p] = any hit in p - 2 ... p + 1 (floor - 1 ... + 2)
-        need = Fnn.max_pool2d(Fnn.pad(hit.reshape(p.V, 1, r, r), (2, 1, 2, 1)), 4, stride=1)
+        hit = torch.zeros(p.V, r * r, dtype=torch.bool, device=u.device)
+        hit.scatter_(1, u[..., 1] * r + u[..., 0], True)  # padding points too: a NaN read
+        # anywhere poisons the gradient; need[p] = any hit in p - 2 ... p + 1 (floor - 1 ... + 2),
+        # a separable 4-wide dilation (rows, then columns)
+        h = Fnn.pad(hit.reshape(p.V, r, r), (2, 1, 2, 1))  # (V, r + 3, r + 3)
+        h = h[:, :, 0:r] | h[:, :, 1 : r + 1] | h[:, :, 2 : r + 2] | h[:, :, 3 : r + 3]
+        need = h[:, 0:r] | h[:, 1 : r + 1] | h[:, 2 : r + 2] | h[:, 3 : r + 3]  # (V, r, r)
         D = self.img[:, p.E]  # (V, r, r), a view into img
-        todo = (need.reshape(p.V, r, r) > 0) & torch.isnan(D)
+        todo = need & torch.isnan(D)
         if not bool(todo.any()):
             return
         for v in range(p.V):

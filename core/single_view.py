@@ -196,30 +196,50 @@ def sample_rows_two_level(
     dev = keys.device
     m = torch.empty(U, device=dev)
     cb = torch.empty(U, nb, dtype=torch.float64, device=dev)
-    rows = max(1, (1 << 22) // N)
+    rows = max(1, (1 << 18) // N)  # ~1 MB of logits a block: the passes stay in cache
     for sl in torch.arange(U, device=dev).split(rows):
-        lg = scale * (q[sl] @ keys.T)  # (b, N)
+        lg = q[sl] @ keys.T  # (b, N)
+        if scale != 1.0:
+            lg.mul_(scale)
         mx = lg.amax(-1, keepdim=True)
-        p = (lg - mx).clamp_min_(EXP_FLOOR).exp_()
+        p = lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()
         sums = p[:, : N - tail].reshape(len(sl), -1, block).sum(-1)
         if tail:
             sums = torch.cat([sums, p[:, N - tail :].sum(-1, keepdim=True)], dim=1)
         m[sl] = mx[:, 0]
         cb[sl] = torch.cumsum(sums.double(), dim=-1)
+    # the keys as nb blocks of `block` (the last one zero-padded): a draw's block is one row
+    kblocks = torch.cat([keys, keys.new_zeros(nb * block - N, keys.shape[1])])
+    kblocks = kblocks.reshape(nb, block * keys.shape[1])
     out = torch.empty(row.shape[0], dtype=torch.int64, device=dev)
     ar = torch.arange(block, device=dev)
-    for sl in torch.arange(row.shape[0], device=dev).split(chunk):
-        r_, c = row[sl], cb[row[sl]]  # (b,), (b, nb)
-        target = u[sl] * c[:, -1]
-        j = torch.searchsorted(c, target[:, None], right=True)[:, 0].clamp_max(nb - 1)
-        before = torch.where(j > 0, c.gather(1, (j - 1).clamp_min(0)[:, None])[:, 0], 0.0)
-        width = c.gather(1, j[:, None])[:, 0] - before
+    cb_flat, c_last = cb.reshape(-1), cb[:, -1]
+    steps = max(1, nb.bit_length())
+    # small sub-chunks: the (b, block, E) key blocks of one stay in cache for the matmul
+    for sl in torch.arange(row.shape[0], device=dev).split(min(chunk, 1024)):
+        r_ = row[sl]
+        target = u[sl] * c_last[r_]
+        # j = the number of block cumsums <= target (torch.searchsorted(right=True)), by a
+        # binary search reading only the probed entries instead of gathering every row
+        lo = torch.zeros_like(r_)
+        hi = torch.full_like(r_, nb)
+        base = r_ * nb
+        for _ in range(steps):
+            mid = (lo + hi) // 2
+            go_right = cb_flat[base + mid.clamp_max(nb - 1)] <= target
+            go_right &= mid < hi
+            lo = torch.where(go_right, mid + 1, lo)
+            hi = torch.where(go_right, hi, mid)
+        j = lo.clamp_max(nb - 1)
+        before = torch.where(j > 0, cb_flat[base + (j - 1).clamp_min(0)], 0.0)
+        width = cb_flat[base + j] - before
         frac = ((target - before) / width.clamp_min(1e-300)).clamp(0.0, 1.0)
-        cols = j[:, None] * block + ar  # (b, block)
-        inside = cols < N
-        kc = keys[cols.clamp_max(N - 1)]  # (b, block, E)
-        lg = scale * torch.einsum("be,bke->bk", q[r_], kc)
-        p = (lg - m[r_][:, None]).clamp_min_(EXP_FLOOR).exp_().masked_fill_(~inside, 0.0)
+        inside = (j[:, None] * block + ar) < N  # (b, block)
+        kc = kblocks.index_select(0, j).view(len(j), block, -1)  # (b, block, E)
+        lg = torch.bmm(kc, q[r_][:, :, None])[..., 0]  # (b, block)
+        if scale != 1.0:
+            lg.mul_(scale)
+        p = lg.sub_(m[r_][:, None]).clamp_min_(EXP_FLOOR).exp_().masked_fill_(~inside, 0.0)
         inner = torch.cumsum(p.double(), dim=-1)
         i = torch.searchsorted(inner, (frac * inner[:, -1])[:, None], right=True)[:, 0]
         out[sl] = (j * block + i.clamp_max(block - 1)).clamp_max(N - 1)

@@ -1,0 +1,51 @@
+"""The fast paths of stages 5-6 equal the straightforward computations they replace."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as Fnn
+from test_fidelity import _random_poses, _small_problem
+
+from core.refine import RefineObjective
+from core.scoring import _dilate3x3, corr_log_p, corr_scores, fill_lse, render_low, score_maps
+
+
+def test_per_pixel_correspondence_sums_equal_the_per_pair_terms():
+    p = _small_problem(V=2)
+    maps = score_maps(p, 3)
+    poses = _random_poses(30, seed=4)
+    for v in range(p.V):
+        cam_T_obj = (p.cam_T_world[v] @ poses).float()
+        idx = render_low(p, maps, v, cam_T_obj)  # (H, s*s)
+        rendered = idx >= 0
+        assert rendered.any()
+        fill_lse(p, maps, v, _dilate3x3(rendered.any(0), maps.s).nonzero()[:, 0])
+        b_i, p_i = rendered.nonzero(as_tuple=True)
+        lp = corr_log_p(p, maps, v, p_i, idx[b_i, p_i].long()).double()
+        want = torch.zeros(len(poses), dtype=torch.float64).index_add_(0, b_i, lp)
+        pixels = rendered.any(0).nonzero()[:, 0]
+        for block in (9, 1000, 1 << 20):  # block size changes nothing
+            got = torch.cat([corr_scores(p, maps, v, i, pixels, block) for i in idx.split(7)])
+            torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-5)
+
+
+def test_denominators_are_filled_exactly_where_the_lookups_read():
+    """The separable dilation marks the pixels the reference's 4x4 max-pool formula marks."""
+    p = _small_problem(V=2)
+    T0 = torch.eye(4, dtype=torch.float64)
+    T0[:3, 3] = torch.tensor([1.0, -2.0, 0.0])
+    obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), denominator_keys=20)
+    g = torch.Generator().manual_seed(2)
+    grid = torch.rand(p.V, 1, 40, 2, generator=g) * 2.4 - 1.2  # some points off the crop
+    grid[0, 0, 0, 0] = math.nan
+    obj._fill_denominators(grid)
+    r = p.r
+    u = ((grid[:, 0] + 1) * r - 1) / 2
+    u = torch.nan_to_num(u, nan=0.0, posinf=r, neginf=-r).clamp(0, r - 1).floor().long()
+    hit = torch.zeros(p.V, r * r)
+    hit.scatter_(1, u[..., 1] * r + u[..., 0], 1.0)
+    need = Fnn.max_pool2d(Fnn.pad(hit.reshape(p.V, 1, r, r), (2, 1, 2, 1)), 4, stride=1)
+    filled = ~torch.isnan(obj.img[:, p.E])
+    assert torch.equal(filled, need[:, 0] > 0)
