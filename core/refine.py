@@ -23,6 +23,14 @@ float64 (the reference: float32, whose rounding noise often stops scipy's line s
 first step with sharp distributions). Options (named in :class:`core.config.EstimatorConfig`):
 an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
 behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
+
+Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~60 ms CPU per
+objective + gradient on one thread of a shared machine, ~75 evaluations to convergence. The
+region of ``D`` an evaluation needs is a separable 4-wide dilation of the hit pixels (1.3x
+for the whole BFGS run against ``max_pool2d``, iterates bitwise equal). What is left: the
+autograd graph of ``grid_sample`` and the (V, n, E) key products (their backward fills and
+copies (V, E + 1, n) tensors); an analytic gradient of the bilinear lookup would remove most
+of it, at the price of rounding-level differences in the iterates.
 """
 
 from __future__ import annotations

@@ -19,9 +19,18 @@ the crop resolution (d = 3, floor: a 224 px crop gives s = 74):
 
 How it is computed here without the reference's (s*s, N) tables (5,476 x 70,000 floats per
 view): the normaliser ``logsumexp_j`` is computed exactly, over all keys, only at the pixels
-that some hypothesis renders or neighbours (the only ones ``P`` ever reads), and ``P(u, c_u)``
-is evaluated at each rendered pixel from the 9 neighbouring queries. Same numbers, a fraction
-of the work. Options (see :class:`core.config.EstimatorConfig`): ``score_lse_keys`` > 0
+that some hypothesis renders or neighbours (the only ones ``P`` ever reads), in place in 1 MB
+blocks; ``P(u, c_u)`` is evaluated per rendered pixel u (:func:`corr_scores`): the 9
+neighbours' augmented queries ``[q_u', -lse_u']`` of u are multiplied, in one batched matmul
+per block of pixels, with the augmented keys ``[k_c, 1]`` of the samples the hypotheses show
+at u, and the per-hypothesis sums are accumulated in float64. Same numbers (to float32
+rounding: the per-pair loop :func:`corr_log_p`, summed in float32 as before, was further from
+a float64 evaluation, 9e-5 against 1e-5 nats per pixel on sample scene 1), a fraction of the
+work. Measured (CPU time, 1 thread, scene 000001, 4 views x 1,000 hypotheses x 70,000
+samples, a machine shared with other work): splatting ~4.5 s, normaliser ~2.5 s, pooled
+correspondence term ~1.6 s (2.5x faster than the per-pair gathers, whose cost was the
+(9 x E)-float neighbourhood gathered for each of ~2.5 M rendered pixels per view).
+Options (see :class:`core.config.EstimatorConfig`): ``score_lse_keys`` > 0
 estimates the normaliser from a random subset of keys, ``score_cull_backfaces`` drops
 back-facing samples before rendering (both faster, neither the reference's).
 """
@@ -159,7 +168,10 @@ def corr_log_p(
     problem: Problem, maps: ScoreMaps, view: int, pix: torch.Tensor, c_idx: torch.Tensor
 ) -> torch.Tensor:
     """``P(u, c) = max over the 3x3 pixels u' around u of log p(c | u')`` (the reference's
-    max-pooled correspondence map read at (u, c)).
+    max-pooled correspondence map read at (u, c)), per (pixel, sample) pair.
+
+    :func:`score_poses` uses the per-pixel organisation :func:`corr_scores` (the same sums,
+    2.5x faster); this per-pair form is for probes and tests.
 
     Args:
         pix: (n,) flat low-res pixel indices u; c_idx: (n,) surface-sample indices c.

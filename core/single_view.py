@@ -28,7 +28,9 @@ for any alpha, ``p(u) ∝ exp(alpha log sigmoid(logit_u) + LSE_c(alpha q_u·k_c)
 LSE_c(q_u·k_c))`` and ``p(c | u) ∝ exp(alpha q_u · k_c)``. Pixels are drawn by inverse CDF
 from p(u), then c per draw by a two-level inverse CDF over the samples (block sums per
 distinct drawn pixel, then the entries of the chosen block): the same distribution as the
-reference's (s*s x N) table, without building it. P3P is batched over all draws
+reference's (s*s x N) table, without building it (the block of a draw is found by a binary
+search reading only the probed block sums; 2x faster than gathering every draw's row of
+block sums, the same draws). P3P is batched over all draws
 (:mod:`core.p3p`), and the root is chosen with a uniform from the run's generator.
 
 Deviations, each a :class:`SingleViewConfig` field (defaults: the reference): ``prune``

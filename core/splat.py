@@ -18,9 +18,13 @@ by r pixels). For coarse scoring, render at reduced resolution with
 :func:`core.geometry.scale_intrinsics` (SurfEmb scores at 1/3 resolution).
 
 Used for pose scoring (stage 5: which surface sample each low-resolution pixel shows).
-Performance (float32, CPU): 1,000 poses x 20,000 samples at 75 x 75 with culling take about
-0.2 s on 2 idle cores (0.35 s on one thread; a 2-thread run on a CPU shared with other work
-can be several times slower, which is OpenMP's doing, not this code's).
+Performance (float32, CPU): about 15 passes over each chunk of (poses x samples); chunks of
+2^17 elements keep them in cache. 300 poses x 70,000 samples at 74 x 74 without culling:
+0.27 s CPU on one thread of this (shared) machine, against 0.40 s with 2^19-element chunks and
+the former key packing (float32 bits shifted; now the float64 bits of the depth with the
+index in their zero low mantissa bits: one pass fewer) and floor pass (now truncation after
+the clamp). A 2-thread run on a CPU shared with other work can be several times slower, which
+is OpenMP's doing, not this code's.
 """
 
 from __future__ import annotations
