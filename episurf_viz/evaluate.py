@@ -192,6 +192,7 @@ class SetEvaluator:
         self.model = load_model(settings.model, self.ds, seed=settings.seed)
         self.cfg = EstimatorConfig.from_dict(json.loads(settings.config))
         self._renderers: dict[tuple[int, int], Any] = {}
+        self._gt_depth: dict[tuple[int, int], np.ndarray] = {}  # GT depth renders of one set
 
     def _renderer(self, w: int, h: int):
         from core.render_gl import GLRenderer
@@ -214,7 +215,7 @@ class SetEvaluator:
             "obj_id": inst.obj_id,
             "im_ids": list(inst.im_ids),
         }
-        self._gt_depth: dict[tuple[int, int], np.ndarray] = {}
+        self._gt_depth = {}
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
