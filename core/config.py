@@ -64,6 +64,10 @@ class EstimatorConfig(PlainConfig):
         sv_prune: apply the three pruning tests (the reference does).
         sv_root_choice: ``random``: one P3P root uniformly at random (the reference);
             ``fourth_point``: the root that best reprojects the 4th correspondence.
+    Multi-view refinement of a given pose (eval's rows "single-view + multi-view refinement",
+    :mod:`core.multiview_refine`):
+        given_refine_mask_term: False as the reference (``infer_refine_multiview.py`` passes
+            no mask logits); True adds stage 6's mask term (not the reference).
     Other:
         n_surface: evenly spaced surface samples (the paper's |S| ~ 70,000; the authors'
             script asks Poisson-disk sampling for at least 50,000 per object).
@@ -100,6 +104,7 @@ class EstimatorConfig(PlainConfig):
     sv_depth_far: float = 0.5
     sv_prune: bool = True
     sv_root_choice: str = "random"
+    given_refine_mask_term: bool = False
     n_surface: int = DEFAULT_N_SURFACE
     batch_u1: int = 500
     seed: int = 0

@@ -8,6 +8,8 @@ The reference is ``surfemb/scripts/infer_refine_multiview.py`` (EpiSurfEmb, the 
 2. the model runs on those crops;
 3. the pose is refined with stage 6's objective (:func:`core.refine.refine_pose`) over all
    views **without the mask term** (the script passes no mask logits), BFGS to convergence.
+   ``EstimatorConfig.given_refine_mask_term`` adds it (not the reference: with a weak model
+   the correspondence term alone can pull the object away from the cameras).
 
 A view where the pose puts the object behind the camera cannot be cropped and is left out.
 """
@@ -71,7 +73,7 @@ def refine_over_views(
         crops: the linked crops of the instance (1 to V views).
         world_T_obj: (4, 4) start pose, mm.
         config: refinement parameters (``refine_*``, ``n_surface``, ``seed``); the mask term
-            is left out whatever ``refine_mask_term`` says, as the reference.
+            only with ``given_refine_mask_term`` (the reference leaves it out).
 
     Returns:
         The refined ``world_T_obj`` (4, 4) float64 and the crops it was refined on (the start
@@ -107,7 +109,7 @@ def refine_over_views(
         cfg.refine_max_iter,
         generator=torch.Generator().manual_seed(cfg.seed),
         denominator_keys=cfg.refine_denominator_keys,
-        mask_term=False,
+        mask_term=cfg.given_refine_mask_term,
         outside_penalty=cfg.refine_outside_penalty,
         float64=cfg.refine_float64,
         max_points=cfg.refine_max_points,

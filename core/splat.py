@@ -83,8 +83,10 @@ def splat_visible(
         chunk_size: poses rendered per chunk; default: as many as keep
             ``chunk * N * (2 radius + 1)^2 <= max_chunk_elements`` (at least 1). Peak memory is
             about 50 bytes per such element plus the outputs. Results do not depend on it.
-        max_chunk_elements: see ``chunk_size``; default 2^17 on CPU (the passes over a chunk
-            stay in cache: 1.5x faster than 2^19 at 70,000 samples), 2^22 elsewhere.
+        max_chunk_elements: see ``chunk_size``; default on CPU 2^17 x threads^2 (at most
+            2^21: on one thread the passes over a chunk stay in cache, 1.3x faster than 2^19 at
+            70,000 samples; two threads need 2^19 to share the work, 1.5x faster than 2^17),
+            2^22 elsewhere.
 
     Returns:
         :class:`SplatResult` with (B, H, W) tensors on the inputs' device; ``depth`` in the
@@ -136,7 +138,12 @@ def splat_visible(
         off = (r[:, None] * Wp + r[None, :]).reshape(-1)  # (k,) flat offsets in the padded image
     parked = radius * Wp + radius
     if max_chunk_elements is None:
-        max_chunk_elements = 1 << 17 if device.type == "cpu" else 1 << 22
+        # CPU: small chunks stay in cache on one thread; more threads need bigger ones to
+        # share (measured, 1,000 poses x 70,000 samples: 2^17 best on 1 thread, 2^19 on 2)
+        threads = torch.get_num_threads()
+        max_chunk_elements = (
+            min(1 << 21, (1 << 17) * threads * threads) if device.type == "cpu" else 1 << 22
+        )
     if chunk_size is None:
         chunk_size = max(1, max_chunk_elements // (N * k))
 
