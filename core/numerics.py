@@ -15,6 +15,13 @@ import torch
 EXP_FLOOR = -80.0
 
 
+def _max(x: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The max along ``dim`` (keepdim), and the same with non-finite maxima replaced by 0 (a
+    safe shift)."""
+    m = x.amax(dim=dim, keepdim=True)
+    return m, torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+
+
 def exp_shifted(
     x: torch.Tensor, dim: int = -1, exact_zeros: bool = True
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -23,8 +30,7 @@ def exp_shifted(
     With ``exact_zeros``, entries that are -inf (excluded) give exactly 0; rows whose max
     is -inf give zeros and a max of -inf.
     """
-    m = x.amax(dim=dim, keepdim=True)
-    safe_m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    m, safe_m = _max(x, dim)
     e = (x - safe_m).clamp_min_(EXP_FLOOR).exp_()
     return (e.masked_fill_(x == float("-inf"), 0.0) if exact_zeros else e), m
 
@@ -38,7 +44,6 @@ def logsumexp(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
 def logsumexp_(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """:func:`logsumexp`, overwriting ``x`` with its shifted exponentials (no temporaries;
     the same numbers)."""
-    m = x.amax(dim=dim, keepdim=True)
-    safe_m = torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    m, safe_m = _max(x, dim)
     e = x.sub_(safe_m).clamp_min_(EXP_FLOOR).exp_()
     return (m + e.sum(dim=dim, keepdim=True).log()).squeeze(dim)

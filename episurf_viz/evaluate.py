@@ -15,7 +15,6 @@ parallel worker processes.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import multiprocessing as mp
@@ -42,6 +41,7 @@ from core.metrics import mspd, mssd, vsd
 from core.multiview_refine import refine_over_views
 from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
 from core.results_csv import ResultRow, write_results
+from core.stages import timed
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, MaskSamples, MemoryTrace, Triplets
 
@@ -157,19 +157,17 @@ def set_id(inst: LinkedInstance) -> str:
 # --------------------------------------------------------------------------- one set
 
 
+_CPU = torch.device("cpu")
+
+
 class Profile:
     """Seconds spent per part of a set's evaluation (``with prof("part"): ...`` adds up)."""
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
 
-    @contextlib.contextmanager
     def __call__(self, part: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.add(part, time.perf_counter() - t0)
+        return timed(self.seconds, part, _CPU)
 
     def add(self, part: str, seconds: float) -> None:
         self.seconds[part] = self.seconds.get(part, 0.0) + seconds
@@ -193,6 +191,7 @@ class SetEvaluator:
         self.cfg = EstimatorConfig.from_dict(json.loads(settings.config))
         self._renderers: dict[tuple[int, int], Any] = {}
         self._gt_depth: dict[tuple[int, int], np.ndarray] = {}  # GT depth renders of one set
+        self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
 
     def _renderer(self, w: int, h: int):
         from core.render_gl import GLRenderer
@@ -215,7 +214,7 @@ class SetEvaluator:
             "obj_id": inst.obj_id,
             "im_ids": list(inst.im_ids),
         }
-        self._gt_depth = {}
+        self._gt_depth, self._sensor_depth = {}, {}
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
@@ -286,10 +285,16 @@ class SetEvaluator:
             p.queries[0].reshape(p.r, p.r, -1).cpu().numpy(),
             v.K_crop,
             v.K,
-            self.ds.scene(v.scene_id).depth(v.im_id),
+            self._depth_image(v.scene_id, v.im_id),
             depth_render,
         )
         return v.world_T_cam @ ref.cam_T_obj
+
+    def _depth_image(self, scene_id: int, im_id: int) -> np.ndarray:
+        """(H, W) sensor depth of an image of the current set, mm (read once per set)."""
+        if im_id not in self._sensor_depth:
+            self._sensor_depth[im_id] = self.ds.scene(scene_id).depth(im_id)
+        return self._sensor_depth[im_id]
 
     def _rows(self, crops: CropSet, world_T_obj: np.ndarray, score: float, t: float) -> list:
         """One row per view, with its errors against every GT of the object in that image."""
@@ -306,7 +311,7 @@ class SetEvaluator:
             e_mssd, e_mspd, e_vsd = [], [], []
             w, h = v.image_size
             ren = self._renderer(w, h)
-            depth_test = scene.depth(v.im_id)
+            depth_test = self._depth_image(crops.scene_id, v.im_id)
             d_est = ren.depth_only([mesh], [cam_T_obj], v.K)
             for g in gts:
                 G = torch.tensor(g.cam_T_obj)
