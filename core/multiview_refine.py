@@ -89,18 +89,18 @@ def refine_over_views(
     surface = sample_surface(mesh, cfg.n_surface)
     out = model.infer(at_pose.views, crops.obj_id)
     keys = model.keys(crops.obj_id, torch.as_tensor(surface.points, device=dev))
-    # mask_floor = 1 selects no pixel for stage 3's u2 normaliser, which refinement never reads
     problem = prepare_problem(
         at_pose,
         out,
         keys,
         surface,
         info.diameter,
-        dataclasses.replace(cfg, mask_floor=1.0),
+        cfg,
         torch.Generator().manual_seed(cfg.seed),
         dev,
         mesh=mesh,
         keys_at=lambda pts: model.keys(crops.obj_id, pts),
+        u2_tables=False,  # refinement never reads stage 3's normaliser
     )
     start = torch.as_tensor(np.asarray(world_T_obj), dtype=torch.float64, device=dev)
     traj, _ = refine_pose(

@@ -109,10 +109,13 @@ def prepare_problem(
     device: torch.device | str = "cpu",
     mesh: trimesh.Trimesh | None = None,
     keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    u2_tables: bool = True,
 ) -> Problem:
     """Move model outputs and cameras to ``device`` and cache per-pixel terms.
 
     ``mesh`` and ``keys_at`` (see :class:`Problem`) are needed by refinement only.
+    ``u2_tables=False`` skips stage 3's u2 normaliser (no pixel may be drawn as u2): for a
+    problem that is only refined.
     """
     dev = torch.device(device)
     V, r = out.mask_logits.shape[0], out.mask_logits.shape[-1]
@@ -126,7 +129,10 @@ def prepare_problem(
     queries = out.queries.to(dev, torch.float32).reshape(V, r * r, -1)
     keys = keys.to(dev, torch.float32)
     log_mask = torch.nn.functional.logsigmoid(logits).reshape(V, r * r)
+    # pixels that may be drawn as u2 (stage 3); none without u2_tables (refinement only)
     use = log_mask >= math.log(config.mask_floor)
+    if not u2_tables:
+        use = torch.zeros_like(use)
     lse = torch.full((V, r * r), math.log(keys.shape[0]), device=dev)
     lse[use] = logsumexp_subset(queries[use], keys, config.lse_keys, generator)
     u2_base = torch.where(use, log_mask - lse, -math.inf)
