@@ -24,13 +24,16 @@ first step with sharp distributions). Options (named in :class:`core.config.Esti
 an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
 behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
 
-Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~60 ms CPU per
-objective + gradient on one thread of a shared machine, ~75 evaluations to convergence. The
-region of ``D`` an evaluation needs is a separable 4-wide dilation of the hit pixels (1.3x
-for the whole BFGS run against ``max_pool2d``, iterates bitwise equal). What is left: the
-autograd graph of ``grid_sample`` and the (V, n, E) key products (their backward fills and
-copies (V, E + 1, n) tensors); an analytic gradient of the bilinear lookup would remove most
-of it, at the price of rounding-level differences in the iterates.
+Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~42 ms CPU per
+objective + gradient on one thread of a shared machine (was ~62 ms), ~75-150 evaluations to
+convergence. The region of ``D`` an evaluation needs is a separable 4-wide dilation of the
+hit pixels (1.3x for the whole BFGS run against ``max_pool2d``, iterates bitwise equal). The
+lookup and key products have a hand-written backward (:class:`_KeyedLookup`: autograd's
+generic one filled, sliced and copied (V, E + 1, n) tensors) with the keys stored channels
+first: 1.5x per evaluation, values, gradients and iterates bitwise equal (tested). What is
+left: ``grid_sample`` forward and backward (~10 ms each) and the autograd graph of the
+projection (~10 ms); an analytic gradient of the projection would remove the latter, at the
+price of rounding-level differences in the iterates.
 """
 
 from __future__ import annotations
@@ -72,6 +75,42 @@ def pixel_points(problem: Problem, world_T_obj: torch.Tensor) -> list[torch.Tens
         mask, coords = ray_cast_coords(problem.mesh, cam_T_obj, K, problem.r, problem.r)
         out.append(torch.as_tensor(coords[mask], device=problem.device))
     return out
+
+
+class _KeyedLookup(torch.autograd.Function):
+    """``q(u_i) · k_i - D(u_i)`` per point, differentiable in the lookup positions only.
+
+    ``grid_sample(img, grid, align_corners=False, padding_mode="border")`` followed by the
+    product with each point's key, as autograd would compute it, but with a hand-written
+    backward: the upstream gradient times the keys goes straight into ``grid_sample``'s own
+    backward for the grid (``output_mask=(False, True)``). Autograd's generic backward of the
+    same expression fills, slices and copies (V, E + 1, n) tensors (about 3/4 of its time);
+    the values and gradients are the same bit for bit (tested).
+
+    Args (forward): grid (V, 1, n, 2) normalised positions; img (V, E + 1, r, r) queries and
+    ``D``; keys_t (V, E, n) the keys, channels first (the layout of ``grid_sample``'s output,
+    so the products are contiguous), all of one dtype. Returns (V, n).
+    """
+
+    @staticmethod
+    def forward(ctx, grid: torch.Tensor, img: torch.Tensor, keys_t: torch.Tensor) -> torch.Tensor:
+        E = keys_t.shape[1]
+        s = Fnn.grid_sample(img, grid, align_corners=False, padding_mode="border")[:, :, 0]
+        ctx.save_for_backward(grid, img, keys_t)
+        return (s[:, :E] * keys_t).sum(1) - s[:, E]
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        grid, img, keys_t = ctx.saved_tensors
+        V, E, n = keys_t.shape
+        g_s = keys_t.new_empty(V, E + 1, 1, n)  # d term / d s
+        torch.mul(keys_t, g[:, None], out=g_s[:, :E, 0])
+        torch.neg(g, out=g_s[:, E, 0])
+        # 0: bilinear, 1: border padding, align_corners False; no gradient for img
+        _, g_grid = torch.ops.aten.grid_sampler_2d_backward(
+            g_s, img, grid, 0, 1, False, [False, True]
+        )
+        return g_grid, None, None
 
 
 class RefineObjective:
@@ -128,6 +167,7 @@ class RefineObjective:
         self.keys = (
             keys.reshape(p.V, -1, p.E) if keys is not None else p.keys.new_zeros(p.V, 0, p.E)
         ).to(dtype)
+        self.keys_t = self.keys.transpose(1, 2).contiguous()  # (V, E, n)
         n = min(denominator_keys, p.N)
         # one random key subset per view, as the reference; log(N / n) makes D an estimate
         # of the full normaliser
@@ -188,8 +228,7 @@ class RefineObjective:
         uv = project(p.K, x_cam)  # (V, n, 2)
         grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(self.img.dtype)[:, None]  # (V, 1, n, 2)
         self._fill_denominators(grid.float())
-        s = Fnn.grid_sample(self.img, grid, align_corners=False, padding_mode="border")[:, :, 0]
-        term = (s[:, : p.E].transpose(1, 2) * self.keys).sum(-1) - s[:, p.E]  # (V, n)
+        term = _KeyedLookup.apply(grid, self.img, self.keys_t)  # (V, n)
         if self.outside_penalty:
             seen = (x_cam[..., 2] > 0) & (uv >= -0.5).all(-1) & (uv <= p.r - 0.5).all(-1)
             term = torch.where(seen, term, term.new_tensor(OUTSIDE_LOG_P * math.log(p.N)))

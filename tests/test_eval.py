@@ -4,7 +4,12 @@ resume, the process pool and Ray backends, and a failing set."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +22,42 @@ from episurf_viz.evaluate import VARIANTS, variant_paths
 from episurf_viz.paths import sample_scenes_path
 
 BASIC = "single-view,multi-view,multi-view-refined"
+
+
+class KillOnce(threading.Thread):
+    """Kills (SIGKILL) the first process whose command line matches, ``after_s`` seconds after
+    it is first seen; ``killed`` is its pid (None if none appeared). Reads ``/proc``."""
+
+    def __init__(self, match: Callable[[int, str], bool], after_s: float = 0.5):
+        super().__init__(daemon=True)
+        self.match, self.after_s = match, after_s
+        self.killed: int | None = None
+        self.stop = threading.Event()
+
+    @staticmethod
+    def processes() -> dict[int, str]:
+        out = {}
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    out[int(d.name)] = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                except OSError:
+                    pass  # ended meanwhile
+        return out
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            for pid, cmd in self.processes().items():
+                if self.match(pid, cmd):
+                    time.sleep(self.after_s)
+                    os.kill(pid, signal.SIGKILL)
+                    self.killed = pid
+                    return
+            time.sleep(0.05)
+
+
+def _parent(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
 
 def _rows(partial: Path) -> dict[str, dict]:
@@ -68,12 +109,21 @@ def test_eval_reports_high_ar_and_resumes(resumed_eval, capsys):
 
 @pytest.mark.slow
 def test_eval_on_local_ray_equals_the_serial_run(resumed_eval, tmp_path):
-    """The same sets as Ray tasks on a local instance with 2 CPUs: the same rows."""
+    """The same sets as Ray tasks on a local instance with 2 CPUs: the same rows, although
+    the worker running the first task is killed (Ray runs the task again)."""
     _, serial, partial = resumed_eval
     out, summary = tmp_path / "res.csv", tmp_path / "summary.json"
     args = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast", "--limit", "2"]
     args += ["--variants", "multi-view,multi-view-refined", "--out", str(out)]
-    assert main([*args, "--json", str(summary), "--ray", "--workers", "2", "--threads", "1"]) == 0
+    # a Ray worker's process title is ray::<function> while it runs a task
+    killer = KillOnce(lambda pid, cmd: cmd.startswith("ray::_ray_work"), after_s=1.0)
+    killer.start()
+    args += ["--json", str(summary), "--ray", "--workers", "2", "--threads", "1"]
+    try:
+        assert main(args) == 0
+    finally:
+        killer.stop.set()
+    assert killer.killed is not None
     ray_sets, serial_sets = _rows(out.with_name(out.name + ".partial.jsonl")), _rows(partial)
     assert set(ray_sets) == set(serial_sets) == {"000001-0-0", "000001-0-1"}
     for sid, r in ray_sets.items():
@@ -137,7 +187,8 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
 @pytest.mark.slow
 def test_a_failing_set_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     """One instance's mask file is corrupt: its set fails (reason, reproduce command), the
-    other sets are evaluated, the exit code says so, and a resume tries it again."""
+    other sets are evaluated, the exit code says so, and a resume tries it again. A worker
+    process killed meanwhile loses nothing (its sets run again, each in a pool of its own)."""
     src = sample_scenes_path()
     ds = tmp_path / "ds"
     ds.mkdir()
@@ -152,7 +203,14 @@ def test_a_failing_set_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     args = ["eval", "--dataset", str(ds), "--model", "oracle", "--preset", "fast"]
     args += ["--limit", "3", "--variants", "multi-view", "--no-diagnostics", "--workers", "2"]
     args += ["--out", str(out), "--json", str(summary)]
-    assert main(args) == 1
+    me = os.getpid()
+    killer = KillOnce(lambda pid, cmd: "spawn_main" in cmd and _parent(pid) == me, after_s=3.0)
+    killer.start()
+    try:
+        assert main(args) == 1
+    finally:
+        killer.stop.set()
+    assert killer.killed is not None
     text = capsys.readouterr().out
     s = json.loads(summary.read_text())
     assert [f["set"] for f in s["failed"]] == ["000001-0-1"]

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as Fnn
 from test_fidelity import _random_poses, _small_problem
 
+from core.geometry import project, transform_points
 from core.refine import RefineObjective
 from core.scoring import _dilate3x3, corr_log_p, corr_scores, fill_lse, render_low, score_maps
 
@@ -49,3 +50,32 @@ def test_denominators_are_filled_exactly_where_the_lookups_read():
     need = Fnn.max_pool2d(Fnn.pad(hit.reshape(p.V, 1, r, r), (2, 1, 2, 1)), 4, stride=1)
     filled = ~torch.isnan(obj.img[:, p.E])
     assert torch.equal(filled, need[:, 0] > 0)
+
+
+def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
+    """The hand-written backward of the keyed bilinear lookup gives autograd's gradient of
+    ``grid_sample`` followed by the key products, to the bit (values too), points off the
+    crop included; in float64 (the default) and float32."""
+    p = _small_problem(r=20, N=50, V=2, seed=3)
+    T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
+    g = torch.Generator().manual_seed(1)
+    for dtype in (torch.float64, torch.float32):
+        obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), dtype=dtype)
+        for scale in (0.02, 0.3):  # 0.3: many points project off the crop (border padding)
+            x = torch.as_tensor(obj.x0) + torch.randn(6, generator=g, dtype=torch.float64) * (
+                torch.tensor([scale] * 3 + [scale * 40] * 3, dtype=torch.float64)
+            )
+            x = x.requires_grad_(True)
+            J = obj.value(x)
+            (grad,) = torch.autograd.grad(J, x)
+
+            # the straightforward expression, differentiated by autograd (D already filled)
+            xr = x.detach().clone().requires_grad_(True)
+            uv = project(p.K, transform_points(p.cam_T_world @ obj.pose(xr), obj.pts))
+            grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(dtype)[:, None]
+            s = Fnn.grid_sample(obj.img, grid, align_corners=False, padding_mode="border")[:, :, 0]
+            term = (s[:, : p.E].transpose(1, 2) * obj.keys).sum(-1) - s[:, p.E]
+            J_ref = torch.where(obj.real, term, 0.0).double().sum() / obj.n_points
+            (grad_ref,) = torch.autograd.grad(J_ref, xr)
+            assert torch.equal(J.detach(), J_ref.detach()), (J.item(), J_ref.item())
+            assert torch.equal(grad, grad_ref), (grad, grad_ref)
