@@ -461,14 +461,18 @@ def validate(
     ``log p(c* | u)`` with p the softmax over the object's surface samples and
     ``c*`` the sample nearest the pixel's true surface point (uniform: ``-log S``);
     ``mode_err``: median over pixels of the symmetry-aware distance of the mode of
-    ``p(c | u)`` to the true point, as a fraction of the diameter; ``mask_iou``:
-    mean IoU of ``logit > 0`` with the amodal mask; ``bce``: mask BCE.
+    ``p(c | u)`` to the true point, as a fraction of the diameter; ``mode_within_10pct``:
+    the share of pixels where it is below 10 %, and ``mode_within_10pct/<i>`` the same for
+    the crops of object index ``i`` alone (the average hides weak objects: the symmetric
+    ones are easy for this symmetry-aware measure); ``mask_iou``: mean IoU of ``logit > 0``
+    with the amodal mask; ``bce``: mask BCE.
     """
     was_training = model.training
     model.eval()
     from core.symmetry import symmetric_point_distance
 
     lls, errs, ious, bces = [], [], [], []
+    by_obj: dict[int, list[torch.Tensor]] = {}
     keys_cache: dict[int, torch.Tensor] = {}
     gen = torch.Generator().manual_seed(0)
     for s in range(0, len(batch.obj_index), 8):
@@ -497,14 +501,20 @@ def validate(
             mode = surface[o][logits.argmax(dim=1)]
             d = symmetric_point_distance(mode.double(), true.double(), syms[o])
             errs.append(d / diameters[o])
+            by_obj.setdefault(o, []).append(d / diameters[o])
     model.train(was_training)
     err = torch.cat(errs) if errs else torch.zeros(1)
+    per_obj = {
+        f"mode_within_10pct/{o}": float((torch.cat(e) < 0.1).double().mean())
+        for o, e in sorted(by_obj.items())
+    }
     return {
         "ll": float(np.mean(lls)) if lls else float("nan"),
         "mode_err": float(err.median()),
         "mode_within_10pct": float((err < 0.1).double().mean()),
         "mask_iou": float(np.mean(ious)),
         "bce": float(np.mean(bces)),
+        **per_obj,
     }
 
 

@@ -193,6 +193,8 @@ def train_command(args: argparse.Namespace) -> int:
     log_path = getattr(args, "log", None)
     bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)
 
+    obj_ids = list(dataset.obj_ids)  # validation reports objects by index
+
     def log(line: str) -> None:
         tqdm.write(line)
         if log_path is not None:
@@ -218,10 +220,15 @@ def train_command(args: argparse.Namespace) -> int:
                     )
         elif e.kind == "val":
             s = e.stats
+            per_obj = ", ".join(
+                f"{obj_ids[int(k.split('/')[1])]}: {100 * v:.0f} %"
+                for k, v in s.items()
+                if k.startswith("mode_within_10pct/")
+            )
             log(
                 f"val @ {e.step}: log-likelihood {s['ll']:.3f}, mode error median "
                 f"{100 * s['mode_err']:.1f} % of the diameter ({100 * s['mode_within_10pct']:.0f} "
-                f"% within 10 %), mask IoU {s['mask_iou']:.3f}"
+                f"% within 10 %; by object {per_obj}), mask IoU {s['mask_iou']:.3f}"
             )
         elif e.kind == "info":
             log(f"[{e.step}] {e.message}")

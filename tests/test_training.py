@@ -94,6 +94,10 @@ def test_short_training_lowers_the_loss(tiny_dataset, tmp_path):
     assert last < first - 0.5, (first, last)
     assert [v["step"] for v in state["val"]] == [20, 40]
     assert all(np.isfinite(v["ll"]) for v in state["val"])
+    # per object too: each object index with validation crops, shares in [0, 1]
+    per_obj = {k: x for k, x in state["val"][-1].items() if k.startswith("mode_within_10pct/")}
+    assert per_obj and all(0.0 <= x <= 1.0 for x in per_obj.values())
+    assert {int(k.split("/")[1]) for k in per_obj} <= set(range(len(tiny_dataset.obj_ids)))
     model = load_model_file(out, tiny_dataset)
     assert model.name == "compact" and model.objects.obj_ids == tiny_dataset.obj_ids
     ckpt = torch.load(checkpoint_path(out), weights_only=True)
