@@ -173,8 +173,10 @@ def splat_visible(
         # lo >= 0 and hi, so no separate floor pass
         p[:, 0].clamp_(radius, Wp - 1 - radius)
         p[:, 1].clamp_(radius, Hp - 1 - radius)
-        pi = p.to(torch.int64)  # (b, 2, N) = floor
-        flat = torch.add(pi[:, 0], pi[:, 1], alpha=Wp)  # (b, N)
+        # (b, 2, N) = floor; int32 (x86 has no vector float -> int64 conversion: 1.9x faster
+        # for these two lines, the same indices), widened once for scatter's int64 index
+        pi = p.to(torch.int32)
+        flat = torch.add(pi[:, 0], pi[:, 1], alpha=Wp).to(torch.int64)  # (b, N)
         del pi
         valid = None
         if use_normals:
