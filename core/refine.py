@@ -30,7 +30,8 @@ convergence. The region of ``D`` an evaluation needs is a separable 4-wide dilat
 hit pixels (1.3x for the whole BFGS run against ``max_pool2d``, iterates bitwise equal). The
 lookup and key products have a hand-written backward (:class:`_KeyedLookup`: autograd's
 generic one filled, sliced and copied (V, E + 1, n) tensors) with the keys stored channels
-first: 1.5x per evaluation, values, gradients and iterates bitwise equal (tested). What is
+first: 1.3-1.5x per evaluation, 1.33x per whole refinement (6 problems of scene 000001, old
+and new code alternating), values, gradients and iterates bitwise equal (tested). What is
 left: ``grid_sample`` forward and backward (~10 ms each) and the autograd graph of the
 projection (~10 ms); an analytic gradient of the projection would remove the latter, at the
 price of rounding-level differences in the iterates.
