@@ -24,17 +24,17 @@ first step with sharp distributions). Options (named in :class:`core.config.Esti
 an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
 behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
 
-Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~42 ms CPU per
-objective + gradient on one thread of a shared machine (was ~62 ms), ~75-150 evaluations to
-convergence. The region of ``D`` an evaluation needs is a separable 4-wide dilation of the
-hit pixels (1.3x for the whole BFGS run against ``max_pool2d``, iterates bitwise equal). The
-lookup and key products have a hand-written backward (:class:`_KeyedLookup`: autograd's
-generic one filled, sliced and copied (V, E + 1, n) tensors) with the keys stored channels
-first: 1.3-1.5x per evaluation, 1.33x per whole refinement (6 problems of scene 000001, old
-and new code alternating), values, gradients and iterates bitwise equal (tested). What is
-left: ``grid_sample`` forward and backward (~10 ms each) and the autograd graph of the
-projection (~10 ms); an analytic gradient of the projection would remove the latter, at the
-price of rounding-level differences in the iterates.
+Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~25 ms CPU per
+objective + gradient on one thread of a shared machine (was ~40-60 ms), ~75-150 evaluations
+to convergence. The region of ``D`` an evaluation needs is a separable 4-wide dilation of
+the hit pixels (1.3x for the whole BFGS run against ``max_pool2d``, iterates bitwise equal).
+The lookup and key products have a hand-written backward (:class:`_KeyedLookup`: autograd's
+generic one filled, sliced and copied (V, E + 1, n) tensors), the keys are stored channels
+first and the image channels last (a corner's E + 1 values in one place): together 1.49x
+per whole refinement (6 problems of scene 000001, old and new code alternating), values,
+gradients and iterates bitwise equal (tested). What is left: ``grid_sample`` forward and
+backward and the autograd graph of the projection; an analytic gradient of the projection
+would remove the latter, at the price of rounding-level differences in the iterates.
 """
 
 from __future__ import annotations
@@ -124,9 +124,10 @@ class RefineObjective:
 
     Attributes:
         pts: (V, n, 3) float64, the surface points rendered at the start pose (zero-padded);
-            ``keys``: (V, n, E) float32 their keys; ``real``: (V, n) bool, not padding.
+            ``keys``: (V, n, E) their keys (in ``dtype``); ``real``: (V, n) bool, not padding.
         img: (V, E + 1, r, r) per view: the queries and ``D`` (NaN until computed), in
-            ``dtype`` (float64 by default; the reference: float32).
+            ``dtype`` (float64 by default; the reference: float32); channels last in memory.
+        keys_t: (V, E, n) the keys, channels first (the layout of ``grid_sample``'s output).
         x0: (6,) float64 start parameters (rotation vector, translation mm).
     """
 
@@ -178,12 +179,10 @@ class RefineObjective:
         self.offset = math.log(p.N / n)
         V, r, E = p.V, p.r, p.E
         denom = torch.full((V, r, r, 1), math.nan, device=p.device)
-        self.img = (
-            torch.cat([p.queries.reshape(V, r, r, E), denom], -1)
-            .permute(0, 3, 1, 2)
-            .to(dtype)
-            .contiguous()
-        )
+        # channels last in memory (a permuted view): a bilinear lookup reads the E + 1 values
+        # of a corner from one place instead of E + 1 planes (same values, fewer cache misses)
+        self.img = torch.cat([p.queries.reshape(V, r, r, E), denom], -1).to(dtype)
+        self.img = self.img.permute(0, 3, 1, 2)  # (V, E + 1, r, r)
 
     def _fill_denominators(self, grid: torch.Tensor) -> None:
         """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
