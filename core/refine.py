@@ -269,14 +269,22 @@ def refine_pose(
     )
     dev = problem.device
 
-    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+    def evaluate(x: np.ndarray) -> tuple[float, np.ndarray]:
         xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
         J = obj.value(xt)
         (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
         grad = torch.zeros_like(xt) if grad is None else grad
         return -J.item(), -grad.cpu().numpy()
 
-    xs, values = [obj.x0.copy()], [-fun(obj.x0)[0]]
+    # the start is evaluated once: for the trajectory here, and handed to BFGS's first call
+    f0 = evaluate(obj.x0)
+    start = {obj.x0.tobytes(): f0}
+
+    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+        hit = start.pop(np.asarray(x, dtype=np.float64).tobytes(), None)
+        return (hit[0], hit[1].copy()) if hit is not None else evaluate(x)
+
+    xs, values = [obj.x0.copy()], [-f0[0]]
 
     def callback(intermediate_result: scipy.optimize.OptimizeResult) -> None:
         xs.append(np.array(intermediate_result.x))

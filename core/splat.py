@@ -18,8 +18,8 @@ by r pixels). For coarse scoring, render at reduced resolution with
 :func:`core.geometry.scale_intrinsics` (SurfEmb scores at 1/3 resolution).
 
 Used for pose scoring (stage 5: which surface sample each low-resolution pixel shows).
-Performance (float32, CPU): about 15 passes over each chunk of (poses x samples); chunks of
-2^17 elements keep them in cache. 300 poses x 70,000 samples at 74 x 74 without culling:
+Performance (float32, CPU): about 15 passes over each chunk of (poses x samples); on one thread,
+chunks of 2^17 elements keep them in cache. 300 poses x 70,000 samples at 74 x 74, no culling:
 0.27 s CPU on one thread of this (shared) machine, against 0.40 s with 2^19-element chunks and
 the former key packing (float32 bits shifted; now the float64 bits of the depth with the
 index in their zero low mantissa bits: one pass fewer) and floor pass (now truncation after

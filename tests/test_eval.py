@@ -48,9 +48,16 @@ class KillOnce(threading.Thread):
     def run(self) -> None:
         while not self.stop.is_set():
             for pid, cmd in self.processes().items():
-                if self.match(pid, cmd):
+                try:
+                    matched = self.match(pid, cmd)
+                except OSError:
+                    continue  # it ended while being looked at
+                if matched:
                     time.sleep(self.after_s)
-                    os.kill(pid, signal.SIGKILL)
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        continue  # it ended meanwhile: wait for the next one
                     self.killed = pid
                     return
             time.sleep(0.05)

@@ -54,8 +54,8 @@ def test_denominators_are_filled_exactly_where_the_lookups_read():
 
 def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
     """The hand-written backward of the keyed bilinear lookup gives autograd's gradient of
-    ``grid_sample`` followed by the key products, to the bit (values too), points off the
-    crop included; in float64 (the default) and float32."""
+    ``grid_sample`` followed by the key products on a contiguous image, to the bit (values
+    too), points off the crop included; in float64 (the default) and float32."""
     p = _small_problem(r=20, N=50, V=2, seed=3)
     T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
     g = torch.Generator().manual_seed(1)
@@ -73,7 +73,8 @@ def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
             xr = x.detach().clone().requires_grad_(True)
             uv = project(p.K, transform_points(p.cam_T_world @ obj.pose(xr), obj.pts))
             grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(dtype)[:, None]
-            s = Fnn.grid_sample(obj.img, grid, align_corners=False, padding_mode="border")[:, :, 0]
+            img = obj.img.contiguous()  # the plain layout (obj.img is channels last)
+            s = Fnn.grid_sample(img, grid, align_corners=False, padding_mode="border")[:, :, 0]
             term = (s[:, : p.E].transpose(1, 2) * obj.keys).sum(-1) - s[:, p.E]
             J_ref = torch.where(obj.real, term, 0.0).double().sum() / obj.n_points
             (grad_ref,) = torch.autograd.grad(J_ref, xr)
