@@ -20,11 +20,21 @@ class PlainConfig:
     KIND: ClassVar[str] = "parameter"
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return {k: _lists(v) for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls: type[C], d: dict[str, Any]) -> C:
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         if unknown:
             raise DataError(f"unknown {cls.KIND}s: {', '.join(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return cls(**{k: _tuples(v) for k, v in d.items()})
+
+
+def _lists(v: Any) -> Any:
+    """Tuples (nested too) as lists, as JSON stores them."""
+    return [_lists(x) for x in v] if isinstance(v, (tuple, list)) else v
+
+
+def _tuples(v: Any) -> Any:
+    """Lists (nested too) back to tuples."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, (tuple, list)) else v

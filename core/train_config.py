@@ -18,6 +18,9 @@ class TrainConfig(PlainConfig):
     ``p_shadows`` chance of shadow mapping; ``elevation_deg`` / ``distance_mm``
     camera ranges; ``roll_deg`` std of the camera roll; ``n_surface`` surface
     samples per object for negatives and validation.
+    ``object_weights``: ``((obj_id, weight), ...)``, relative chances of an object being
+    the target of a training render (objects not listed weigh 1; empty: all alike, as
+    SurfEmb samples them); validation renders are always drawn uniformly.
     Loss: ``n_pixels`` mask pixels per crop, ``n_negatives`` negative keys,
     ``key_noise``, ``mask_weight``, ``aux_weight`` (auxiliary regression of
     symmetry-canonical coordinates, for models that output them).
@@ -39,6 +42,7 @@ class TrainConfig(PlainConfig):
     distance_mm: tuple[float, float] = (500.0, 1000.0)
     roll_deg: float = 8.0
     n_surface: int = 4096
+    object_weights: tuple[tuple[int, float], ...] = ()
     pool_size: int = 512
     n_environments: int = 6
     render_per_step: int = 4

@@ -114,6 +114,27 @@ class Batch:
         )
 
 
+def target_probabilities(
+    obj_ids: list[int], weights: tuple[tuple[int, float], ...]
+) -> np.ndarray | None:
+    """(n,) chances of each object (index order of ``obj_ids``) being a training render's
+    target under ``TrainConfig.object_weights`` (unlisted objects weigh 1); None when no
+    weights are given (uniform, drawn as before weights existed)."""
+    if not weights:
+        return None
+    w = np.ones(len(obj_ids))
+    for entry in weights:
+        if len(entry) != 2:
+            raise DataError(f"object_weights: expected (obj_id, weight) pairs, got {entry!r}")
+        o, v = entry
+        if o not in obj_ids:
+            raise DataError(f"object_weights: object {o} is not in the dataset ({obj_ids})")
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise DataError(f"object_weights: the weight of object {o} must be > 0, got {v!r}")
+        w[obj_ids.index(o)] = float(v)
+    return w / w.sum()
+
+
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniformly random (3, 3) rotation (from a random unit quaternion)."""
     q = rng.normal(size=4)
@@ -189,6 +210,7 @@ class TrainingRenderer:
             raise DataError(f"{dataset.models_path}: the dataset has no objects")
         self.meshes = [dataset.mesh(o) for o in self.obj_ids]
         self.diameters = [dataset.object(o).diameter for o in self.obj_ids]
+        self.target_p = target_probabilities(self.obj_ids, config.object_weights)
         self.surface = [
             torch.from_numpy(sample_surface(m, config.n_surface).points) for m in self.meshes
         ]
@@ -227,19 +249,20 @@ class TrainingRenderer:
     def sample(self, seed: int, stream: int, index: int) -> Sample:
         """The deterministic sample ``index`` of ``stream`` under ``seed``."""
         rng = np.random.default_rng([int(seed), int(stream), int(index)])
+        p = self.target_p if stream == 0 else None  # validation (stream 1): uniform
         for _ in range(20):
-            s = self._try_sample(rng)
+            s = self._try_sample(rng, p)
             if s is not None:
                 return s
         raise RuntimeError("could not render a training sample with the target in view")
 
-    def _try_sample(self, rng: np.random.Generator) -> Sample | None:
+    def _try_sample(self, rng: np.random.Generator, p: np.ndarray | None) -> Sample | None:
         from core.crops import crop_affine, crop_box, project_points
         from core.synth.scenes import key_and_fill_lights, look_at, primesense_K, sample_layout
 
         cfg = self.cfg
         n = len(self.obj_ids)
-        t = int(rng.integers(n))
+        t = int(rng.integers(n)) if p is None else int(rng.choice(n, p=p))
         layout = sample_layout(rng, self.infos, include=(t,))
         if self.obj_ids[t] not in layout.obj_ids:  # (a duplicate may have replaced it)
             return None

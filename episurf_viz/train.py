@@ -36,6 +36,23 @@ def _resolution(text: str) -> int:
     return v
 
 
+def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
+    """``7=4,1=2`` -> ((7, 4.0), (1, 2.0)) (argparse type; the dataset check comes later)."""
+    out = []
+    for part in text.split(","):
+        o, sep, w = part.partition("=")
+        try:
+            pair = (int(o), float(w))
+        except ValueError:
+            pair = None
+        if not sep or pair is None or not (pair[1] > 0 and pair[1] < float("inf")):
+            raise argparse.ArgumentTypeError(
+                f"expected OBJ_ID=WEIGHT pairs with weights > 0, comma-separated, got {part!r}"
+            )
+        out.append(pair)
+    return tuple(out)
+
+
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
     from core.train_config import TrainConfig
@@ -98,6 +115,14 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         type=checks.count0,
         default=None,
         help=f"new renders per step ({d.render_per_step})",
+    )
+    p.add_argument(
+        "--object-weights",
+        type=_object_weights,
+        default=None,
+        help="relative chances of objects as render targets, e.g. 7=4,1=2 (others 1; default: "
+        + (",".join(f"{o}={w:g}" for o, w in d.object_weights) or "all alike")
+        + ")",
     )
     p.add_argument("--threads", type=checks.count, default=1, help="torch CPU threads (1)")
     p.add_argument(
@@ -166,6 +191,7 @@ _FIELDS = (
     "val_size",
     "pool_size",
     "render_per_step",
+    "object_weights",
 )
 
 
@@ -180,7 +206,7 @@ def train_command(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
-    from core.training import TrainConfig, TrainEvent, train
+    from core.training import TrainConfig, TrainEvent, target_probabilities, train
 
     torch.set_num_threads(threads)
     cfg = TrainConfig()
@@ -189,6 +215,7 @@ def train_command(args: argparse.Namespace) -> int:
         if v is not None:
             setattr(cfg, name, v)
     check_train_config(cfg)
+    target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
     dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
     log_path = getattr(args, "log", None)
     bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)

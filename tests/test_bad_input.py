@@ -336,6 +336,14 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "train val-every 0": (["train", "--out", "{u}/m.pt", "--val-every", "0"], ("--val-every",)),
     "train res 100": (["train", "--out", "{u}/m.pt", "--res", "100"], ("--res", "16")),
     "train lr nan": (["train", "--out", "{u}/m.pt", "--lr", "nan"], ("--lr",)),
+    "train object weight as text": (
+        ["train", "--out", "{u}/m.pt", "--object-weights", "7=heavy"],
+        ("--object-weights", "OBJ_ID=WEIGHT", "7=heavy"),
+    ),
+    "train weight of an unknown object": (
+        ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--object-weights", "99=2"],
+        ("object_weights", "object 99"),
+    ),
     "no such group": (
         ["scene", "1", "--dataset", "{d}", "--group", "99", "--no-serve"],
         ("group 99",),

@@ -78,6 +78,35 @@ def test_renders_have_amodal_targets(tiny_dataset):
     assert a.mask.sum() > 0.1 * a.mask.size  # the object fills the crop
 
 
+def test_object_weights_choose_the_training_targets_only(tiny_dataset, tmp_path):
+    from core.errors import DataError
+    from core.training import TrainingRenderer, target_probabilities
+
+    ids = list(tiny_dataset.obj_ids)
+    assert target_probabilities(ids, ()) is None
+    p = target_probabilities(ids, ((ids[-1], 4.0), (ids[0], 2.0)))
+    w = np.ones(len(ids))
+    w[-1], w[0] = 4.0, 2.0
+    assert np.allclose(p, w / w.sum())
+    with pytest.raises(DataError, match="object 999 is not in the dataset"):
+        target_probabilities(ids, ((999, 2.0),))
+    with pytest.raises(DataError, match="must be > 0"):
+        target_probabilities(ids, ((ids[0], 0.0),))
+    # a config with weights survives a checkpoint (nested tuples through lists)
+    cfg = _cfg(res=32, object_weights=((ids[0], 1e6),))
+    torch.save({"config": cfg.to_dict()}, tmp_path / "c.pt")
+    back = TrainConfig.from_dict(torch.load(tmp_path / "c.pt", weights_only=True)["config"])
+    assert back == cfg and back.object_weights == ((ids[0], 1e6),)
+    r = TrainingRenderer(tiny_dataset, cfg, n_environments=1)
+    try:
+        train_targets = {r.sample(cfg.seed, 0, i).obj_index for i in range(8)}
+        val_targets = {r.sample(cfg.seed, 1, i).obj_index for i in range(8)}
+    finally:
+        r.close()
+    assert train_targets == {0}  # weight 1e6 against 1 for each other object
+    assert len(val_targets) > 1  # validation renders stay uniform
+
+
 def test_short_training_lowers_the_loss(tiny_dataset, tmp_path):
     # a fixed pool of 4 crops (no new renders): the loss on it must go down
     cfg = _cfg(steps=40, pool_size=4, render_per_step=0, val_every=20, save_every=20)
