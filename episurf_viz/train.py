@@ -25,14 +25,18 @@ from pathlib import Path
 
 from episurf_viz.paths import sample_scenes_path
 
+RES_MULTIPLE = 32
+"""The network resolution's step: ``2 ** len(CompactConfig().widths)`` (one halving per
+encoder stage; a test checks it; here without importing torch for ``--help``)."""
+
 
 def _resolution(text: str) -> int:
-    """An argparse type: a network resolution, a multiple of 16 pixels (16 to 1024)."""
+    """An argparse type: a network resolution, a multiple of 32 pixels (32 to 1024)."""
     from episurf_viz.checks import int_range
 
-    v = int_range(16, 1024, what="a resolution")(text)
-    if v % 16:
-        raise argparse.ArgumentTypeError(f"expected a multiple of 16 pixels, got {v}")
+    v = int_range(RES_MULTIPLE, 1024, what="a resolution")(text)
+    if v % RES_MULTIPLE:
+        raise argparse.ArgumentTypeError(f"expected a multiple of {RES_MULTIPLE} pixels, got {v}")
     return v
 
 
@@ -84,7 +88,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         help=f"peak learning rate of the key models ({d.lr_keys})",
     )
     p.add_argument(
-        "--res", type=_resolution, default=None, help=f"network resolution, px, 16k ({d.res})"
+        "--res",
+        type=_resolution,
+        default=None,
+        help=f"network resolution, px, {RES_MULTIPLE}k ({d.res})",
     )
     p.add_argument(
         "--seed", type=checks.seed, default=None, help=f"seed, 0 to {checks.SEED_MAX} ({d.seed})"

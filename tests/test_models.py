@@ -17,7 +17,7 @@ from core.crops import CropView
 from core.errors import DataError
 from core.models.base import CorrespondenceModel
 from core.models.checkpoint import load_model_file, save_model_file
-from core.models.compact import CompactConfig, build_compact
+from core.models.compact import CompactConfig, CompactQueryNet, build_compact
 from core.models.surfemb import SurfEmbModel
 
 TSV_PATH = Path("/work/shared/notes/surfemb-state-dict.tsv")
@@ -273,7 +273,7 @@ def test_any_crop_resolution(surfemb):
 
 
 def test_compact_model_file_round_trip(sample_dataset, tmp_path):
-    model = build_compact(sample_dataset, CompactConfig(n_objs=7, res=48), seed=3)
+    model = build_compact(sample_dataset, CompactConfig(n_objs=7, res=64), seed=3)
     path = tmp_path / "compact.pt"
     save_model_file(model, path)
     raw = torch.load(path, weights_only=True)  # plain types and tensors only
@@ -299,3 +299,38 @@ def test_unrecognised_file(tmp_path):
         load_model_file(path)
     with pytest.raises(DataError, match="does not exist"):
         load_model_file(tmp_path / "missing.pt")
+
+
+def test_compact_stage_counts_and_the_cli_resolution_step(sample_dataset):
+    from episurf_viz.train import RES_MULTIPLE
+
+    cfg = CompactConfig(n_objs=7)
+    assert RES_MULTIPLE == 2 ** len(cfg.widths)  # the CLI's --res check follows the default
+    # a four-stage model (as shipped before) and the default five-stage one: only the deepest
+    # cell of the default one at the far corner sees a change in the opposite corner
+    old = build_compact(
+        sample_dataset,
+        CompactConfig(n_objs=7, widths=(32, 48, 96, 160), dec_widths=(96, 64, 48)),
+        seed=1,
+    )
+    new = build_compact(sample_dataset, cfg, seed=1)
+    x = torch.rand(1, 3, 96, 96, generator=torch.Generator().manual_seed(0)).double()
+    y = x.clone()
+    y[..., :8, :8] += 1.0
+
+    def far_change(model) -> float:
+        a, b = x, y
+        with torch.no_grad():
+            for stage in model.double().cnn.enc:
+                a, b = stage(a), stage(b)
+        return float((a - b)[..., -1, -1].abs().max())
+
+    assert far_change(old) == 0.0  # 6 x 6 cells at 1/16: the far one sees ~90 px
+    assert far_change(new) > 0.0  # 3 x 3 cells at 1/32: ~190 px, the whole crop
+    obj = torch.zeros(1, dtype=torch.int64)
+    with torch.no_grad():
+        assert old.cnn(x, obj).shape == new.cnn(x, obj).shape == (1, 16, 96, 96)
+    with pytest.raises(DataError, match="multiple of 32"):
+        CompactQueryNet(CompactConfig(n_objs=7, res=80))
+    with pytest.raises(DataError, match="one fewer"):
+        CompactQueryNet(CompactConfig(n_objs=7, dec_widths=(96, 64, 48)))

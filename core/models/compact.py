@@ -4,9 +4,12 @@ Same interface as SurfEmb (:class:`core.models.base.CorrespondenceModel`):
 
 - query network (:class:`CompactQueryNet`): a small U-Net on ``res x res``
   crops (default 96; any crop size is area-resized to it and the outputs are
-  resized back to the crop's ``r x r`` bilinearly): a stride-2 encoder of four
-  stages (``widths``, at 1/2 .. 1/16 of ``res``), a decoder of three stages
-  back to 1/2 with skip connections, FiLM conditioning of the bottleneck and
+  resized back to the crop's ``r x r`` bilinearly): a stride-2 encoder of five
+  stages (``widths``, at 1/2 .. 1/32 of ``res``; its deepest cells see about 190 px, the
+  whole crop, so a pixel can learn where a small feature on the far side of the object
+  is), a decoder of four stages back to 1/2 with skip connections (any number of
+  stages: ``dec_widths`` has one entry fewer than ``widths``; models of four stages,
+  as shipped before, load as they were), FiLM conditioning of the bottleneck and
   every decoder stage on the object (learned per-object scale and shift), and a
   per-object 1x1 output head with ``1 + emb_dim`` channels (channel 0 = mask
   logits, 1..E = queries; optionally 3 more that regress symmetry-canonical object
@@ -109,8 +112,8 @@ class CompactConfig(PlainConfig):
     n_objs: int
     emb_dim: int = 12
     res: int = 96
-    widths: tuple[int, ...] = (32, 48, 96, 160)
-    dec_widths: tuple[int, ...] = (96, 64, 48)
+    widths: tuple[int, ...] = (32, 48, 96, 160, 160)
+    dec_widths: tuple[int, ...] = (96, 96, 64, 48)
     mlp_hidden_features: int = 128
     mlp_hidden_layers: int = 2
     rot_ensemble: bool = False
@@ -148,25 +151,27 @@ class CompactQueryNet(nn.Module):
     def __init__(self, cfg: CompactConfig):
         super().__init__()
         w, d = cfg.widths, cfg.dec_widths
-        if len(w) != 4 or len(d) != 3:
-            raise DataError("compact model: widths needs 4 entries and dec_widths 3")
-        if cfg.res % 16:
-            raise DataError(f"compact model: res must be a multiple of 16, got {cfg.res}")
+        if len(w) < 2 or len(d) != len(w) - 1:
+            raise DataError(
+                "compact model: widths needs at least 2 entries and dec_widths one fewer, got "
+                f"{len(w)} and {len(d)}"
+            )
+        if cfg.res % 2 ** len(w):
+            raise DataError(
+                f"compact model: res must be a multiple of {2 ** len(w)} for {len(w)} encoder "
+                f"stages, got {cfg.res}"
+            )
         self.cfg = cfg
+        ins = [3, *w[:-1]]
         self.enc = nn.ModuleList(
-            [
-                nn.Sequential(_cbr(3, w[0], 2), _cbr(w[0], w[0])),
-                nn.Sequential(_cbr(w[0], w[1], 2), _cbr(w[1], w[1])),
-                nn.Sequential(_cbr(w[1], w[2], 2), _cbr(w[2], w[2])),
-                nn.Sequential(_cbr(w[2], w[3], 2), _cbr(w[3], w[3])),
-            ]
+            [nn.Sequential(_cbr(i, o, 2), _cbr(o, o)) for i, o in zip(ins, w, strict=True)]
         )
-        self.film_mid = _FiLM(cfg.n_objs, w[3])
-        ins = [w[3] + w[2], d[0] + w[1], d[1] + w[0]]
+        self.film_mid = _FiLM(cfg.n_objs, w[-1])
+        ins = [up + skip for up, skip in zip([w[-1], *d[:-1]], w[-2::-1], strict=True)]
         self.dec = nn.ModuleList([_cbr(i, o) for i, o in zip(ins, d, strict=True)])
         self.film_dec = nn.ModuleList([_FiLM(cfg.n_objs, o) for o in d])
         n_out = 1 + cfg.emb_dim + (3 if cfg.aux_coords else 0)
-        self.head_weight = nn.Parameter(torch.randn(cfg.n_objs, n_out, d[2]) / d[2] ** 0.5)
+        self.head_weight = nn.Parameter(torch.randn(cfg.n_objs, n_out, d[-1]) / d[-1] ** 0.5)
         self.head_bias = nn.Parameter(torch.zeros(cfg.n_objs, n_out))
 
     def forward(self, x: torch.Tensor, obj: torch.Tensor) -> torch.Tensor:
@@ -178,7 +183,7 @@ class CompactQueryNet(nn.Module):
             skips.append(x)
         x = self.film_mid(skips[-1], obj)
         for i, (conv, film) in enumerate(zip(self.dec, self.film_dec, strict=True)):
-            skip = skips[2 - i]
+            skip = skips[-2 - i]
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = film(conv(torch.cat([x, skip], dim=1)), obj)
         out = torch.einsum("bchw,boc->bohw", x, self.head_weight[obj])
