@@ -25,13 +25,13 @@ from pathlib import Path
 
 from episurf_viz.paths import sample_scenes_path
 
-RES_MULTIPLE = 32
+RES_MULTIPLE = 16
 """The network resolution's step: ``2 ** len(CompactConfig().widths)`` (one halving per
 encoder stage; a test checks it; here without importing torch for ``--help``)."""
 
 
 def _resolution(text: str) -> int:
-    """An argparse type: a network resolution, a multiple of 32 pixels (32 to 1024)."""
+    """An argparse type: a network resolution, a multiple of 16 pixels (16 to 1024)."""
     from episurf_viz.checks import int_range
 
     v = int_range(RES_MULTIPLE, 1024, what="a resolution")(text)

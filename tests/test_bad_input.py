@@ -334,7 +334,7 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "draws as text": (["scene", "1", "--draws", "many"], ("--draws", "many")),
     "make-scenes 0 scenes": (["make-scenes", "--out", "{u}/new", "--scenes", "0"], ("--scenes",)),
     "train val-every 0": (["train", "--out", "{u}/m.pt", "--val-every", "0"], ("--val-every",)),
-    "train res 100": (["train", "--out", "{u}/m.pt", "--res", "100"], ("--res", "32")),
+    "train res 100": (["train", "--out", "{u}/m.pt", "--res", "100"], ("--res", "16")),
     "train lr nan": (["train", "--out", "{u}/m.pt", "--lr", "nan"], ("--lr",)),
     "train object weight as text": (
         ["train", "--out", "{u}/m.pt", "--object-weights", "7=heavy"],

@@ -306,14 +306,14 @@ def test_compact_stage_counts_and_the_cli_resolution_step(sample_dataset):
 
     cfg = CompactConfig(n_objs=7)
     assert RES_MULTIPLE == 2 ** len(cfg.widths)  # the CLI's --res check follows the default
-    # a four-stage model (as shipped before) and the default five-stage one: only the deepest
-    # cell of the default one at the far corner sees a change in the opposite corner
-    old = build_compact(
+    # the default four stages and a fifth at 1/32: only the deepest cell of the five-stage
+    # net at the far corner sees a change in the opposite corner
+    old = build_compact(sample_dataset, cfg, seed=1)
+    new = build_compact(
         sample_dataset,
-        CompactConfig(n_objs=7, widths=(32, 48, 96, 160), dec_widths=(96, 64, 48)),
+        CompactConfig(n_objs=7, widths=(32, 48, 96, 160, 160), dec_widths=(96, 96, 64, 48)),
         seed=1,
     )
-    new = build_compact(sample_dataset, cfg, seed=1)
     x = torch.rand(1, 3, 96, 96, generator=torch.Generator().manual_seed(0)).double()
     y = x.clone()
     y[..., :8, :8] += 1.0
@@ -331,6 +331,6 @@ def test_compact_stage_counts_and_the_cli_resolution_step(sample_dataset):
     with torch.no_grad():
         assert old.cnn(x, obj).shape == new.cnn(x, obj).shape == (1, 16, 96, 96)
     with pytest.raises(DataError, match="multiple of 32"):
-        CompactQueryNet(CompactConfig(n_objs=7, res=80))
+        CompactQueryNet(CompactConfig(n_objs=7, res=80, widths=(8,) * 5, dec_widths=(8,) * 4))
     with pytest.raises(DataError, match="one fewer"):
-        CompactQueryNet(CompactConfig(n_objs=7, dec_widths=(96, 64, 48)))
+        CompactQueryNet(CompactConfig(n_objs=7, dec_widths=(96, 64)))

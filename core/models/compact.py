@@ -2,19 +2,18 @@
 
 Same interface as SurfEmb (:class:`core.models.base.CorrespondenceModel`):
 
-- query network (:class:`CompactQueryNet`): a small U-Net on ``res x res``
-  crops (default 96; any crop size is area-resized to it and the outputs are
-  resized back to the crop's ``r x r`` bilinearly): a stride-2 encoder of five
-  stages (``widths``, at 1/2 .. 1/32 of ``res``; its deepest cells see about 190 px, the
-  whole crop, so a pixel can learn where a small feature on the far side of the object
-  is), a decoder of four stages back to 1/2 with skip connections (any number of
-  stages: ``dec_widths`` has one entry fewer than ``widths``; models of four stages,
-  as shipped before, load as they were), FiLM conditioning of the bottleneck and
-  every decoder stage on the object (learned per-object scale and shift), and a
-  per-object 1x1 output head with ``1 + emb_dim`` channels (channel 0 = mask
-  logits, 1..E = queries; optionally 3 more that regress symmetry-canonical object
-  coordinates, an auxiliary training target that speeds up learning), upsampled
-  bilinearly to ``res``;
+- query network (:class:`CompactQueryNet`): a small U-Net on ``res x res`` crops
+  (default 96; any crop size is area-resized to it and the outputs are resized back to
+  the crop's ``r x r`` bilinearly): a stride-2 encoder of four stages by default
+  (``widths``, at 1/2 .. 1/16 of ``res``; the far bottleneck cells see about 90 px), a
+  decoder of three stages back to 1/2 with skip connections (any number of stages:
+  ``dec_widths`` has one entry fewer than ``widths``; e.g. a fifth stage at 1/32 sees
+  about 190 px, the whole crop; DEVELOPERS.md, "Model levers", has its effect), FiLM
+  conditioning of the bottleneck and every decoder stage on the object (learned
+  per-object scale and shift), and a per-object 1x1 output head with ``1 + emb_dim``
+  channels (channel 0 = mask logits, 1..E = queries; optionally 3 more that regress
+  symmetry-canonical object coordinates, an auxiliary training target that speeds up
+  learning), upsampled bilinearly to ``res``;
 - key model: one small SIREN per object (:class:`core.models.surfemb.Siren`)
   on surface points normalised by the mesh's bounding sphere.
 
@@ -112,8 +111,8 @@ class CompactConfig(PlainConfig):
     n_objs: int
     emb_dim: int = 12
     res: int = 96
-    widths: tuple[int, ...] = (32, 48, 96, 160, 160)
-    dec_widths: tuple[int, ...] = (96, 96, 64, 48)
+    widths: tuple[int, ...] = (32, 48, 96, 160)
+    dec_widths: tuple[int, ...] = (96, 64, 48)
     mlp_hidden_features: int = 128
     mlp_hidden_layers: int = 2
     rot_ensemble: bool = False
