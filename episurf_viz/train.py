@@ -57,6 +57,19 @@ def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
+def _widths(text: str) -> tuple[int, ...]:
+    """``32,48,96`` -> (32, 48, 96): channel widths, each 1 to 1024 (argparse type)."""
+    try:
+        out = tuple(int(t) for t in text.split(","))
+    except ValueError:
+        out = ()
+    if not out or not all(1 <= w <= 1024 for w in out):
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated channel widths, 1 to 1024, got {text!r}"
+        )
+    return out
+
+
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
     from core.train_config import TrainConfig
@@ -130,6 +143,19 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         help="relative chances of objects as render targets, e.g. 7=4,1=2 (others 1; default: "
         + (",".join(f"{o}={w:g}" for o, w in d.object_weights) or "all alike")
         + ")",
+    )
+    p.add_argument(
+        "--widths",
+        type=_widths,
+        default=None,
+        help="encoder stage widths of a new model, one per halving (default: "
+        "32,48,96,160; ignored by --resume, which continues the checkpoint's model)",
+    )
+    p.add_argument(
+        "--dec-widths",
+        type=_widths,
+        default=None,
+        help="decoder stage widths, one fewer than --widths (default: 96,64,48)",
     )
     p.add_argument("--threads", type=checks.count, default=1, help="torch CPU threads (1)")
     p.add_argument(
@@ -213,6 +239,8 @@ def train_command(args: argparse.Namespace) -> int:
     import torch
     from tqdm import tqdm
 
+    from core.errors import DataError
+    from core.models.compact import CompactConfig, CompactQueryNet
     from core.training import TrainConfig, TrainEvent, target_probabilities, train
 
     torch.set_num_threads(threads)
@@ -224,6 +252,14 @@ def train_command(args: argparse.Namespace) -> int:
     check_train_config(cfg)
     target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
     dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
+    model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
+    for name in ("widths", "dec_widths"):
+        if getattr(args, name, None) is not None:
+            setattr(model_cfg, name, getattr(args, name))
+    try:
+        CompactQueryNet(model_cfg)  # the stage counts and --res checked before any render
+    except DataError as e:
+        raise DataError(f"--widths / --dec-widths / --res: {e}") from None
     log_path = getattr(args, "log", None)
     bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)
 
@@ -272,6 +308,7 @@ def train_command(args: argparse.Namespace) -> int:
             dataset,
             out,
             cfg,
+            model_cfg=model_cfg,
             resume=bool(getattr(args, "resume", False)),
             progress=progress,
             max_minutes=getattr(args, "max_minutes", None),

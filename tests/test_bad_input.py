@@ -340,6 +340,10 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         ["train", "--out", "{u}/m.pt", "--object-weights", "7=heavy"],
         ("--object-weights", "OBJ_ID=WEIGHT", "7=heavy"),
     ),
+    "train decoder stages do not fit": (
+        ["train", "--out", "{u}/m.pt", "--widths", "32,48,96,160,160"],
+        ("--widths", "one fewer"),
+    ),
     "train weight of an unknown object": (
         ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--object-weights", "99=2"],
         ("object_weights", "object 99"),
