@@ -228,7 +228,8 @@ class SetEvaluator:
                 out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
                 out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
             if trace is not None:
-                out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
+                with prof("diagnostics"):
+                    out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
         if want & set(SINGLE_VIEW_VARIANTS):
             self._single_view_rows(crops, want, out, prof, run if len(crops) == 1 else None)
         for v in VARIANTS:

@@ -185,7 +185,7 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
     assert "+ depth refinement" in text and "err. red." in text
     # the profile: seconds per part, adding up to the set's time
     prof = s["profile_mean_s"]
-    assert {"crops", "metrics", "depth refinement"} <= set(prof)
+    assert {"crops", "metrics", "depth refinement", "diagnostics"} <= set(prof)
     assert any(k.startswith("multi_view estimate/") for k in prof)
     assert sum(prof.values()) == pytest.approx(s["mean_time_per_set_s"])
     assert "seconds per set, by part" in text
