@@ -25,18 +25,30 @@ from pathlib import Path
 
 from episurf_viz.paths import sample_scenes_path
 
-RES_MULTIPLE = 16
-"""The network resolution's step: ``2 ** len(CompactConfig().widths)`` (one halving per
-encoder stage; a test checks it; here without importing torch for ``--help``)."""
+
+def _model_default(name: str):
+    """A default hyper-parameter of the compact model (torch-free, for ``--help``)."""
+    from dataclasses import fields
+
+    from core.train_config import CompactConfig
+
+    return next(f.default for f in fields(CompactConfig) if f.name == name)
+
+
+def _res_step() -> int:
+    """The default network's resolution step: one halving per encoder stage."""
+    return 2 ** len(_model_default("widths"))
 
 
 def _resolution(text: str) -> int:
-    """An argparse type: a network resolution, a multiple of 16 pixels (16 to 1024)."""
+    """An argparse type: a network resolution, a multiple of the default network's step
+    (16 px for its four stages), up to 1024 px."""
     from episurf_viz.checks import int_range
 
-    v = int_range(RES_MULTIPLE, 1024, what="a resolution")(text)
-    if v % RES_MULTIPLE:
-        raise argparse.ArgumentTypeError(f"expected a multiple of {RES_MULTIPLE} pixels, got {v}")
+    step = _res_step()
+    v = int_range(step, 1024, what="a resolution")(text)
+    if v % step:
+        raise argparse.ArgumentTypeError(f"expected a multiple of {step} pixels, got {v}")
     return v
 
 
@@ -104,7 +116,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         "--res",
         type=_resolution,
         default=None,
-        help=f"network resolution, px, {RES_MULTIPLE}k ({d.res})",
+        help=f"network resolution, px, {_res_step()}k ({d.res})",
     )
     p.add_argument(
         "--seed", type=checks.seed, default=None, help=f"seed, 0 to {checks.SEED_MAX} ({d.seed})"
@@ -149,13 +161,16 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         type=_widths,
         default=None,
         help="encoder stage widths of a new model, one per halving (default: "
-        "32,48,96,160; ignored by --resume, which continues the checkpoint's model)",
+        + ",".join(map(str, _model_default("widths")))
+        + "; ignored by --resume, which continues the checkpoint's model)",
     )
     p.add_argument(
         "--dec-widths",
         type=_widths,
         default=None,
-        help="decoder stage widths, one fewer than --widths (default: 96,64,48)",
+        help="decoder stage widths, one fewer than --widths (default: "
+        + ",".join(map(str, _model_default("dec_widths")))
+        + ")",
     )
     p.add_argument("--threads", type=checks.count, default=1, help="torch CPU threads (1)")
     p.add_argument(
@@ -240,7 +255,7 @@ def train_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.errors import DataError
-    from core.models.compact import CompactConfig, CompactQueryNet
+    from core.train_config import CompactConfig
     from core.training import TrainConfig, TrainEvent, target_probabilities, train
 
     torch.set_num_threads(threads)
@@ -257,7 +272,7 @@ def train_command(args: argparse.Namespace) -> int:
         if getattr(args, name, None) is not None:
             setattr(model_cfg, name, getattr(args, name))
     try:
-        CompactQueryNet(model_cfg)  # the stage counts and --res checked before any render
+        model_cfg.check()  # the stage counts and --res, before any render
     except DataError as e:
         raise DataError(f"--widths / --dec-widths / --res: {e}") from None
     log_path = getattr(args, "log", None)

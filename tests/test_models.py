@@ -301,11 +301,8 @@ def test_unrecognised_file(tmp_path):
         load_model_file(tmp_path / "missing.pt")
 
 
-def test_compact_stage_counts_and_the_cli_resolution_step(sample_dataset):
-    from episurf_viz.train import RES_MULTIPLE
-
+def test_compact_stage_counts(sample_dataset):
     cfg = CompactConfig(n_objs=7)
-    assert RES_MULTIPLE == 2 ** len(cfg.widths)  # the CLI's --res check follows the default
     # the default four stages and a fifth at 1/32: only the deepest cell of the five-stage
     # net at the far corner sees a change in the opposite corner
     old = build_compact(sample_dataset, cfg, seed=1)

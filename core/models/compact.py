@@ -32,7 +32,6 @@ ids with their bounding spheres, the state dict), loadable with
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -51,7 +50,7 @@ from core.models.surfemb import (
     resize_maps,
     rotation_ensemble,
 )
-from core.plain_config import PlainConfig
+from core.train_config import CompactConfig
 
 FORMAT = "episurf-viz-compact"
 VERSION = 1
@@ -103,23 +102,6 @@ def load_state_strict(model: nn.Module, state: dict[str, Any], what: str = "mode
     model.load_state_dict(state, strict=True)
 
 
-@dataclass
-class CompactConfig(PlainConfig):
-    """Hyper-parameters of the compact model."""
-
-    KIND = "compact-model hyper-parameter"
-    n_objs: int
-    emb_dim: int = 12
-    res: int = 96
-    widths: tuple[int, ...] = (32, 48, 96, 160)
-    dec_widths: tuple[int, ...] = (96, 64, 48)
-    mlp_hidden_features: int = 128
-    mlp_hidden_layers: int = 2
-    rot_ensemble: bool = False
-    aux_coords: bool = True
-    query_scale: float = 1.0
-
-
 def _cbr(n_in: int, n_out: int, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(n_in, n_out, 3, stride, 1, bias=False), nn.BatchNorm2d(n_out), nn.ReLU(True)
@@ -149,17 +131,8 @@ class CompactQueryNet(nn.Module):
 
     def __init__(self, cfg: CompactConfig):
         super().__init__()
+        cfg.check()
         w, d = cfg.widths, cfg.dec_widths
-        if len(w) < 2 or len(d) != len(w) - 1:
-            raise DataError(
-                "compact model: widths needs at least 2 entries and dec_widths one fewer, got "
-                f"{len(w)} and {len(d)}"
-            )
-        if cfg.res % 2 ** len(w):
-            raise DataError(
-                f"compact model: res must be a multiple of {2 ** len(w)} for {len(w)} encoder "
-                f"stages, got {cfg.res}"
-            )
         self.cfg = cfg
         ins = [3, *w[:-1]]
         self.enc = nn.ModuleList(
