@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -11,6 +13,65 @@ from core.geometry import project, rotation_angle_between, transform_points
 def _sym_poses(T_gt: torch.Tensor, syms: torch.Tensor) -> torch.Tensor:
     """(S, 4, 4) GT poses composed with every symmetry: T_gt @ S."""
     return T_gt.to(torch.float64) @ syms.to(T_gt.device, torch.float64)
+
+
+def _pair_max_distance(
+    est: torch.Tensor, gt: torch.Tensor, h: torch.Tensor, s: torch.Tensor, budget: int
+) -> torch.Tensor:
+    """``max_p |est[h_i, p] - gt[s_i, p]|`` for index pairs (N,), (N,) -> (N,), gathered in
+    pieces of about ``budget`` elements."""
+    step = max(1, budget // (est.shape[1] * est.shape[2]))
+    out = [
+        (est[hi] - gt[si]).norm(dim=-1).amax(dim=-1)
+        for hi, si in zip(h.split(step), s.split(step), strict=True)
+    ]
+    return torch.cat(out) if out else est.new_zeros(0)
+
+
+def _all_max_distance(est: torch.Tensor, gt: torch.Tensor, budget: int) -> torch.Tensor:
+    """``max_p |est[h, p] - gt[s, p]|`` for all pairs: (H, S), in pieces of ``budget``."""
+    step = max(1, budget // (gt.shape[0] * est.shape[1] * est.shape[2]))
+    return torch.cat([(e[:, None] - gt[None]).norm(dim=-1).amax(dim=-1) for e in est.split(step)])
+
+
+def min_max_distance(
+    est: torch.Tensor, gt: torch.Tensor, probe: int = 48, budget: int = 1 << 22
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``min_s max_p |est[h, p] - gt[s, p]|`` and its argmin, exactly, without all H x S x P.
+
+    The maximum over an evenly spaced subset of ``probe`` points is a lower bound of the
+    maximum over all points. Per estimate, the full maximum at the symmetry with the lowest
+    bound is an upper bound of the minimum; only the symmetries whose lower bound is below it
+    can win, and only those are evaluated in full (for a continuous symmetry, a small band of
+    angles). Used from 32 symmetries on (below, the full search is cheaper). The result
+    equals the full search's (the same per-point distances; ties go to the lowest index, as
+    ``min`` does).
+
+    Args:
+        est: (H, P, k) estimated points (k = 3: mm; k = 2: px); gt: (S, P, k) the GT points
+            under each symmetry.
+        probe: points in the lower bound; budget: elements per piece of work (memory bound).
+
+    Returns:
+        (H,) minima and (H,) the index of the symmetry attaining them.
+    """
+    H, P, _ = est.shape
+    S = gt.shape[0]
+    if S < 32 or P <= 2 * probe or H == 0:  # few symmetries: the full search is cheaper
+        return _all_max_distance(est, gt, budget).min(dim=-1)
+    idx = torch.linspace(0, P - 1, probe, device=est.device).round().long()
+    lower = _all_max_distance(est[:, idx], gt[:, idx], budget)  # (H, S)
+    rows = torch.arange(H, device=est.device)
+    first = lower.argmin(dim=-1)
+    upper = _pair_max_distance(est, gt, rows, first, budget)  # (H,)
+    # rounding margin: the subset's distances are the full run's, but computed apart
+    cand = lower <= upper[:, None] * (1 + 1e-12) + 1e-12
+    cand[rows, first] = False
+    h, s = cand.nonzero(as_tuple=True)
+    full = torch.full((H, S), math.inf, dtype=est.dtype, device=est.device)
+    full[rows, first] = upper
+    full[h, s] = _pair_max_distance(est, gt, h, s, budget)
+    return full.min(dim=-1)
 
 
 def mssd(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor, syms: torch.Tensor):
@@ -29,9 +90,7 @@ def mssd(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor, syms: torch
     pts = pts.to(T_est.device, torch.float64)
     gt = transform_points(_sym_poses(T_gt, syms), pts)  # (S, P, 3)
     est = transform_points(T_est.to(torch.float64), pts)  # (H, P, 3)
-    err = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1)  # (H, S)
-    best, arg = err.min(dim=-1)
-    return best, arg
+    return min_max_distance(est, gt)
 
 
 def mspd(
@@ -54,8 +113,7 @@ def mspd(
     K = K.to(torch.float64)
     gt = project(K, transform_points(_sym_poses(cam_T_obj_gt, syms), pts))  # (S, P, 2)
     est = project(K, transform_points(cam_T_obj_est.to(torch.float64), pts))  # (H, P, 2)
-    err = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1).amin(dim=-1)
-    return err * (640.0 / image_width)
+    return min_max_distance(est, gt)[0] * (640.0 / image_width)
 
 
 def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_index: torch.Tensor):

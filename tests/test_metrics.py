@@ -5,12 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from core.errors import DataError
-from core.metrics import mspd, mssd, vsd
+from core.metrics import min_max_distance, mspd, mssd, vsd
 from core.recall import ImageObjectErrors, match_count, recalls
 from core.results_csv import HEADER, ResultRow, bop_file_name, read_results, write_results
-from core.symmetry import rotation_about_axis, symmetry_transforms
+from core.symmetry import (
+    continuous_structure,
+    rotation_about_axis,
+    symmetric_point_distance,
+    symmetry_transforms,
+)
 
 PTS = torch.tensor([[50.0, 0, 0], [-50, 0, 0], [0, 30, 0], [0, -30, 0], [0, 0, 20], [0, 0, -20]])
 K = torch.tensor([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]])
@@ -50,6 +56,89 @@ def test_symmetry_gives_zero_and_a_non_symmetry_does_not():
     quarter = G.clone()
     quarter[:3, :3] = torch.tensor(rotation_about_axis(np.array([0, 0, 1.0]), np.pi / 2))
     assert float(mssd(quarter[None], G, PTS, syms)[0][0]) == pytest.approx(np.hypot(50, 50))
+
+
+def _bushing_symmetries(flip: bool) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """A continuous symmetry about a tilted axis off the origin (and a flip across it)."""
+    from core.bop import ObjectInfo
+
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    offset = np.array([12.0, -4.0, 7.0])
+    disc = np.zeros((0, 4, 4))
+    if flip:  # a half turn about an axis perpendicular to the first, through the same point
+        F = np.eye(4)
+        F[:3, :3] = rotation_about_axis(np.cross(axis, [1.0, 0, 0]), np.pi)
+        F[:3, 3] = offset - F[:3, :3] @ offset
+        disc = F[None]
+    info = ObjectInfo(1, 100.0, np.zeros(3), np.zeros(3), disc, ((axis, offset),))
+    return torch.tensor(symmetry_transforms(info)), axis, offset
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_continuous_symmetry_shortcuts_equal_the_full_search(flip):
+    """The closed-form point distance and the pruned MSSD/MSPD against trying every one of the
+    315 (630) transforms: the same minima (and for MSSD the same symmetry)."""
+    syms, axis, offset = _bushing_symmetries(flip)
+    assert len(syms) == 315 * (2 if flip else 1)
+    found = continuous_structure(syms)
+    assert found is not None and found[2] == 315
+    assert abs(abs(float(found[0] @ axis)) - 1) < 1e-12
+    assert np.linalg.norm(np.cross(found[1] - offset, axis)) < 1e-9  # a point on the axis
+    g = torch.Generator().manual_seed(3)
+    pred = torch.randn(4000, 3, generator=g, dtype=torch.float64) * 40
+    true = torch.randn(4000, 3, generator=g, dtype=torch.float64) * 40
+    true[:5] = torch.tensor(offset)  # on the axis: every angle alike
+    moved = torch.einsum("sij,nj->nsi", syms[:, :3, :3], true) + syms[:, :3, 3]
+    brute = (moved - pred[:, None]).norm(dim=-1).amin(dim=-1)
+    assert torch.allclose(symmetric_point_distance(pred, true, syms), brute, rtol=0, atol=1e-9)
+    # MSSD: poses near symmetric copies of the GT and random ones, on 300 surface-like points
+    pts = torch.randn(300, 3, generator=g, dtype=torch.float64) * torch.tensor([40.0, 25, 10])
+    G = _pose(t=(10.0, 20.0, 600.0))
+    T = G.repeat(200, 1, 1)  # near symmetric copies of the GT, then random poses
+    T[:100] = G @ syms[torch.randint(len(syms), (100,), generator=g)]
+    small = Rotation.from_rotvec(np.random.default_rng(2).normal(0, 0.02, (100, 3)))
+    T[:100, :3, :3] = torch.tensor(small.as_matrix()) @ T[:100, :3, :3]
+    T[100:, :3, :3] = torch.tensor(Rotation.random(100, random_state=1).as_matrix())
+    T[:, :3, 3] += torch.randn(200, 3, generator=g, dtype=torch.float64) * 2
+    e, arg = mssd(T, G, pts, syms)
+    P = torch.cat([pts, torch.ones(300, 1, dtype=torch.float64)], 1)
+    full = ((T @ P.T)[:, None] - ((G @ syms) @ P.T)[None]).norm(dim=2).amax(dim=-1)  # (H, S)
+    assert torch.allclose(e, full.min(dim=-1).values, rtol=1e-12, atol=0)
+    assert torch.allclose(full[torch.arange(200), arg], e, rtol=1e-12, atol=0)  # it attains it
+    assert (e < 10).sum() >= 90 and (e > 30).sum() >= 80  # both kinds are really there
+    Kd = K.double()
+    proj = lambda X: (X[..., :2, :] / X[..., 2:3, :]).transpose(-1, -2)  # noqa: E731
+    px = proj(Kd @ (T @ P.T)[:, :3])[:, None] - proj(Kd @ ((G @ syms) @ P.T)[:, :3])[None]
+    want = px.norm(dim=-1).amax(dim=-1).amin(dim=-1)
+    assert torch.allclose(mspd(T, G, Kd, pts, syms, 640), want, rtol=1e-12, atol=0)
+
+
+def test_min_max_distance_is_the_full_search_for_any_sets():
+    """No structure needed: random point sets, many symmetries."""
+    g = torch.Generator().manual_seed(5)
+    est = torch.randn(60, 500, 3, generator=g, dtype=torch.float64)
+    gt = torch.randn(80, 500, 3, generator=g, dtype=torch.float64)
+    gt[7] = est[3] + 1e-3  # one clear winner
+    best, arg = min_max_distance(est, gt)
+    full = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1)
+    assert torch.equal(best, full.min(dim=-1).values)
+    assert torch.equal(arg, full.min(dim=-1).indices) and int(arg[3]) == 7
+
+
+def test_discrete_sets_have_no_continuous_structure():
+    from core.bop import ObjectInfo
+
+    flip = np.eye(4)
+    flip[:3, :3] = rotation_about_axis(np.array([0, 0, 1.0]), np.pi)
+    assert (
+        continuous_structure(
+            symmetry_transforms(ObjectInfo(1, 1.0, np.zeros(3), np.zeros(3), flip[None]))
+        )
+        is None
+    )
+    g = torch.Generator().manual_seed(0)
+    shuffled = _bushing_symmetries(False)[0][torch.randperm(315, generator=g)]
+    assert continuous_structure(shuffled) is None
 
 
 def test_vsd_on_rendered_depth(sample_dataset):
