@@ -103,8 +103,8 @@ def symmetric_point_distance(
     Returns:
         (...,) distances in mm.
     """
-    syms = syms.to(pred_obj)
     structure = continuous_structure(syms) if len(syms) >= 32 else None  # few: search all
+    syms = syms.to(pred_obj)
     if structure is not None:
         return _continuous_point_distance(pred_obj, true_obj, syms, *structure)
     moved = torch.einsum("sij,...j->...si", syms[:, :3, :3], true_obj) + syms[:, :3, 3]

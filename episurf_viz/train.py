@@ -25,6 +25,11 @@ from pathlib import Path
 
 from episurf_viz.paths import sample_scenes_path
 
+SAMPLE_OBJECT_WEIGHTS = ((7, 4.0), (1, 2.0))
+"""``--object-weights`` when training on the sample scenes (the shipped model's recipe): the
+keyed bushing (7) and the plain box (1), the two objects whose pose hinges on small or
+no features, are drawn 4x and 2x as often. Any other dataset: all objects alike."""
+
 
 def _model_default(name: str):
     """A default hyper-parameter of the compact model (torch-free, for ``--help``)."""
@@ -153,8 +158,10 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         type=_object_weights,
         default=None,
         help="relative chances of objects as render targets, e.g. 7=4,1=2 (others 1; default: "
+        + ",".join(f"{o}={w:g}" for o, w in SAMPLE_OBJECT_WEIGHTS)
+        + " on the sample scenes, "
         + (",".join(f"{o}={w:g}" for o, w in d.object_weights) or "all alike")
-        + ")",
+        + " on any other dataset)",
     )
     p.add_argument(
         "--widths",
@@ -243,6 +250,23 @@ _FIELDS = (
 )
 
 
+def train_config_from_args(args: argparse.Namespace, dataset_root: Path):
+    """The :class:`TrainConfig` of a ``train`` command line: its defaults, the options given,
+    and :data:`SAMPLE_OBJECT_WEIGHTS` on the sample scenes unless ``--object-weights`` is."""
+    from core.train_config import TrainConfig
+
+    cfg = TrainConfig()
+    for name in _FIELDS:
+        v = getattr(args, name, None)
+        if v is not None:
+            setattr(cfg, name, v)
+    on_samples = Path(dataset_root).resolve() == sample_scenes_path().resolve()
+    if on_samples and getattr(args, "object_weights", None) is None:
+        cfg.object_weights = SAMPLE_OBJECT_WEIGHTS
+    check_train_config(cfg)
+    return cfg
+
+
 def train_command(args: argparse.Namespace) -> int:
     """Run training as the ``train`` command does (see the module docstring)."""
     threads = int(getattr(args, "threads", 1) or 1)
@@ -256,15 +280,10 @@ def train_command(args: argparse.Namespace) -> int:
 
     from core.errors import DataError
     from core.train_config import CompactConfig
-    from core.training import TrainConfig, TrainEvent, target_probabilities, train
+    from core.training import TrainEvent, target_probabilities, train
 
     torch.set_num_threads(threads)
-    cfg = TrainConfig()
-    for name in _FIELDS:
-        v = getattr(args, name, None)
-        if v is not None:
-            setattr(cfg, name, v)
-    check_train_config(cfg)
+    cfg = train_config_from_args(args, dataset.root)
     target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
     dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
     model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)

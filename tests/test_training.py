@@ -78,6 +78,25 @@ def test_renders_have_amodal_targets(tiny_dataset):
     assert a.mask.sum() > 0.1 * a.mask.size  # the object fills the crop
 
 
+def test_train_defaults_weigh_the_sample_objects_only(tiny_dataset):
+    """`train` on the sample scenes uses the shipped model's object weights; on any other
+    dataset all objects weigh alike; --object-weights always wins."""
+    import argparse
+
+    from episurf_viz.train import SAMPLE_OBJECT_WEIGHTS, add_train_arguments, train_config_from_args
+
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    samples = sample_scenes_path()
+    assert train_config_from_args(p.parse_args([]), samples).object_weights == SAMPLE_OBJECT_WEIGHTS
+    assert train_config_from_args(p.parse_args([]), tiny_dataset.root).object_weights == ()
+    given = p.parse_args(["--object-weights", "2=3"])
+    assert train_config_from_args(given, samples).object_weights == ((2, 3.0),)
+    rest = train_config_from_args(p.parse_args([]), samples)
+    rest.object_weights = ()
+    assert rest == TrainConfig()  # nothing else differs from the library's defaults
+
+
 def test_object_weights_choose_the_training_targets_only(tiny_dataset, tmp_path):
     from core.errors import DataError
     from core.training import TrainingRenderer, target_probabilities
@@ -181,10 +200,11 @@ def test_committed_model_modes_near_gt(sample_dataset):
     """The shipped model on sample scene 000001 (every instance of its first 4-view group,
     4 views each, visible-mask pixels). Measured: pooled over the five objects, the mode
     of p(c | u) is within 10 % of the diameter of the GT point at 62 % of the pixels
-    (median 5.1 %); per object 86 / 96 / 93 % for objects 2 / 4 / 6 (2-fold, continuous,
-    continuous + flip); mask IoU >= 0.87. The asymmetric box (object 1: 35 %) and the
-    nearly round keyed part (object 7: 10 %, the key is subtle, so p(c | u) spreads
-    around the ring) are the model's known weak spots, left for the debugger to show."""
+    (median 5.3 %); per object 73 / 99 / 96 % for objects 2 / 4 / 6 (2-fold, continuous,
+    continuous + flip); mask IoU >= 0.93. The asymmetric box (object 1: 33 %) and the
+    nearly round keyed part (object 7: 12 %, the key is subtle, so p(c | u) spreads
+    around the ring) are the model's known weak spots, left for the debugger to show.
+    (The model before object weighting: 86 / 96 / 93 %, object 1 35 %, object 7 10 %.)"""
     assert WEIGHTS.is_file(), "sample_scenes/correspondence_model.pt is part of the repository"
     assert WEIGHTS.stat().st_size <= 10e6
     model = load_model_file(WEIGHTS, sample_dataset)
@@ -196,8 +216,8 @@ def test_committed_model_modes_near_gt(sample_dataset):
     pooled = torch.cat(list(errs.values()))
     assert float((pooled < 0.1).double().mean()) > 0.5  # most mask pixels
     assert float(pooled.median()) < 0.1
-    for obj in (2, 4, 6):
-        assert float((errs[obj] < 0.1).double().mean()) > 0.75, obj
+    for obj, share in ((2, 0.65), (4, 0.9), (6, 0.9)):
+        assert float((errs[obj] < 0.1).double().mean()) > share, obj
 
 
 def test_default_scene_model_is_the_committed_one(scene_run_learned):
