@@ -90,7 +90,7 @@ def symmetric_point_distance(
     """Symmetry-aware distance between object points: min over S of |pred - S true|.
 
     With one continuous symmetry (:func:`continuous_structure`) the minimum is found without
-    trying all S transforms: per discrete entry, ``|pred - C_theta D true|`` is a sinusoid in
+    trying all S transforms: per discrete entry, ``|pred - C_theta D true|^2`` is a sinusoid in
     the angle, whose continuous minimiser ``theta*`` has a closed form; the discrete minimum
     is at one of the two grid angles around ``theta*``, so only those 2 x #discrete
     transforms are evaluated (the same minimum, to rounding; tested against the full search).
