@@ -73,11 +73,14 @@ def continuous_structure(syms: np.ndarray | torch.Tensor) -> tuple | None:
     axis = np.array([R1[2, 1] - R1[1, 2], R1[0, 2] - R1[2, 0], R1[1, 0] - R1[0, 1]])
     axis /= np.linalg.norm(axis)
     offset = np.linalg.lstsq(np.eye(3) - R1, t1, rcond=None)[0]  # a point on the axis
-    C = np.zeros((n, 4, 4))
-    for i in range(n):
-        C[i, :3, :3] = rotation_about_axis(axis, i * 2.0 * math.pi / n)
-        C[i, :3, 3] = offset - C[i, :3, :3] @ offset
-        C[i, 3, 3] = 1.0
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    ang = np.arange(n) * (2.0 * math.pi / n)
+    C = np.zeros((n, 4, 4))  # every step at once (Rodrigues, as rotation_about_axis)
+    C[:, :3, :3] = (
+        np.eye(3) + np.sin(ang)[:, None, None] * Kx + (1 - np.cos(ang))[:, None, None] * (Kx @ Kx)
+    )
+    C[:, :3, 3] = offset - C[:, :3, :3] @ offset
+    C[:, 3, 3] = 1.0
     rebuilt = np.einsum("iab,dbc->diac", C, T[::n]).reshape(S, 4, 4)
     if not np.allclose(rebuilt, T, atol=1e-9 * max(1.0, float(np.abs(T[:, :3, 3]).max()))):
         return None
