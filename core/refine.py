@@ -24,17 +24,20 @@ first step with sharp distributions). Options (named in :class:`core.config.Esti
 an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
 behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
 
-Performance (scene 000001, 4 views, ~23,000 points per view, float64): ~25 ms CPU per
-objective + gradient on one thread of a shared machine (was ~40-60 ms), ~75-150 evaluations
-to convergence. The region of ``D`` an evaluation needs is a separable 4-wide dilation of
-the hit pixels (1.3x for the whole BFGS run against ``max_pool2d``, iterates bitwise equal).
-The lookup and key products have a hand-written backward (:class:`_KeyedLookup`: autograd's
-generic one filled, sliced and copied (V, E + 1, n) tensors), the keys are stored channels
-first and the image channels last (a corner's E + 1 values in one place): together 1.49x
-per whole refinement (6 problems of scene 000001, old and new code alternating), values,
-gradients and iterates bitwise equal (tested). What is left: ``grid_sample`` forward and
-backward and the autograd graph of the projection; an analytic gradient of the projection
-would remove the latter, at the price of rounding-level differences in the iterates.
+Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread of a
+shared CPU): on the CPU an evaluation is one compiled pass over the points
+(:mod:`core.refine_kernel`, numba: the lookups, the key products and the pose gradient in
+closed form), ~5 ms per objective + gradient against ~25 ms for the torch path (autograd
+through ``grid_sample`` and the projection, which CUDA and float32 still use); a whole
+refinement 1.7-1.9x faster. The two agree to float64 rounding (relative 1e-13, tested); BFGS
+amplifies that difference along the way (iterates differ by up to ~1 mm mid-run) and the
+refined poses agree to ~1e-5 mm, or anywhere along a flat valley of the objective (a
+symmetric object's rotation). The region of ``D`` an evaluation needs is filled lazily: the
+torch path marks a separable 4-wide dilation of the hit pixels, the compiled pass the same
+window around each point whenever a read finds ``D`` missing. The torch path's lookup and
+key products have a hand-written backward (:class:`_KeyedLookup`: autograd's generic one
+filled, sliced and copied (V, E + 1, n) tensors), the keys stored channels first and the
+image channels last (a corner's E + 1 values in one place).
 """
 
 from __future__ import annotations
@@ -51,6 +54,7 @@ from core.crops import ray_cast_coords
 from core.errors import DataError
 from core.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project, transform_points
 from core.problem import Problem, logsumexp_subset
+from core.refine_kernel import keyed_lookup_grad, missing_denominators
 
 OUTSIDE_LOG_P = -2.0
 """With ``outside_penalty``: ``log p(c | u) / log N`` of a point projecting off the crop or
@@ -114,6 +118,35 @@ class _KeyedLookup(torch.autograd.Function):
         return g_grid, None, None
 
 
+class _CompiledTerm(torch.autograd.Function):
+    """J from ``(A, b)`` (V, 3, 3), (V, 3) float64 by the compiled pass, which also gives
+    ``dJ/dA`` and ``dJ/db`` (returned by backward). ``D`` is filled first where the lookups
+    need it (a NaN sum means a pixel was missing)."""
+
+    @staticmethod
+    def forward(ctx, A: torch.Tensor, b: torch.Tensor, obj: RefineObjective) -> torch.Tensor:
+        p = obj.p
+        A_, b_ = A.detach().contiguous().numpy(), b.detach().contiguous().numpy()
+        K, pts, lengths = obj.K_np, obj.pts_np, obj.lengths_np
+        img = obj.img.permute(0, 2, 3, 1).numpy()  # (V, r, r, E + 1), the storage order
+        gA, gb = np.empty((p.V, 3, 3)), np.empty((p.V, 3))
+        args = (obj.outside_penalty, OUTSIDE_LOG_P * math.log(p.N), gA, gb)
+        total = keyed_lookup_grad(pts, lengths, A_, b_, K, img, obj.keys_np, *args)
+        if math.isnan(total):
+            todo = np.zeros((p.V, p.r, p.r), dtype=np.bool_)
+            if missing_denominators(pts, lengths, A_, b_, K, img[..., p.E], todo):
+                obj._fill_at(torch.from_numpy(todo))
+                total = keyed_lookup_grad(pts, lengths, A_, b_, K, img, obj.keys_np, *args)
+        n = obj.n_points
+        ctx.save_for_backward(torch.from_numpy(gA) / n, torch.from_numpy(gb) / n)
+        return torch.tensor(total / n, dtype=torch.float64)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        gA, gb = ctx.saved_tensors
+        return g * gA, g * gb, None
+
+
 class RefineObjective:
     """The refinement objective ``J(x)`` of a problem around an initial pose (module doc).
 
@@ -129,6 +162,9 @@ class RefineObjective:
             ``dtype`` (float64 by default; the reference: float32); channels last in memory.
         keys_t: (V, E, n) the keys, channels first (the layout of ``grid_sample``'s output).
         x0: (6,) float64 start parameters (rotation vector, translation mm).
+        compiled: :meth:`value` runs the compiled pass of :mod:`core.refine_kernel` (on the
+            CPU in float64; the same values to float64 rounding, ~4-5x faster) instead of
+            the torch path (CUDA, float32; tests may set it False to compare the two).
     """
 
     def __init__(
@@ -183,6 +219,13 @@ class RefineObjective:
         # of a corner from one place instead of E + 1 planes (same values, fewer cache misses)
         self.img = torch.cat([p.queries.reshape(V, r, r, E), denom], -1).to(dtype)
         self.img = self.img.permute(0, 3, 1, 2)  # (V, E + 1, r, r)
+        # the compiled pass on the CPU in float64; elsewhere (CUDA, float32) the torch path
+        self.compiled = p.device.type == "cpu" and dtype == torch.float64
+        if self.compiled:  # its arguments (views of the same memory)
+            self.pts_np = self.pts.numpy()
+            self.lengths_np = lengths.numpy().astype(np.int64)
+            self.keys_np = self.keys.numpy()
+            self.K_np = p.K.contiguous().numpy()
 
     def _fill_denominators(self, grid: torch.Tensor) -> None:
         """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
@@ -200,10 +243,20 @@ class RefineObjective:
         h = Fnn.pad(hit.reshape(p.V, r, r), (2, 1, 2, 1))  # (V, r + 3, r + 3)
         h = h[:, :, 0:r] | h[:, :, 1 : r + 1] | h[:, :, 2 : r + 2] | h[:, :, 3 : r + 3]
         need = h[:, 0:r] | h[:, 1 : r + 1] | h[:, 2 : r + 2] | h[:, 3 : r + 3]  # (V, r, r)
+        todo = need & torch.isnan(self.img[:, p.E])
+        if bool(todo.any()):
+            self._fill_at(todo)
+
+    def pose(self, x: torch.Tensor) -> torch.Tensor:
+        """world_T_obj (4, 4) float64 for parameters ``x`` (6,): rotation vector, t in mm."""
+        R = axis_angle_to_matrix(x[:3])
+        bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=x.dtype, device=x.device)
+        return torch.cat([torch.cat([R, x[3:, None]], 1), bottom], 0)
+
+    def _fill_at(self, todo: torch.Tensor) -> None:
+        """Compute ``D`` at the pixels ``todo`` (V, r, r) bool (row-major order per view)."""
+        p = self.p
         D = self.img[:, p.E]  # (V, r, r), a view into img
-        todo = need & torch.isnan(D)
-        if not bool(todo.any()):
-            return
         for v in range(p.V):
             flat = todo[v].reshape(-1).nonzero()[:, 0]
             if len(flat) == 0:
@@ -213,17 +266,20 @@ class RefineObjective:
                 d = d - p.log_mask[v, flat]
             D[v].view(-1)[flat] = d.to(D.dtype)
 
-    def pose(self, x: torch.Tensor) -> torch.Tensor:
-        """world_T_obj (4, 4) float64 for parameters ``x`` (6,): rotation vector, t in mm."""
-        R = axis_angle_to_matrix(x[:3])
-        bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=x.dtype, device=x.device)
-        return torch.cat([torch.cat([R, x[3:, None]], 1), bottom], 0)
+    def _value_compiled(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`value` by :func:`core.refine_kernel.keyed_lookup_grad`; differentiable in x
+        through ``(A, b) = cam_T_world @ pose(x)``."""
+        p = self.p
+        M = p.cam_T_world @ self.pose(x)  # (V, 4, 4)
+        return _CompiledTerm.apply(M[:, :3, :3], M[:, :3, 3], self)
 
     def value(self, x: torch.Tensor) -> torch.Tensor:
         """J(x), a differentiable float64 scalar in nats (higher is better)."""
         p = self.p
         if self.n_points == 0:
             return torch.zeros((), dtype=torch.float64, device=x.device)
+        if self.compiled:
+            return self._value_compiled(x)
         x_cam = transform_points(p.cam_T_world @ self.pose(x), self.pts)  # (V, n, 3)
         uv = project(p.K, x_cam)  # (V, n, 2)
         grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(self.img.dtype)[:, None]  # (V, 1, n, 2)

@@ -45,6 +45,7 @@ import torch.nn.functional as Fnn
 
 from core.geometry import scale_intrinsics
 from core.problem import Problem, logsumexp_subset
+from core.score_kernel import corr_sums, splat_indices
 from core.splat import splat_visible
 
 
@@ -147,12 +148,23 @@ def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:
 
 
 def render_low(
-    problem: Problem, maps: ScoreMaps, view: int, cam_T_obj: torch.Tensor
+    problem: Problem, maps: ScoreMaps, view: int, cam_T_obj: torch.Tensor, compiled: bool = True
 ) -> torch.Tensor:
     """(b, s*s) int32 index of the visible surface sample per low-res pixel, -1 where none.
 
-    ``cam_T_obj``: (b, 4, 4) float32 poses in camera ``view``.
+    ``cam_T_obj``: (b, 4, 4) float32 poses in camera ``view``. With ``compiled``, on the CPU
+    without back-face culling, by the compiled z-buffer :func:`core.score_kernel.splat_indices`
+    (the same pixels up to float32 rounding at pixel borders, tested); otherwise by
+    :func:`core.splat.splat_visible`.
     """
+    if compiled and cam_T_obj.device.type == "cpu" and not maps.cull_backfaces:
+        K = maps.K[view].clone()
+        K[:2, 2] += 0.5  # floor(u + 0.5) is the pixel
+        M = (K @ cam_T_obj[:, :3, :].float()).contiguous()  # (b, 3, 4)
+        out = torch.empty(cam_T_obj.shape[0], maps.s * maps.s, dtype=torch.int32)
+        pts = problem.points.float().contiguous()
+        splat_indices(pts.numpy(), M.numpy(), maps.s, 1e-3, out.numpy())
+        return out
     rend = splat_visible(
         problem.points,
         problem.normals if maps.cull_backfaces else None,
@@ -202,6 +214,7 @@ def corr_scores(
     idx: torch.Tensor,
     pixels: torch.Tensor,
     block_elements: int = 1 << 20,
+    compiled: bool = True,
 ) -> torch.Tensor:
     """Sum over rendered pixels of ``P(u, c_u)`` per hypothesis (the numerator of ``s_C``).
 
@@ -217,6 +230,9 @@ def corr_scores(
         pixels: (P,) int64 flat pixels containing every rendered pixel of ``idx``; ``maps.lse``
             must be filled at all their neighbours.
         block_elements: bounds the (pixels, b, 9) float32 products of one block.
+        compiled: on the CPU, the loop :func:`core.score_kernel.corr_sums` over ``idx``'s
+            rendered pixels (the same sums to float32 rounding, tested; ~5x faster); False:
+            the tensor path above (always on CUDA).
 
     Returns:
         (b,) float64 sums of ``P(u, c_u)`` (float32 terms) over each hypothesis's rendered
@@ -224,6 +240,10 @@ def corr_scores(
     """
     E, N, b = maps.q.shape[-1], problem.N, idx.shape[0]
     dev = idx.device
+    if compiled and dev.type == "cpu":
+        q, lse = maps.q[view].contiguous().numpy(), maps.lse[view].contiguous().numpy()
+        keys = problem.keys.contiguous().numpy()
+        return torch.from_numpy(corr_sums(idx.contiguous().numpy(), q, lse, keys, maps.nbr.numpy()))
     q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
     lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])
     qt = torch.cat([q_pad, -lse_pad[:, None]], 1)  # (s*s + 1, E + 1) augmented queries

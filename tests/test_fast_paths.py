@@ -30,6 +30,40 @@ def test_per_pixel_correspondence_sums_equal_the_per_pair_terms():
         for block in (9, 1000, 1 << 20):  # block size changes nothing
             got = torch.cat([corr_scores(p, maps, v, i, pixels, block) for i in idx.split(7)])
             torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-5)
+        # the tensor path (CUDA's; the CPU runs the compiled loop)
+        got = corr_scores(p, maps, v, idx, pixels, compiled=False)
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-5)
+
+
+def test_compiled_splat_draws_the_torch_splats_pixels():
+    """The compiled z-buffer shows, at every pixel, the sample the torch splat shows, except
+    where float32 rounding decides: the float64 projection of one of the two samples within
+    1e-3 px of a pixel border, or their depths within 1e-3 mm (a tie). Poses put parts of the
+    object off the image and some samples behind the camera."""
+    p = _small_problem(r=96, N=4000, V=2)
+    maps = score_maps(p, 3)
+    maps.K[:, :2, :2] *= 5.0  # the box fills most of the 32 x 32 image
+    pts = p.points.double()
+    poses = _random_poses(60, seed=7, deg=60.0, mm=40.0)
+    poses[:5, :3, 3] += 260.0 * p.world_T_cam[0, :3, 2]  # near camera 0: some samples behind
+    rendered, mismatched = 0, 0
+    for v in range(p.V):
+        cam_T_obj = (p.cam_T_world[v] @ poses).float()
+        fast = render_low(p, maps, v, cam_T_obj)
+        slow = render_low(p, maps, v, cam_T_obj, compiled=False)
+        assert fast.dtype == slow.dtype == torch.int32 and fast.shape == slow.shape
+        rendered += int((slow >= 0).sum())
+        K = maps.K[v].double()
+        for b, pix in (fast != slow).nonzero().tolist():
+            mismatched += 1
+            cands = [int(i) for i in (fast[b, pix], slow[b, pix]) if i >= 0]
+            assert len(cands) == 2, "a pixel one path leaves empty"
+            X = transform_points(cam_T_obj[b].double(), pts[cands])
+            uv = project(K, X) + 0.5
+            border = (uv - uv.round()).abs().min() < 1e-3
+            tie = (X[0, 2] - X[1, 2]).abs() < 1e-3
+            assert border or tie, (b, pix, uv, X[:, 2])
+    assert rendered > 10_000 and mismatched <= 1e-3 * rendered, (mismatched, rendered)
 
 
 def test_denominators_are_filled_exactly_where_the_lookups_read():
@@ -61,6 +95,7 @@ def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
     g = torch.Generator().manual_seed(1)
     for dtype in (torch.float64, torch.float32):
         obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), dtype=dtype)
+        obj.compiled = False  # the torch path (float64 on the CPU runs the compiled pass)
         for scale in (0.02, 0.3):  # 0.3: many points project off the crop (border padding)
             x = torch.as_tensor(obj.x0) + torch.randn(6, generator=g, dtype=torch.float64) * (
                 torch.tensor([scale] * 3 + [scale * 40] * 3, dtype=torch.float64)
@@ -80,3 +115,38 @@ def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
             (grad_ref,) = torch.autograd.grad(J_ref, xr)
             assert torch.equal(J.detach(), J_ref.detach()), (J.item(), J_ref.item())
             assert torch.equal(grad, grad_ref), (grad, grad_ref)
+
+
+def test_compiled_refinement_pass_equals_the_torch_path():
+    """The compiled CPU pass (:mod:`core.refine_kernel`) gives the torch path's objective and
+    gradient to float64 rounding: small and large moves (points off the crop, clamped to the
+    border), a camera behind which some points fall, with and without ``outside_penalty``;
+    its lazy normaliser fill computes every pixel it reads (a finite value from an empty
+    ``D``) with the torch path's values."""
+    p = _small_problem(r=20, N=50, V=2, seed=3)
+    T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
+    g = torch.Generator().manual_seed(1)
+    for outside in (False, True):
+        fast = RefineObjective(p, T0, torch.Generator().manual_seed(0), outside_penalty=outside)
+        slow = RefineObjective(p, T0, torch.Generator().manual_seed(0), outside_penalty=outside)
+        slow.compiled = False
+        assert fast.compiled and fast.n_points > 50
+        moves = [(0.02, 0.0), (0.02, 0.0), (0.3, 0.0), (0.05, -280.0)]  # -280: behind cam 0
+        for scale, dz in moves:
+            x = torch.as_tensor(fast.x0) + torch.randn(6, generator=g, dtype=torch.float64) * (
+                torch.tensor([scale] * 3 + [scale * 40] * 3, dtype=torch.float64)
+            )
+            x[3:] += dz * p.world_T_cam[0, :3, 2]  # along camera 0's optical axis
+            values = []
+            for obj in (fast, slow):
+                xr = x.clone().requires_grad_(True)
+                J = obj.value(xr)
+                (grad,) = torch.autograd.grad(J, xr)
+                values.append((J.detach(), grad))
+            (J_f, g_f), (J_s, g_s) = values
+            assert torch.isfinite(J_f) and torch.isfinite(g_f).all()
+            torch.testing.assert_close(J_f, J_s, rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(g_f, g_s, rtol=1e-10, atol=1e-12 * g_s.abs().max())
+        D_f, D_s = fast.img[:, p.E], slow.img[:, p.E]
+        both = ~torch.isnan(D_f) & ~torch.isnan(D_s)
+        assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])

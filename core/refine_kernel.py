@@ -1,0 +1,202 @@
+"""Stage 6's objective and its pose gradient in one compiled pass over the points (CPU, float64).
+
+The refinement objective of :mod:`core.refine` is, per point ``i`` of view ``v``,
+
+    x_cam = A_v p_i + b_v,   (u, w) = project(K_v, x_cam),
+    term_i = bilinear(q, u, w) · k_i - bilinear(D, u, w),
+
+with ``bilinear`` the lookup of ``grid_sample(..., align_corners=False,
+padding_mode="border")`` (pixel centres at integers; positions clamped to ``[0, r - 1]``,
+the gradient zero where clamped; corners past the last row or column weigh nothing). The
+torch path evaluates it with ``grid_sample`` and differentiates the whole chain with autograd:
+per evaluation ~25 ms on one CPU thread for ~80,000 points, most of it memory traffic of
+(V, E + 1, n) intermediates. Here one loop per point reads the 4 corners' ``E + 1`` values,
+forms the value and its derivative by the chain rule in closed form (bilinear weights,
+projection Jacobian), and accumulates ``dJ/dA_v`` (3 x 3) and ``dJ/db_v`` (3); the chain
+from ``(A_v, b_v)`` to the 6 pose parameters stays in torch (a few 4 x 4 products).
+~4-5x faster per evaluation; the value and gradient equal the torch path's to float64
+rounding (relative 1e-13: sums in another order), which is all that distinguishes the BFGS
+iterates.
+
+Compiled with numba on first use (a few seconds once; cached on disk afterwards).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["keyed_lookup_grad", "missing_denominators"]
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def keyed_lookup_grad(
+    pts: np.ndarray,
+    lengths: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    K: np.ndarray,
+    img: np.ndarray,
+    keys: np.ndarray,
+    outside: bool,
+    outside_value: float,
+    gA: np.ndarray,
+    gb: np.ndarray,
+) -> float:
+    """Sum over the points of ``q(u) · k - D(u)`` and its gradient in ``A`` and ``b``.
+
+    Args:
+        pts: (V, n, 3) float64 object-frame points (mm); the first ``lengths[v]`` of view v
+            are real, the rest padding (skipped).
+        lengths: (V,) int64.
+        A, b: (V, 3, 3), (V, 3) float64: ``x_cam = A p + b`` (``cam_T_world @ world_T_obj``).
+        K: (V, 3, 3) float64 crop intrinsics (pixel centres at integers).
+        img: (V, r, r, E + 1) float64, channels last: the queries and ``D`` (NaN where not
+            computed yet; a NaN read makes the sum NaN).
+        keys: (V, n, E) float64, the points' keys.
+        outside: points projecting off ``[-0.5, r - 0.5]^2`` or with ``z <= 0`` add
+            ``outside_value`` (no gradient) instead of their lookup.
+        gA, gb: (V, 3, 3), (V, 3) float64 outputs: ``d sum / d A``, ``d sum / d b``.
+
+    Returns:
+        The sum over the real points (float64; the objective is it over the point count).
+    """
+    V = pts.shape[0]
+    r = img.shape[1]
+    E = img.shape[3] - 1
+    lim = r - 1.0
+    scale = 2.0 / r
+    total = 0.0
+    for v in range(V):
+        fx, sk, cx = K[v, 0, 0], K[v, 0, 1], K[v, 0, 2]
+        k10, fy, cy = K[v, 1, 0], K[v, 1, 1], K[v, 1, 2]
+        k20, k21, k22 = K[v, 2, 0], K[v, 2, 1], K[v, 2, 2]
+        g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = 0.0
+        h0 = h1 = h2 = 0.0
+        for i in range(lengths[v]):
+            p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
+            X = A[v, 0, 0] * p0 + A[v, 0, 1] * p1 + A[v, 0, 2] * p2 + b[v, 0]
+            Y = A[v, 1, 0] * p0 + A[v, 1, 1] * p1 + A[v, 1, 2] * p2 + b[v, 1]
+            Z = A[v, 2, 0] * p0 + A[v, 2, 1] * p1 + A[v, 2, 2] * p2 + b[v, 2]
+            a0 = fx * X + sk * Y + cx * Z
+            a1 = k10 * X + fy * Y + cy * Z
+            a2 = k20 * X + k21 * Y + k22 * Z
+            u = a0 / a2
+            w = a1 / a2
+            if outside and not (Z > 0.0 and -0.5 <= u <= r - 0.5 and -0.5 <= w <= r - 0.5):
+                total += outside_value
+                continue
+            # grid_sample's normalise / unnormalise round trip, then border clamping
+            ix = (((u + 0.5) * scale - 1.0 + 1.0) * r - 1.0) / 2.0
+            iy = (((w + 0.5) * scale - 1.0 + 1.0) * r - 1.0) / 2.0
+            dix = 1.0
+            diy = 1.0
+            if ix <= 0.0:
+                ix, dix = 0.0, 0.0
+            elif ix >= lim:
+                ix, dix = lim, 0.0
+            if iy <= 0.0:
+                iy, diy = 0.0, 0.0
+            elif iy >= lim:
+                iy, diy = lim, 0.0
+            x0 = int(math.floor(ix))
+            y0 = int(math.floor(iy))
+            tx = ix - x0
+            ty = iy - y0
+            # the corners' q · k - D; a corner past the last row or column weighs nothing
+            x1 = min(x0 + 1, r - 1)  # clamped reads, zeroed below (keeps the loop branch-free)
+            y1 = min(y0 + 1, r - 1)
+            s00 = -img[v, y0, x0, E]
+            s01 = -img[v, y0, x1, E]
+            s10 = -img[v, y1, x0, E]
+            s11 = -img[v, y1, x1, E]
+            for e in range(E):
+                k = keys[v, i, e]
+                s00 += img[v, y0, x0, e] * k
+                s01 += img[v, y0, x1, e] * k
+                s10 += img[v, y1, x0, e] * k
+                s11 += img[v, y1, x1, e] * k
+            if x1 == x0:
+                s01 = 0.0
+                s11 = 0.0
+            if y1 == y0:
+                s10 = 0.0
+                s11 = 0.0
+            total += (1.0 - ty) * ((1.0 - tx) * s00 + tx * s01) + ty * ((1.0 - tx) * s10 + tx * s11)
+            # d term / d (u, w); the position is u itself up to rounding
+            du = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * dix
+            dw = ((1.0 - tx) * (s10 - s00) + tx * (s11 - s01)) * diy
+            inv = 1.0 / a2
+            da0 = du * inv
+            da1 = dw * inv
+            da2 = -(du * u + dw * w) * inv
+            gX = fx * da0 + k10 * da1 + k20 * da2
+            gY = sk * da0 + fy * da1 + k21 * da2
+            gZ = cx * da0 + cy * da1 + k22 * da2
+            g00 += gX * p0
+            g01 += gX * p1
+            g02 += gX * p2
+            g10 += gY * p0
+            g11 += gY * p1
+            g12 += gY * p2
+            g20 += gZ * p0
+            g21 += gZ * p1
+            g22 += gZ * p2
+            h0 += gX
+            h1 += gY
+            h2 += gZ
+        gA[v, 0, 0], gA[v, 0, 1], gA[v, 0, 2] = g00, g01, g02
+        gA[v, 1, 0], gA[v, 1, 1], gA[v, 1, 2] = g10, g11, g12
+        gA[v, 2, 0], gA[v, 2, 1], gA[v, 2, 2] = g20, g21, g22
+        gb[v, 0], gb[v, 1], gb[v, 2] = h0, h1, h2
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def missing_denominators(
+    pts: np.ndarray,
+    lengths: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    K: np.ndarray,
+    D: np.ndarray,
+    todo: np.ndarray,
+) -> int:
+    """Mark the pixels whose ``D`` the lookups at this pose need and that are not computed.
+
+    A point whose clamped position has floor ``(x, y)`` reads ``x .. x + 1`` and ``y .. y +
+    1``; as :meth:`core.refine.RefineObjective._fill_denominators`, one pixel more on each
+    side (``x - 1 .. x + 2``) is marked, for rounding.
+
+    Args:
+        pts, lengths, A, b, K: as :func:`keyed_lookup_grad`.
+        D: (V, r, r) float64, NaN where not computed.
+        todo: (V, r, r) bool output, set where needed and NaN (not cleared elsewhere).
+
+    Returns:
+        The number of pixels newly marked.
+    """
+    V = pts.shape[0]
+    r = D.shape[1]
+    count = 0
+    for v in range(V):
+        for i in range(lengths[v]):
+            p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
+            X = A[v, 0, 0] * p0 + A[v, 0, 1] * p1 + A[v, 0, 2] * p2 + b[v, 0]
+            Y = A[v, 1, 0] * p0 + A[v, 1, 1] * p1 + A[v, 1, 2] * p2 + b[v, 1]
+            Z = A[v, 2, 0] * p0 + A[v, 2, 1] * p1 + A[v, 2, 2] * p2 + b[v, 2]
+            a2 = K[v, 2, 0] * X + K[v, 2, 1] * Y + K[v, 2, 2] * Z
+            u = (K[v, 0, 0] * X + K[v, 0, 1] * Y + K[v, 0, 2] * Z) / a2
+            w = (K[v, 1, 0] * X + K[v, 1, 1] * Y + K[v, 1, 2] * Z) / a2
+            u = 0.0 if math.isnan(u) else min(max(u, 0.0), r - 1.0)
+            w = 0.0 if math.isnan(w) else min(max(w, 0.0), r - 1.0)
+            x = int(math.floor(u))
+            y = int(math.floor(w))
+            for yy in range(max(y - 1, 0), min(y + 3, r)):
+                for xx in range(max(x - 1, 0), min(x + 3, r)):
+                    if math.isnan(D[v, yy, xx]) and not todo[v, yy, xx]:
+                        todo[v, yy, xx] = True
+                        count += 1
+    return count
