@@ -32,7 +32,7 @@ from core.problem import Problem, prepare_problem
 from core.sampling import DrawBatch, Uniforms, draw_batch, line_segments, sample_u1
 from core.single_view import estimate_single_view
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
-from core.surface import SurfaceSamples, sample_surface
+from core.surface import KeysCache, SurfaceSamples, sample_surface, surface_keys
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import (
     Correspondences,
@@ -159,6 +159,7 @@ def estimate_pose(
     trace: Trace | None = None,
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
+    keys_cache: KeysCache | None = None,
 ) -> Run:
     """Estimate ``world_T_obj`` of one instance from its linked crops.
 
@@ -170,6 +171,8 @@ def estimate_pose(
         trace: receives artifacts (default: :class:`NullTrace`).
         device: torch device.
         progress: called with the name of each stage as it starts.
+        keys_cache: reuse the surface samples' keys across calls with this model (see
+            :func:`core.surface.surface_keys`).
     """
     cfg = config or EstimatorConfig()
     trace = trace or NullTrace()
@@ -185,7 +188,7 @@ def estimate_pose(
     say("model")
     with timed(timings, "model", dev):
         out = model.infer(crops.views, obj_id)
-        keys = model.keys(obj_id, torch.as_tensor(surface.points, device=dev))
+        keys = surface_keys(model, obj_id, surface, dev, keys_cache)
     with timed(timings, "prepare", dev):
         problem = prepare_problem(
             crops,

@@ -27,7 +27,7 @@ from core.crops import CropSet, crop_box, make_crop_view, project_points
 from core.models.base import CorrespondenceModel
 from core.problem import prepare_problem
 from core.refine import refine_pose
-from core.surface import sample_surface
+from core.surface import KeysCache, sample_surface, surface_keys
 
 __all__ = ["crops_at_pose", "refine_over_views"]
 
@@ -66,6 +66,7 @@ def refine_over_views(
     world_T_obj: np.ndarray,
     config: EstimatorConfig | None = None,
     device: torch.device | str = "cpu",
+    keys_cache: KeysCache | None = None,
 ) -> tuple[np.ndarray, CropSet]:
     """Refine ``world_T_obj`` over the linked views of ``crops`` (see the module doc).
 
@@ -74,6 +75,7 @@ def refine_over_views(
         world_T_obj: (4, 4) start pose, mm.
         config: refinement parameters (``refine_*``, ``n_surface``, ``seed``); the mask term
             only with ``given_refine_mask_term`` (the reference leaves it out).
+        keys_cache: see :func:`core.surface.surface_keys`.
 
     Returns:
         The refined ``world_T_obj`` (4, 4) float64 and the crops it was refined on (the start
@@ -88,7 +90,7 @@ def refine_over_views(
     mesh = dataset.mesh(crops.obj_id)
     surface = sample_surface(mesh, cfg.n_surface)
     out = model.infer(at_pose.views, crops.obj_id)
-    keys = model.keys(crops.obj_id, torch.as_tensor(surface.points, device=dev))
+    keys = surface_keys(model, crops.obj_id, surface, dev, keys_cache)
     problem = prepare_problem(
         at_pose,
         out,

@@ -31,7 +31,7 @@ import numpy as np
 __all__ = ["keyed_lookup_grad", "missing_denominators"]
 
 
-@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def keyed_lookup_grad(
     pts: np.ndarray,
     lengths: np.ndarray,
@@ -154,7 +154,7 @@ def keyed_lookup_grad(
     return total
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def missing_denominators(
     pts: np.ndarray,
     lengths: np.ndarray,

@@ -24,12 +24,12 @@ import numpy as np
 __all__ = ["corr_sums", "splat_indices"]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def splat_indices(pts: np.ndarray, M: np.ndarray, size: int, near: float, out: np.ndarray) -> None:
     """Visible surface sample per pixel of ``size x size`` images, one per pose.
 
     Args:
-        pts: (N, 3) float32 surface samples, object frame (mm).
+        pts: (3, N) float32 surface samples, object frame (mm), one row per coordinate.
         M: (B, 3, 4) float32 ``K' [R | t]`` per pose: the intrinsics (top-left pixel centre at
             (0, 0)) with 0.5 added to the principal point, times ``cam_T_obj[:3]``, so that
             ``floor`` of the projection is the pixel.
@@ -38,31 +38,39 @@ def splat_indices(pts: np.ndarray, M: np.ndarray, size: int, near: float, out: n
         out: (B, s * s) int32 output: the index of the visible sample, -1 where none.
     """
     B = M.shape[0]
-    N = pts.shape[0]
+    N = pts.shape[1]
     zbuf = np.empty(size * size, dtype=np.float32)
+    pix = np.empty(N, dtype=np.int32)  # per sample: its pixel, or -1 (not drawn)
+    depth = np.empty(N, dtype=np.float32)
     near32 = np.float32(near)
+    side = np.float32(size)
+    zero = np.float32(0.0)
     for b in range(B):
-        zbuf[:] = np.inf
-        out[b, :] = -1
         m00, m01, m02, m03 = M[b, 0, 0], M[b, 0, 1], M[b, 0, 2], M[b, 0, 3]
         m10, m11, m12, m13 = M[b, 1, 0], M[b, 1, 1], M[b, 1, 2], M[b, 1, 3]
         m20, m21, m22, m23 = M[b, 2, 0], M[b, 2, 1], M[b, 2, 2], M[b, 2, 3]
+        # projection: branch-free, so that it runs in SIMD lanes
         for n in range(N):
-            x, y, z = pts[n, 0], pts[n, 1], pts[n, 2]
+            x, y, z = pts[0, n], pts[1, n], pts[2, n]
             w = m20 * x + m21 * y + m22 * z + m23
-            if not w > near32:
-                continue
             u = (m00 * x + m01 * y + m02 * z + m03) / w
             v = (m10 * x + m11 * y + m12 * z + m13) / w
-            if not (u >= 0 and u < size and v >= 0 and v < size):
-                continue
-            p = int(v) * size + int(u)
-            if w < zbuf[p]:
-                zbuf[p] = w
+            ok = (w > near32) & (u >= zero) & (u < side) & (v >= zero) & (v < side)
+            iu = np.int32(u) if ok else np.int32(0)
+            iv = np.int32(v) if ok else np.int32(0)
+            pix[n] = iv * size + iu if ok else -1
+            depth[n] = w
+        # z-buffer: the nearest sample per pixel, ties to the lower index
+        zbuf[:] = np.inf
+        out[b, :] = -1
+        for n in range(N):
+            p = pix[n]
+            if p >= 0 and depth[n] < zbuf[p]:
+                zbuf[p] = depth[n]
                 out[b, p] = n
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def corr_sums(
     idx: np.ndarray, q: np.ndarray, lse: np.ndarray, keys: np.ndarray, nbr: np.ndarray
 ) -> np.ndarray:

@@ -162,7 +162,7 @@ def render_low(
         K[:2, 2] += 0.5  # floor(u + 0.5) is the pixel
         M = (K @ cam_T_obj[:, :3, :].float()).contiguous()  # (b, 3, 4)
         out = torch.empty(cam_T_obj.shape[0], maps.s * maps.s, dtype=torch.int32)
-        pts = problem.points.float().contiguous()
+        pts = problem.points.float().T.contiguous()  # (3, N)
         splat_indices(pts.numpy(), M.numpy(), maps.s, 1e-3, out.numpy())
         return out
     rend = splat_visible(

@@ -42,6 +42,7 @@ from core.multiview_refine import refine_over_views
 from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
 from core.results_csv import ResultRow, write_results
 from core.stages import timed
+from core.surface import KeysCache
 from core.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, MaskSamples, MemoryTrace, Triplets
 
@@ -192,6 +193,7 @@ class SetEvaluator:
         self._renderers: dict[tuple[int, int], Any] = {}
         self._gt_depth: dict[tuple[int, int], np.ndarray] = {}  # GT depth renders of one set
         self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
+        self._keys: KeysCache = {}  # the model's keys of each object's surface samples
 
     def _renderer(self, w: int, h: int):
         from core.render_gl import GLRenderer
@@ -218,7 +220,9 @@ class SetEvaluator:
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
-            run = estimate_pose(crops, self.model, self.ds, config=self.cfg, trace=trace)
+            run = estimate_pose(
+                crops, self.model, self.ds, config=self.cfg, trace=trace, keys_cache=self._keys
+            )
             t_multi = time.perf_counter() - t0
             what = "multi_view" if len(crops) > 1 else "single_view"
             prof.add_estimate(f"{what} estimate", run.result.timings, t_multi)
@@ -248,7 +252,7 @@ class SetEvaluator:
                 r1, t_sv = run1, out["time_multi_s"]
             else:
                 t0 = time.perf_counter()
-                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg)
+                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg, keys_cache=self._keys)
                 t_sv = time.perf_counter() - t0
                 prof.add_estimate("single_view estimate", r1.result.timings, t_sv)
             score = r1.result.score
@@ -266,7 +270,9 @@ class SetEvaluator:
                 if refined in want:
                     t0 = time.perf_counter()
                     with prof("multi-view refinement of single-view"):
-                        world_r, _ = refine_over_views(self.ds, crops, self.model, world, self.cfg)
+                        world_r, _ = refine_over_views(
+                            self.ds, crops, self.model, world, self.cfg, keys_cache=self._keys
+                        )
                     t_r = t + time.perf_counter() - t0
                     with prof("metrics"):
                         rows[refined] += self._rows(one, world_r, score, t_r)
