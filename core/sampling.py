@@ -100,6 +100,35 @@ def c_logits(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.T
     return q @ problem.keys.T
 
 
+C_ROWS_CPU = 16
+"""u1s whose (N,) distributions :func:`sample_c` draws from at once on the CPU: 16 x 70,000
+float32 logits stay in L2 through the passes of :func:`sample_inverse_cdf` (a batch of 500
+went to memory and back ~6 times: 2.5-4x slower, the same draws)."""
+
+
+def sample_c(
+    problem: Problem, view: torch.Tensor, pix: torch.Tensor, u: torch.Tensor, keep: bool = False
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Stage 2: draw C surface samples per u1 from p(c | u1) with the uniforms ``u`` (B, C).
+
+    Every step is per row, so the rows are drawn in blocks (:data:`C_ROWS_CPU` on the CPU,
+    all at once elsewhere) with the same results.
+
+    Returns:
+        c_idx (B, C) int64 and, with ``keep``, the logits (B, N) (else None).
+    """
+    rows = C_ROWS_CPU if problem.device.type == "cpu" else max(1, len(view))
+    idx, logs = [], []
+    for s in range(0, len(view), rows):
+        lg = c_logits(problem, view[s : s + rows], pix[s : s + rows])
+        idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True)[0])
+        if keep:
+            logs.append(lg)
+    if not idx:
+        return torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device), None
+    return torch.cat(idx), torch.cat(logs) if keep else None
+
+
 def epipolar_raster(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> LineRaster:
     """The epipolar lines of pixels ``uv`` (B, 2) of views ``view`` (B,) in every view.
 
@@ -173,8 +202,7 @@ def draw_batch(
         keep_full: keep the full distributions (for the trace and probes).
     """
     B, C, K = u_u2.shape
-    logits_c = c_logits(problem, view, pix)
-    c_idx, _ = sample_inverse_cdf(logits_c, u_c, finite=True)
+    c_idx, logits_c = sample_c(problem, view, pix, u_c, keep_full)
     uv1 = pix.to(torch.float64)
     raster = epipolar_raster(problem, view, uv1)
     lg = u2_logits(problem, raster, c_idx)  # (B, C, V, L)

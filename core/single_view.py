@@ -55,7 +55,7 @@ from core.crops import CropSet
 from core.geometry import scale_intrinsics
 from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
-from core.problem import Problem
+from core.problem import KEY_TILE, Problem
 from core.sampling import sample_inverse_cdf
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
 from core.trace import MaskSamples, Result, Trace
@@ -194,22 +194,36 @@ def sample_rows_two_level(
     N = keys.shape[0]
     U = q.shape[0]
     block = min(block, N)
-    nb, tail = -(-N // block), N % block
+    nb = -(-N // block)
     dev = keys.device
     m = torch.empty(U, device=dev)
     cb = torch.empty(U, nb, dtype=torch.float64, device=dev)
-    rows = max(1, (1 << 18) // N)  # ~1 MB of logits a block: the passes stay in cache
+    # blocks of rows meet the keys a tile (a multiple of `block` keys) at a time, twice: for
+    # the exact row max, then for the block sums (each over the same keys, in the same order,
+    # as one pass over all keys would: the same numbers; a pass over all 70,000 keys per
+    # block of 3 rows re-read the keys from L3 every time)
+    tile = max(block, KEY_TILE // block * block)
+    rows = max(1, (1 << 18) // min(N, tile))  # ~1 MB of logits a tile: in cache
     for sl in torch.arange(U, device=dev).split(rows):
-        lg = q[sl] @ keys.T  # (b, N)
-        if scale != 1.0:
-            lg.mul_(scale)
-        mx = lg.amax(-1, keepdim=True)
-        p = lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()
-        sums = p[:, : N - tail].reshape(len(sl), -1, block).sum(-1)
-        if tail:
-            sums = torch.cat([sums, p[:, N - tail :].sum(-1, keepdim=True)], dim=1)
+        qs, mx = q[sl], None
+        for kt in keys.split(tile):
+            lg = qs @ kt.T  # (b, tile)
+            if scale != 1.0:
+                lg.mul_(scale)
+            t = lg.amax(-1, keepdim=True)
+            mx = t if mx is None else torch.maximum(mx, t)
+        sums = []
+        for kt in keys.split(tile):
+            lg = qs @ kt.T
+            if scale != 1.0:
+                lg.mul_(scale)
+            p = lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()
+            n_full = kt.shape[0] // block * block  # only the last tile has a partial block
+            sums.append(p[:, :n_full].reshape(len(sl), -1, block).sum(-1))
+            if n_full < kt.shape[0]:
+                sums.append(p[:, n_full:].sum(-1, keepdim=True))
         m[sl] = mx[:, 0]
-        cb[sl] = torch.cumsum(sums.double(), dim=-1)
+        cb[sl] = torch.cumsum(torch.cat(sums, 1).double(), dim=-1)
     # the keys as nb blocks of `block` (the last one zero-padded): a draw's block is one row
     kblocks = torch.cat([keys, keys.new_zeros(nb * block - N, keys.shape[1])])
     kblocks = kblocks.reshape(nb, block * keys.shape[1])

@@ -150,3 +150,36 @@ def test_compiled_refinement_pass_equals_the_torch_path():
         D_f, D_s = fast.img[:, p.E], slow.img[:, p.E]
         both = ~torch.isnan(D_f) & ~torch.isnan(D_s)
         assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])
+
+
+def test_normaliser_over_key_tiles_equals_the_float64_logsumexp():
+    """``logsumexp_subset`` over all keys, one pass (few keys) or a running max and sum over
+    key tiles (many keys, any row block), equals float64 ``torch.logsumexp`` to float32
+    rounding, for flat and sharp distributions."""
+    from core.problem import KEY_TILE, logsumexp_subset
+
+    g = torch.Generator().manual_seed(0)
+    for n_keys in (3 * KEY_TILE + 17, KEY_TILE):  # tiled (a partial last tile) and one pass
+        keys = torch.randn(n_keys, 12, generator=g)
+        for scale in (0.3, 6.0):  # 6: a few keys dominate each row
+            q = torch.randn(300, 12, generator=g) * scale
+            want = torch.logsumexp(q.double() @ keys.double().T, -1)
+            for chunk in (1 << 12, 1 << 18):  # 1 row or 64 rows a block: the same values
+                got = logsumexp_subset(q, keys, 0, None, chunk_elements=chunk)
+                assert got.dtype == torch.float32
+                torch.testing.assert_close(got.double(), want, rtol=2e-6, atol=2e-5)
+
+
+def test_surface_draws_in_row_blocks_equal_one_batch():
+    """Stage 2 draws its u1s' samples in blocks of rows on the CPU; every step is per row,
+    so the draws equal those of one batch exactly."""
+    from core.sampling import c_logits, sample_c, sample_inverse_cdf, sample_u1
+
+    p = _small_problem(r=24, N=5000, V=2, seed=1)
+    g = torch.Generator().manual_seed(3)
+    view, pix = sample_u1(p, 203, g)  # not a multiple of the block
+    u = torch.rand(203, 5, generator=g, dtype=torch.float64)
+    want, _ = sample_inverse_cdf(c_logits(p, view, pix), u, finite=True)
+    got, logits = sample_c(p, view, pix, u, keep=True)
+    assert torch.equal(got, want) and got.shape == (203, 5)
+    assert torch.equal(logits, c_logits(p, view, pix))
