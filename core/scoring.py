@@ -26,10 +26,15 @@ per block of pixels, with the augmented keys ``[k_c, 1]`` of the samples the hyp
 at u, and the per-hypothesis sums are accumulated in float64. Same numbers (to float32
 rounding: the per-pair loop :func:`corr_log_p`, summed in float32 as before, was further from
 a float64 evaluation, 9e-5 against 1e-5 nats per pixel on sample scene 1), a fraction of the
-work. Measured (CPU time, 1 thread, scene 000001, 4 views x 1,000 hypotheses x 70,000
-samples, a machine shared with other work): splatting ~4.5 s, normaliser ~2.5 s, pooled
-correspondence term ~1.6 s (2.5x faster than the per-pair gathers, whose cost was the
-(9 x E)-float neighbourhood gathered for each of ~2.5 M rendered pixels per view).
+work. On the CPU the rendering and the pooled sums are compiled loops
+(:mod:`core.score_kernel`: a z-buffer per hypothesis that stays in L1, one vectorised
+projection pass; the 9 neighbour products per rendered pixel), and the normaliser meets the
+keys in 4,096-key tiles (:func:`core.problem.logsumexp_subset`); the torch paths remain for
+CUDA. Measured (1 thread, one single-view estimate of 5,000 hypotheses x 70,000 samples at
+74 x 74): splatting 2.0 s as tensor passes -> 0.68 s compiled, pooled sums 0.69 -> 0.50 s;
+the same pixels up to float32 rounding at pixel borders, the same sums up to float32
+rounding (tested). Over the 15 sets of sample scene 000001 (all rows) every pose and error
+of the eval JSON stayed the same.
 Options (see :class:`core.config.EstimatorConfig`): ``score_lse_keys`` > 0
 estimates the normaliser from a random subset of keys, ``score_cull_backfaces`` drops
 back-facing samples before rendering (both faster, neither the reference's).
