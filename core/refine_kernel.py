@@ -57,7 +57,9 @@ def keyed_lookup_grad(
             computed yet; a NaN read makes the sum NaN).
         keys: (V, n, E) float64, the points' keys.
         outside: points projecting off ``[-0.5, r - 0.5]^2`` or with ``z <= 0`` add
-            ``outside_value`` (no gradient) instead of their lookup.
+            ``outside_value`` (no gradient) instead of their lookup. (Without it, a point
+            at the camera centre, whose projection is 0 / 0, reads column or row 0 with no
+            gradient: torch's ``grid_sample`` backward crashes on such a NaN position.)
         gA, gb: (V, 3, 3), (V, 3) float64 outputs: ``d sum / d A``, ``d sum / d b``.
 
     Returns:
@@ -93,6 +95,10 @@ def keyed_lookup_grad(
             iy = (((w + 0.5) * scale - 1.0 + 1.0) * r - 1.0) / 2.0
             dix = 1.0
             diy = 1.0
+            if ix != ix:  # NaN: a point at the camera centre (0 / 0); read pixel 0, no gradient
+                ix, dix = 0.0, 0.0
+            if iy != iy:
+                iy, diy = 0.0, 0.0
             if ix <= 0.0:
                 ix, dix = 0.0, 0.0
             elif ix >= lim:
@@ -128,6 +134,8 @@ def keyed_lookup_grad(
             # d term / d (u, w); the position is u itself up to rounding
             du = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * dix
             dw = ((1.0 - tx) * (s10 - s00) + tx * (s11 - s01)) * diy
+            if du == 0.0 and dw == 0.0:
+                continue  # no gradient (also where 1 / a2 is infinite: no 0 * inf)
             inv = 1.0 / a2
             da0 = du * inv
             da1 = dw * inv

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as Fnn
 from test_fidelity import _random_poses, _small_problem
@@ -150,6 +151,19 @@ def test_compiled_refinement_pass_equals_the_torch_path():
         D_f, D_s = fast.img[:, p.E], slow.img[:, p.E]
         both = ~torch.isnan(D_f) & ~torch.isnan(D_s)
         assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])
+
+    # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
+    from core.refine_kernel import keyed_lookup_grad
+
+    img = fast.img.permute(0, 2, 3, 1).numpy()
+    pts = np.zeros((1, 1, 3))
+    A, b = np.eye(3)[None].copy(), np.zeros((1, 3))
+    gA, gb = np.empty((1, 3, 3)), np.empty((1, 3))
+    keys = fast.keys_np[:1, :1].copy()
+    total = keyed_lookup_grad(
+        pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys, False, 0.0, gA, gb
+    )
+    assert np.isfinite(total) and not gA.any() and not gb.any()
 
 
 def test_normaliser_over_key_tiles_equals_the_float64_logsumexp():
