@@ -31,8 +31,9 @@ closed form), ~5 ms per objective + gradient against ~25 ms for the torch path (
 through ``grid_sample`` and the projection, which CUDA and float32 still use); a whole
 refinement 1.7-1.9x faster. The two agree to float64 rounding (relative 1e-13, tested); BFGS
 amplifies that difference along the way (iterates differ by up to ~1 mm mid-run) and the
-refined poses agree to ~1e-5 mm, or anywhere along a flat valley of the objective (a
-symmetric object's rotation). The region of ``D`` an evaluation needs is filled lazily: the
+refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54 held-out sets), or anywhere
+along a flat valley of the objective (a symmetric object's rotation); from a wrong start
+the objective can be chaotic (README, "Evaluation"). The region of ``D`` an evaluation needs is filled lazily: the
 torch path marks a separable 4-wide dilation of the hit pixels, the compiled pass the same
 window around each point whenever a read finds ``D`` missing. The torch path's lookup and
 key products have a hand-written backward (:class:`_KeyedLookup`: autograd's generic one
