@@ -102,8 +102,9 @@ def c_logits(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.T
 
 C_ROWS_CPU = 16
 """u1s whose (N,) distributions :func:`sample_c` draws from at once on the CPU: 16 x 70,000
-float32 logits stay in L2 through the passes of :func:`sample_inverse_cdf` (a batch of 500
-went to memory and back ~6 times: 2.5-4x slower, the same draws)."""
+float32 logits (4.5 MB) stay in cache through the passes of :func:`sample_inverse_cdf` (a
+batch of 500, 140 MB, went to memory and back ~6 times: 2.5-4x slower, the same draws; 4, 8
+and 64 rows were measured too)."""
 
 
 def sample_c(
