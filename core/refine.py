@@ -24,21 +24,21 @@ first step with sharp distributions). Options (named in :class:`core.config.Esti
 an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
 behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
 
-Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread of a
-shared CPU): on the CPU an evaluation is one compiled pass over the points
+Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread of a shared
+CPU): on the CPU an evaluation is one compiled pass over the points
 (:mod:`core.refine_kernel`, numba: the lookups, the key products and the pose gradient in
 closed form), ~5 ms per objective + gradient against ~25 ms for the torch path (autograd
 through ``grid_sample`` and the projection, which CUDA and float32 still use); a whole
 refinement 1.7-1.9x faster. The two agree to float64 rounding (relative 1e-13, tested); BFGS
 amplifies that difference along the way (iterates differ by up to ~1 mm mid-run) and the
 refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54 held-out sets), or anywhere
-along a flat valley of the objective (a symmetric object's rotation); from a wrong start
-the objective can be chaotic (README, "Evaluation"). The region of ``D`` an evaluation needs is filled lazily: the
-torch path marks a separable 4-wide dilation of the hit pixels, the compiled pass the same
-window around each point whenever a read finds ``D`` missing. The torch path's lookup and
-key products have a hand-written backward (:class:`_KeyedLookup`: autograd's generic one
-filled, sliced and copied (V, E + 1, n) tensors), the keys stored channels first and the
-image channels last (a corner's E + 1 values in one place).
+along a flat valley of the objective (a symmetric object's rotation); from a wrong start the
+objective can be chaotic (README, "Evaluation"). The region of ``D`` an evaluation needs is
+filled lazily: the torch path marks a separable 4-wide dilation of the hit pixels, the
+compiled pass the same window around each point whenever a read finds ``D`` missing. The
+torch path's lookup and key products have a hand-written backward (:class:`_KeyedLookup`:
+autograd's generic one filled, sliced and copied (V, E + 1, n) tensors), the keys stored
+channels first and the image channels last (a corner's E + 1 values in one place).
 """
 
 from __future__ import annotations
