@@ -16,12 +16,24 @@ import torch
 from core.bop import ObjectInfo
 
 
-def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (3,) (Rodrigues)."""
+def rotation_about_axis(axis: np.ndarray, angle: float | np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations by ``angle`` radians (a scalar or an array (...)) about the
+    ``axis`` (3,) (normalised here; Rodrigues)."""
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
     Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * (Kx @ Kx)
+    ang = np.asarray(angle, dtype=np.float64)[..., None, None]
+    return np.eye(3) + np.sin(ang) * Kx + (1 - np.cos(ang)) * (Kx @ Kx)
+
+
+def _continuous_steps(axis: np.ndarray, offset: np.ndarray, n: int) -> np.ndarray:
+    """(n, 4, 4) rotations by ``2 pi i / n`` about the line through ``offset`` along
+    ``axis`` (mm), i = 0 .. n - 1: a continuous symmetry discretised."""
+    C = np.zeros((n, 4, 4))
+    C[:, :3, :3] = rotation_about_axis(axis, np.arange(n) * 2.0 * math.pi / n)
+    C[:, :3, 3] = offset - C[:, :3, :3] @ np.asarray(offset, dtype=np.float64)
+    C[:, 3, 3] = 1.0
+    return C
 
 
 def symmetry_transforms(info: ObjectInfo, max_step: float = 0.01) -> np.ndarray:
@@ -39,11 +51,7 @@ def symmetry_transforms(info: ObjectInfo, max_step: float = 0.01) -> np.ndarray:
     cont = [] if info.symmetries_continuous else [np.eye(4)]
     n = int(math.ceil(math.pi / max_step))
     for axis, offset in info.symmetries_continuous:
-        for i in range(n):
-            T = np.eye(4)
-            T[:3, :3] = rotation_about_axis(axis, i * 2.0 * math.pi / n)
-            T[:3, 3] = offset - T[:3, :3] @ offset
-            cont.append(T)
+        cont.extend(_continuous_steps(np.asarray(axis), np.asarray(offset, dtype=np.float64), n))
     return np.stack([c @ d for d in disc for c in cont])
 
 
@@ -73,14 +81,7 @@ def continuous_structure(syms: np.ndarray | torch.Tensor) -> tuple | None:
     axis = np.array([R1[2, 1] - R1[1, 2], R1[0, 2] - R1[2, 0], R1[1, 0] - R1[0, 1]])
     axis /= np.linalg.norm(axis)
     offset = np.linalg.lstsq(np.eye(3) - R1, t1, rcond=None)[0]  # a point on the axis
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    ang = np.arange(n) * (2.0 * math.pi / n)
-    C = np.zeros((n, 4, 4))  # every step at once (Rodrigues, as rotation_about_axis)
-    C[:, :3, :3] = (
-        np.eye(3) + np.sin(ang)[:, None, None] * Kx + (1 - np.cos(ang))[:, None, None] * (Kx @ Kx)
-    )
-    C[:, :3, 3] = offset - C[:, :3, :3] @ offset
-    C[:, 3, 3] = 1.0
+    C = _continuous_steps(axis, offset, n)
     rebuilt = np.einsum("iab,dbc->diac", C, T[::n]).reshape(S, 4, 4)
     if not np.allclose(rebuilt, T, atol=1e-9 * max(1.0, float(np.abs(T[:, :3, 3]).max()))):
         return None
