@@ -31,6 +31,19 @@ import numpy as np
 __all__ = ["keyed_lookup_grad", "missing_denominators"]
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _projected(pts, A, b, K, v, i):
+    """Point i of view v in the camera frame, ``(X, Y, Z)``, and ``K (X, Y, Z)``."""
+    p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
+    X = A[v, 0, 0] * p0 + A[v, 0, 1] * p1 + A[v, 0, 2] * p2 + b[v, 0]
+    Y = A[v, 1, 0] * p0 + A[v, 1, 1] * p1 + A[v, 1, 2] * p2 + b[v, 1]
+    Z = A[v, 2, 0] * p0 + A[v, 2, 1] * p1 + A[v, 2, 2] * p2 + b[v, 2]
+    a0 = K[v, 0, 0] * X + K[v, 0, 1] * Y + K[v, 0, 2] * Z
+    a1 = K[v, 1, 0] * X + K[v, 1, 1] * Y + K[v, 1, 2] * Z
+    a2 = K[v, 2, 0] * X + K[v, 2, 1] * Y + K[v, 2, 2] * Z
+    return Z, a0, a1, a2
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def keyed_lookup_grad(
     pts: np.ndarray,
@@ -78,13 +91,7 @@ def keyed_lookup_grad(
         g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = 0.0
         h0 = h1 = h2 = 0.0
         for i in range(lengths[v]):
-            p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
-            X = A[v, 0, 0] * p0 + A[v, 0, 1] * p1 + A[v, 0, 2] * p2 + b[v, 0]
-            Y = A[v, 1, 0] * p0 + A[v, 1, 1] * p1 + A[v, 1, 2] * p2 + b[v, 1]
-            Z = A[v, 2, 0] * p0 + A[v, 2, 1] * p1 + A[v, 2, 2] * p2 + b[v, 2]
-            a0 = fx * X + sk * Y + cx * Z
-            a1 = k10 * X + fy * Y + cy * Z
-            a2 = k20 * X + k21 * Y + k22 * Z
+            Z, a0, a1, a2 = _projected(pts, A, b, K, v, i)
             u = a0 / a2
             w = a1 / a2
             if outside and not (Z > 0.0 and -0.5 <= u <= r - 0.5 and -0.5 <= w <= r - 0.5):
@@ -143,6 +150,7 @@ def keyed_lookup_grad(
             gX = fx * da0 + k10 * da1 + k20 * da2
             gY = sk * da0 + fy * da1 + k21 * da2
             gZ = cx * da0 + cy * da1 + k22 * da2
+            p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
             g00 += gX * p0
             g01 += gX * p1
             g02 += gX * p2
@@ -191,13 +199,9 @@ def missing_denominators(
     count = 0
     for v in range(V):
         for i in range(lengths[v]):
-            p0, p1, p2 = pts[v, i, 0], pts[v, i, 1], pts[v, i, 2]
-            X = A[v, 0, 0] * p0 + A[v, 0, 1] * p1 + A[v, 0, 2] * p2 + b[v, 0]
-            Y = A[v, 1, 0] * p0 + A[v, 1, 1] * p1 + A[v, 1, 2] * p2 + b[v, 1]
-            Z = A[v, 2, 0] * p0 + A[v, 2, 1] * p1 + A[v, 2, 2] * p2 + b[v, 2]
-            a2 = K[v, 2, 0] * X + K[v, 2, 1] * Y + K[v, 2, 2] * Z
-            u = (K[v, 0, 0] * X + K[v, 0, 1] * Y + K[v, 0, 2] * Z) / a2
-            w = (K[v, 1, 0] * X + K[v, 1, 1] * Y + K[v, 1, 2] * Z) / a2
+            _, a0, a1, a2 = _projected(pts, A, b, K, v, i)
+            u = a0 / a2
+            w = a1 / a2
             u = 0.0 if math.isnan(u) else min(max(u, 0.0), r - 1.0)
             w = 0.0 if math.isnan(w) else min(max(w, 0.0), r - 1.0)
             x = int(math.floor(u))
