@@ -125,8 +125,9 @@ def sample_c(
         idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True)[0])
         if keep:
             logs.append(lg)
-    if not idx:
-        return torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device), None
+    if not idx:  # no u1s
+        empty = torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device)
+        return empty, problem.keys.new_empty(0, problem.N) if keep else None
     return torch.cat(idx), torch.cat(logs) if keep else None
 
 

@@ -23,10 +23,14 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import trimesh
+
+if TYPE_CHECKING:
+    from core.models.base import CorrespondenceModel
 
 DEFAULT_N_SURFACE = 70_000
 
@@ -148,7 +152,7 @@ KeysCache = dict[tuple[int, int], torch.Tensor]
 
 
 def surface_keys(
-    model,
+    model: CorrespondenceModel,
     obj_id: int,
     surface: SurfaceSamples,
     device: torch.device | str = "cpu",
