@@ -5,8 +5,9 @@ Two loops that the torch path (:func:`core.splat.splat_visible` and
 
 - :func:`splat_indices`: per hypothesis, every surface sample is projected and written to
   the pixel ``floor(u + 0.5)`` that contains it, the nearest (smallest camera z, ties to the
-  lower index) winning: a z-buffer of ``s * s`` floats that stays in the L1 cache, one pass
-  over the samples instead of ~15 over (poses x samples) tensors;
+  lower index) winning: per hypothesis a vectorised projection pass over the samples and a
+  scatter pass into a z-buffer of ``s * s`` floats that stays in the L1 cache, instead of
+  ~15 passes over (poses x samples) tensors;
 - :func:`corr_sums`: per hypothesis, the sum over its rendered pixels ``u`` of
   ``P(u, c_u) = max over the 3 x 3 neighbours u' of q_u' · k_c - lse_u'``.
 
