@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import roma
 import torch
 
@@ -34,6 +35,7 @@ __all__ = [
     "LineRaster",
     "RayTriangulation",
     "axis_angle_to_matrix",
+    "axis_angle_to_matrix_jacobian",
     "camera_centre",
     "clip_lines_to_image",
     "epipolar_lines",
@@ -571,6 +573,56 @@ def axis_angle_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:
     W = skew(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye + A * W + B * (W @ W)
+
+
+_SKEW_BASIS = np.array(
+    [
+        [[0, 0, 0], [0, 0, -1], [0, 1, 0]],
+        [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+        [[0, -1, 0], [1, 0, 0], [0, 0, 0]],
+    ],
+    dtype=np.float64,
+)  # [e_k]_x, k = 0, 1, 2
+
+
+def axis_angle_to_matrix_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`axis_angle_to_matrix` of one rotation vector and its derivative, in numpy.
+
+    The same formula and branches (``A(t^2)``, ``B(t^2)``, Taylor below t = 1e-2); the
+    derivative in closed form, ``dR/dw_k = 2 w_k (A' W + B' W^2) + A E_k + B (E_k W + W E_k)``
+    with ``W = [w]_x``, ``E_k = [e_k]_x`` and ``'`` the derivative in ``t^2``: what autograd
+    computes through the torch function, to float64 rounding, without its per-call cost
+    (stage 6 calls it once per objective evaluation).
+
+    Args:
+        rotvec: (3,) float64, axis * angle (radians).
+
+    Returns:
+        R (3, 3) and dR (3, 3, 3) float64, ``dR[k] = dR / d rotvec[k]``.
+    """
+    w = np.asarray(rotvec, dtype=np.float64)
+    t2 = float(w @ w)
+    if t2 < 1e-4:
+        A = 1 - t2 / 6 * (1 - t2 / 20 * (1 - t2 / 42))
+        B = 0.5 * (1 - t2 / 12 * (1 - t2 / 30 * (1 - t2 / 56)))
+        dA = -1 / 6 + t2 / 60 - t2 * t2 / 1680
+        dB = 0.5 * (-1 / 12 + t2 / 180 - t2 * t2 / 6720)
+    else:
+        t = math.sqrt(t2)
+        s, c = math.sin(t), math.cos(t)
+        A = s / t
+        h = 0.5 * t
+        sh = math.sin(h) / h
+        B = 0.5 * sh * sh
+        dA = (t * c - s) / (2 * t2 * t)  # dA/dt / (2 t)
+        dsh = (h * math.cos(h) - math.sin(h)) / (h * h)  # d(sin h / h)/dh
+        dB = sh * dsh / (4 * t)  # (0.5 * 2 sh * dsh * 1/2) / (2 t)
+    W = np.tensordot(w, _SKEW_BASIS, 1)
+    W2 = W @ W
+    R = np.eye(3) + A * W + B * W2
+    EW = _SKEW_BASIS @ W  # (3, 3, 3): E_k W
+    dR = 2 * w[:, None, None] * (dA * W + dB * W2) + A * _SKEW_BASIS + B * (EW + W @ _SKEW_BASIS)
+    return R, dR
 
 
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:

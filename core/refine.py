@@ -26,19 +26,22 @@ behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border
 
 Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread of a shared
 CPU): on the CPU an evaluation is one compiled pass over the points
-(:mod:`core.refine_kernel`, numba: the lookups, the key products and the pose gradient in
-closed form), ~5 ms per objective + gradient against ~25 ms for the torch path (autograd
-through ``grid_sample`` and the projection, which CUDA and float32 still use); a whole
-refinement 1.7-1.9x faster. The two agree to float64 rounding (relative 1e-13, tested); BFGS
-amplifies that difference along the way (iterates differ by up to ~1 mm mid-run) and the
-refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54 held-out sets), or anywhere
-along a flat valley of the objective (a symmetric object's rotation); from a wrong start the
-objective can be chaotic (README, "Evaluation"). The region of ``D`` an evaluation needs is
-filled lazily: the torch path marks a separable 4-wide dilation of the hit pixels, the
-compiled pass the same window around each point whenever a read finds ``D`` missing. The
-torch path's lookup and key products have a hand-written backward (:class:`_KeyedLookup`:
-autograd's generic one filled, sliced and copied (V, E + 1, n) tensors), the keys stored
-channels first and the image channels last (a corner's E + 1 values in one place).
+(:mod:`core.refine_kernel`, numba: the lookups, the key products and the gradient in the
+camera poses in closed form; the images and keys stored in float32, which they are, and read
+into float64 arithmetic), then the chain to the 6 parameters in numpy (the Rodrigues
+derivative in closed form, :func:`core.geometry.axis_angle_to_matrix_jacobian`): ~3.5 ms per
+objective + gradient against ~25 ms for the torch path (autograd through ``grid_sample`` and
+the projection, which CUDA and float32 still use). The two agree to float64 rounding
+(relative 1e-13, tested); BFGS amplifies that difference along the way (iterates differ by
+up to ~1 mm mid-run) and the refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54
+held-out sets), or anywhere along a flat valley of the objective (a symmetric object's
+rotation); from a wrong start the objective can be chaotic (README, "Evaluation"). The
+region of ``D`` an evaluation needs is filled lazily: the torch path marks a separable 4-wide
+dilation of the hit pixels, the compiled pass the same window around each point whenever a
+read finds ``D`` missing. The torch path's lookup and key products have a hand-written
+backward (:class:`_KeyedLookup`: autograd's generic one filled, sliced and copied (V, E + 1,
+n) tensors), the keys stored channels first and the image channels last (a corner's E + 1
+values in one place).
 """
 
 from __future__ import annotations
@@ -53,7 +56,13 @@ from torch.nn.utils.rnn import pad_sequence
 
 from core.crops import ray_cast_coords
 from core.errors import DataError
-from core.geometry import axis_angle_to_matrix, matrix_to_axis_angle, project, transform_points
+from core.geometry import (
+    axis_angle_to_matrix,
+    axis_angle_to_matrix_jacobian,
+    matrix_to_axis_angle,
+    project,
+    transform_points,
+)
 from core.problem import Problem, logsumexp_subset
 from core.refine_kernel import keyed_lookup_grad, missing_denominators
 
@@ -119,35 +128,6 @@ class _KeyedLookup(torch.autograd.Function):
         return g_grid, None, None
 
 
-class _CompiledTerm(torch.autograd.Function):
-    """J from ``(A, b)`` (V, 3, 3), (V, 3) float64 by the compiled pass, which also gives
-    ``dJ/dA`` and ``dJ/db`` (returned by backward). ``D`` is filled first where the lookups
-    need it (a NaN sum means a pixel was missing)."""
-
-    @staticmethod
-    def forward(ctx, A: torch.Tensor, b: torch.Tensor, obj: RefineObjective) -> torch.Tensor:
-        p = obj.p
-        A_, b_ = A.detach().contiguous().numpy(), b.detach().contiguous().numpy()
-        K, pts, lengths = obj.K_np, obj.pts_np, obj.lengths_np
-        img = obj.img.permute(0, 2, 3, 1).numpy()  # (V, r, r, E + 1), the storage order
-        gA, gb = np.empty((p.V, 3, 3)), np.empty((p.V, 3))
-        args = (obj.outside_penalty, OUTSIDE_LOG_P * math.log(p.N), gA, gb)
-        total = keyed_lookup_grad(pts, lengths, A_, b_, K, img, obj.keys_np, *args)
-        if math.isnan(total):
-            todo = np.zeros((p.V, p.r, p.r), dtype=np.bool_)
-            if missing_denominators(pts, lengths, A_, b_, K, img[..., p.E], todo):
-                obj._fill_at(torch.from_numpy(todo))
-                total = keyed_lookup_grad(pts, lengths, A_, b_, K, img, obj.keys_np, *args)
-        n = obj.n_points
-        ctx.save_for_backward(torch.from_numpy(gA) / n, torch.from_numpy(gb) / n)
-        return torch.tensor(total / n, dtype=torch.float64)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        gA, gb = ctx.saved_tensors
-        return g * gA, g * gb, None
-
-
 class RefineObjective:
     """The refinement objective ``J(x)`` of a problem around an initial pose (module doc).
 
@@ -158,14 +138,17 @@ class RefineObjective:
 
     Attributes:
         pts: (V, n, 3) float64, the surface points rendered at the start pose (zero-padded);
-            ``keys``: (V, n, E) their keys (in ``dtype``); ``real``: (V, n) bool, not padding.
-        img: (V, E + 1, r, r) per view: the queries and ``D`` (NaN until computed), in
-            ``dtype`` (float64 by default; the reference: float32); channels last in memory.
+            ``keys``: (V, n, E) their keys; ``real``: (V, n) bool, not padding.
+        img: (V, E + 1, r, r) per view: the queries and ``D`` (NaN until computed); channels
+            last in memory. In ``dtype`` (float64 by default; the reference: float32) on the
+            torch path; float32 on the compiled one, which reads it into float64 arithmetic
+            (the queries, keys and ``D`` are float32 numbers: the same values, half the
+            memory traffic).
         keys_t: (V, E, n) the keys, channels first (the layout of ``grid_sample``'s output).
         x0: (6,) float64 start parameters (rotation vector, translation mm).
-        compiled: :meth:`value` runs the compiled pass of :mod:`core.refine_kernel` (on the
-            CPU in float64; the same values to float64 rounding, ~4-5x faster) instead of
-            the torch path (CUDA, float32; tests may set it False to compare the two).
+        compiled: :meth:`value_and_grad` runs the compiled pass of :mod:`core.refine_kernel`
+            and the chain to ``x`` in closed form (numpy) instead of the torch path
+            (:meth:`value` and autograd).
     """
 
     def __init__(
@@ -178,8 +161,12 @@ class RefineObjective:
         outside_penalty: bool = False,
         dtype: torch.dtype = torch.float64,
         max_points: int = 0,
+        compiled: bool | None = None,
     ):
         """``dtype``: of the sampled images and the objective (see ``refine_float64``);
+        ``compiled``: None = on the CPU in float64 (the same values to float64 rounding, ~5x
+        faster per evaluation), else the torch path (always on CUDA and in float32; tests
+        compare the two);
         ``max_points``: 0 = every rendered pixel (the reference), else a random subset of at
         most this many per view (``refine_max_points``)."""
         if problem.keys_at is None:
@@ -205,8 +192,7 @@ class RefineObjective:
             keys = p.keys_at(self.pts.reshape(-1, 3).float()) if self.n_points else None
         self.keys = (
             keys.reshape(p.V, -1, p.E) if keys is not None else p.keys.new_zeros(p.V, 0, p.E)
-        ).to(dtype)
-        self.keys_t = self.keys.transpose(1, 2).contiguous()  # (V, E, n)
+        )
         n = min(denominator_keys, p.N)
         # one random key subset per view, as the reference; log(N / n) makes D an estimate
         # of the full normaliser
@@ -214,19 +200,28 @@ class RefineObjective:
             p.keys[torch.randperm(p.N, generator=generator)[:n].to(p.device)] for _ in range(p.V)
         ]
         self.offset = math.log(p.N / n)
+        if compiled is None:
+            compiled = p.device.type == "cpu" and dtype == torch.float64
+        self.compiled = compiled
+        store = torch.float32 if compiled else dtype  # see `img`
+        # (the compiled pass keeps float32 keys as they are, any other dtype in float64)
+        kd = self.keys.dtype if compiled and self.keys.dtype == torch.float32 else dtype
+        self.keys = self.keys.to(kd)
+        self.keys_t = self.keys.transpose(1, 2).contiguous()  # (V, E, n)
         V, r, E = p.V, p.r, p.E
         denom = torch.full((V, r, r, 1), math.nan, device=p.device)
         # channels last in memory (a permuted view): a bilinear lookup reads the E + 1 values
         # of a corner from one place instead of E + 1 planes (same values, fewer cache misses)
-        self.img = torch.cat([p.queries.reshape(V, r, r, E), denom], -1).to(dtype)
+        self.img = torch.cat([p.queries.reshape(V, r, r, E), denom], -1).to(store)
         self.img = self.img.permute(0, 3, 1, 2)  # (V, E + 1, r, r)
-        # the compiled pass on the CPU in float64; elsewhere (CUDA, float32) the torch path
-        self.compiled = p.device.type == "cpu" and dtype == torch.float64
-        if self.compiled:  # its arguments (views of the same memory)
+        if compiled:  # the kernel's arguments (views of the same memory)
             self.pts_np = self.pts.numpy()
             self.lengths_np = lengths.numpy().astype(np.int64)
             self.keys_np = self.keys.numpy()
             self.K_np = p.K.contiguous().numpy()
+            self.img_np = self.img.permute(0, 2, 3, 1).numpy()  # (V, r, r, E + 1)
+            C = p.cam_T_world.cpu().numpy()
+            self.C_np, self.c_np = C[:, :3, :3].copy(), C[:, :3, 3].copy()
 
     def _fill_denominators(self, grid: torch.Tensor) -> None:
         """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
@@ -267,20 +262,65 @@ class RefineObjective:
                 d = d - p.log_mask[v, flat]
             D[v].view(-1)[flat] = d.to(D.dtype)
 
-    def _value_compiled(self, x: torch.Tensor) -> torch.Tensor:
-        """:meth:`value` by :func:`core.refine_kernel.keyed_lookup_grad`; differentiable in x
-        through ``(A, b) = cam_T_world @ pose(x)``."""
-        p = self.p
-        M = p.cam_T_world @ self.pose(x)  # (V, 4, 4)
-        return _CompiledTerm.apply(M[:, :3, :3], M[:, :3, 3], self)
+    def value_and_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """``J(x)`` in nats and ``dJ/dx`` (6,), float64, for parameters ``x`` (6,).
+
+        Compiled: :func:`core.refine_kernel.keyed_lookup_grad` gives the sum and its gradient
+        in ``(A_v, b_v) = cam_T_world_v @ pose(x)``; then ``dJ/dR = sum_v C_v^T dJ/dA_v``,
+        ``dJ/dt = sum_v C_v^T dJ/db_v`` (``C_v``: the camera rotations) and the Rodrigues
+        derivative (:func:`core.geometry.axis_angle_to_matrix_jacobian`). ``D`` is filled
+        first where the lookups need it (a NaN sum means a pixel was missing). Otherwise
+        :meth:`value` and autograd.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if self.n_points == 0:
+            return 0.0, np.zeros(6)
+        if not self.compiled:
+            dev = self.p.device
+            xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
+            J = self.value(xt)
+            (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
+            g = np.zeros(6) if grad is None else grad.cpu().numpy()
+            return J.item(), g
+        R, dR = axis_angle_to_matrix_jacobian(x[:3])
+        A = self.C_np @ R  # (V, 3, 3)
+        b = self.C_np @ x[3:] + self.c_np  # (V, 3)
+        gA, gb = np.empty_like(A), np.empty_like(b)
+        args = (
+            self.pts_np,
+            self.lengths_np,
+            A,
+            b,
+            self.K_np,
+            self.img_np,
+            self.keys_np,
+            self.outside_penalty,
+            OUTSIDE_LOG_P * math.log(self.p.N),
+            gA,
+            gb,
+        )
+        total = keyed_lookup_grad(*args)
+        if math.isnan(total):
+            p = self.p
+            todo = np.zeros((p.V, p.r, p.r), dtype=np.bool_)
+            D = self.img_np[..., p.E]
+            if missing_denominators(self.pts_np, self.lengths_np, A, b, self.K_np, D, todo):
+                self._fill_at(torch.from_numpy(todo))
+                total = keyed_lookup_grad(*args)
+        G = np.einsum("vji,vjk->ik", self.C_np, gA)  # dJ/dR = sum_v C_v^T gA_v
+        g_t = np.einsum("vji,vj->i", self.C_np, gb)
+        g_w = np.einsum("ij,kij->k", G, dR)
+        n = self.n_points
+        return total / n, np.concatenate([g_w, g_t]) / n
 
     def value(self, x: torch.Tensor) -> torch.Tensor:
-        """J(x), a differentiable float64 scalar in nats (higher is better)."""
+        """J(x), a differentiable float64 scalar in nats (higher is better); the torch path
+        (an object built with ``compiled=False``)."""
         p = self.p
+        if self.compiled:
+            raise ValueError("value() is the torch path: build with compiled=False")
         if self.n_points == 0:
             return torch.zeros((), dtype=torch.float64, device=x.device)
-        if self.compiled:
-            return self._value_compiled(x)
         x_cam = transform_points(p.cam_T_world @ self.pose(x), self.pts)  # (V, n, 3)
         uv = project(p.K, x_cam)  # (V, n, 2)
         grid = ((uv + 0.5) * (2.0 / p.r) - 1.0).to(self.img.dtype)[:, None]  # (V, 1, n, 2)
@@ -327,11 +367,8 @@ def refine_pose(
     dev = problem.device
 
     def evaluate(x: np.ndarray) -> tuple[float, np.ndarray]:
-        xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
-        J = obj.value(xt)
-        (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
-        grad = torch.zeros_like(xt) if grad is None else grad
-        return -J.item(), -grad.cpu().numpy()
+        J, grad = obj.value_and_grad(x)
+        return -J, -grad
 
     # the start is evaluated once: for the trajectory here, and handed to BFGS's first call
     f0 = evaluate(obj.x0)

@@ -95,8 +95,7 @@ def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
     T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
     g = torch.Generator().manual_seed(1)
     for dtype in (torch.float64, torch.float32):
-        obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), dtype=dtype)
-        obj.compiled = False  # the torch path (float64 on the CPU runs the compiled pass)
+        obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), dtype=dtype, compiled=False)
         for scale in (0.02, 0.3):  # 0.3: many points project off the crop (border padding)
             x = torch.as_tensor(obj.x0) + torch.randn(6, generator=g, dtype=torch.float64) * (
                 torch.tensor([scale] * 3 + [scale * 40] * 3, dtype=torch.float64)
@@ -128,34 +127,35 @@ def test_compiled_refinement_pass_equals_the_torch_path():
     T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
     g = torch.Generator().manual_seed(1)
     for outside in (False, True):
-        fast = RefineObjective(p, T0, torch.Generator().manual_seed(0), outside_penalty=outside)
-        slow = RefineObjective(p, T0, torch.Generator().manual_seed(0), outside_penalty=outside)
-        slow.compiled = False
-        assert fast.compiled and fast.n_points > 50
+        gen = torch.Generator
+        fast = RefineObjective(p, T0, gen().manual_seed(0), outside_penalty=outside)
+        slow = RefineObjective(p, T0, gen().manual_seed(0), outside_penalty=outside, compiled=False)
+        assert fast.compiled and not slow.compiled and fast.n_points > 50
         moves = [(0.02, 0.0), (0.02, 0.0), (0.3, 0.0), (0.05, -280.0)]  # -280: behind cam 0
         for scale, dz in moves:
             x = torch.as_tensor(fast.x0) + torch.randn(6, generator=g, dtype=torch.float64) * (
                 torch.tensor([scale] * 3 + [scale * 40] * 3, dtype=torch.float64)
             )
             x[3:] += dz * p.world_T_cam[0, :3, 2]  # along camera 0's optical axis
-            values = []
-            for obj in (fast, slow):
-                xr = x.clone().requires_grad_(True)
-                J = obj.value(xr)
-                (grad,) = torch.autograd.grad(J, xr)
-                values.append((J.detach(), grad))
-            (J_f, g_f), (J_s, g_s) = values
-            assert torch.isfinite(J_f) and torch.isfinite(g_f).all()
-            torch.testing.assert_close(J_f, J_s, rtol=1e-12, atol=1e-12)
-            torch.testing.assert_close(g_f, g_s, rtol=1e-10, atol=1e-12 * g_s.abs().max())
-        D_f, D_s = fast.img[:, p.E], slow.img[:, p.E]
+            # the compiled pass with the closed-form chain to x; autograd through the torch path
+            J_f, g_f = fast.value_and_grad(x.numpy())
+            xr = x.clone().requires_grad_(True)
+            J = slow.value(xr)
+            (g_s,) = torch.autograd.grad(J, xr)
+            J_s, g_s = J.item(), g_s.numpy()
+            assert np.isfinite(J_f) and np.isfinite(g_f).all()
+            np.testing.assert_allclose(J_f, J_s, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(g_f, g_s, rtol=1e-10, atol=1e-12 * np.abs(g_s).max())
+            J_s2, g_s2 = slow.value_and_grad(x.numpy())  # the torch path: value and autograd
+            assert J_s2 == J_s and np.array_equal(g_s2, g_s)
+        D_f, D_s = fast.img[:, p.E].double(), slow.img[:, p.E]
         both = ~torch.isnan(D_f) & ~torch.isnan(D_s)
         assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])
 
     # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
     from core.refine_kernel import keyed_lookup_grad
 
-    img = fast.img.permute(0, 2, 3, 1).numpy()
+    img = fast.img_np
     pts = np.zeros((1, 1, 3))
     A, b = np.eye(3)[None].copy(), np.zeros((1, 3))
     gA, gb = np.empty((1, 3, 3)), np.empty((1, 3))

@@ -283,27 +283,29 @@ def _objective_by_loops(p: Problem, T0: np.ndarray, x: np.ndarray) -> float:
 
 
 def test_refinement_objective_equals_a_loop_transcription_of_the_reference():
+    """Both paths (the compiled pass with its closed-form chain, the torch path with
+    autograd): the loop transcription's value, and its central differences."""
     p = _small_problem(r=20, N=50, V=2, seed=3)
     T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
-    obj = RefineObjective(p, T0, torch.Generator().manual_seed(0), denominator_keys=4096)
-    assert obj.n_points > 50
-    rng = np.random.default_rng(0)
-    for scale in (0.0, 0.02, 0.3):  # 0.3: a large move pushes points off the crop (border)
-        x = obj.x0 + rng.normal(size=6) * np.array([scale] * 3 + [scale * 40] * 3)
-        want = _objective_by_loops(p, T0.numpy(), x)
-        xt = torch.tensor(x, dtype=F64, requires_grad=True)
-        J = obj.value(xt)
-        assert abs(J.item() - want) < 1e-5, (J.item(), want)
-        if scale == 0.0:
-            continue  # at the start every point sits on a pixel centre: a kink of bilinear
-        (grad,) = torch.autograd.grad(J, xt)
-        eps, T = 1e-6, T0.numpy()
-        fd = [
-            (_objective_by_loops(p, T, x + eps * e) - _objective_by_loops(p, T, x - eps * e))
-            / (2 * eps)
-            for e in np.eye(6)
-        ]
-        np.testing.assert_allclose(grad.numpy(), fd, rtol=1e-3, atol=1e-4)
+    for compiled in (True, False):
+        gen = torch.Generator().manual_seed(0)
+        obj = RefineObjective(p, T0, gen, denominator_keys=4096, compiled=compiled)
+        assert obj.n_points > 50
+        rng = np.random.default_rng(0)
+        for scale in (0.0, 0.02, 0.3):  # 0.3: a large move pushes points off the crop
+            x = obj.x0 + rng.normal(size=6) * np.array([scale] * 3 + [scale * 40] * 3)
+            want = _objective_by_loops(p, T0.numpy(), x)
+            J, grad = obj.value_and_grad(x)
+            assert abs(J - want) < 1e-5, (J, want)
+            if scale == 0.0:
+                continue  # at the start every point sits on a pixel centre: a kink of bilinear
+            eps, T = 1e-6, T0.numpy()
+            fd = [
+                (_objective_by_loops(p, T, x + eps * e) - _objective_by_loops(p, T, x - eps * e))
+                / (2 * eps)
+                for e in np.eye(6)
+            ]
+            np.testing.assert_allclose(grad, fd, rtol=1e-3, atol=1e-4)
 
 
 def test_refinement_is_always_kept_unless_asked(sample_dataset):

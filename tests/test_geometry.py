@@ -510,6 +510,32 @@ def test_axis_angle_gradient_at_zero() -> None:
     torch.testing.assert_close(jac.permute(2, 0, 1), gens)
 
 
+def test_axis_angle_jacobian_in_numpy_equals_scipy_and_autograd() -> None:
+    """The numpy Rodrigues of stage 6 and its closed-form derivative: scipy's matrix, the
+    torch function's autograd Jacobian, and central differences, on both sides of the Taylor
+    branch (t = 1e-2), at 0 and near pi."""
+    rng = np.random.default_rng(3)
+    for t in (0.0, 1e-9, 1e-4, 9.99e-3, 1.001e-2, 0.3, 2.0, math.pi - 1e-6):
+        for _ in range(5):
+            axis = rng.normal(size=3)
+            w = axis / np.linalg.norm(axis) * t
+            R, dR = G.axis_angle_to_matrix_jacobian(w)
+            np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=2e-15)
+            wt = torch.tensor(w, dtype=F64)
+            jac = torch.autograd.functional.jacobian(G.axis_angle_to_matrix, wt)  # (3, 3, k)
+            np.testing.assert_allclose(dR, jac.permute(2, 0, 1).numpy(), atol=2e-15)
+            eps = 1e-6
+            fd = [
+                (
+                    G.axis_angle_to_matrix_jacobian(w + eps * e)[0]
+                    - G.axis_angle_to_matrix_jacobian(w - eps * e)[0]
+                )
+                / (2 * eps)
+                for e in np.eye(3)
+            ]
+            np.testing.assert_allclose(dR, np.stack(fd), atol=1e-8)
+
+
 def test_rotation_angle_between_vs_scipy() -> None:
     g = _gen(15)
     R1 = G.random_rotations(200, g, F64)
