@@ -197,3 +197,23 @@ def test_surface_draws_in_row_blocks_equal_one_batch():
     got, logits = sample_c(p, view, pix, u, keep=True)
     assert torch.equal(got, want) and got.shape == (203, 5)
     assert torch.equal(logits, c_logits(p, view, pix))
+
+
+def test_compiled_splat_keeps_the_nearest_sample_ties_to_the_lower_index():
+    """Hand-made: samples 0-1 share a pixel at depths 5 and 3 (1 wins); 2-3 another at
+    equal depths (2 wins, the lower index); 4 lies behind the camera, 5 off the image."""
+    from core.score_kernel import splat_indices
+
+    pts = np.array(
+        [[0.5, 0.5, 5.0], [0.5, 0.5, 3.0], [2.5, 1.5, 4.0], [2.5, 1.5, 4.0], [0.5, 0.5, -2.0],
+         [9.0, 0.5, 1.0]],
+        dtype=np.float32,
+    )  # fmt: skip
+    pts[:, :2] *= pts[:, 2:3]  # a pinhole at the origin (M below): pixel (x, y) at any depth
+    M = np.array([[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]], dtype=np.float32)
+    out = np.empty((1, 16), dtype=np.int32)
+    splat_indices(pts.T.copy(), M, 4, 1e-3, out)
+    want = np.full(16, -1, dtype=np.int32)
+    want[0 * 4 + 0] = 1
+    want[1 * 4 + 2] = 2
+    assert np.array_equal(out[0], want), out[0].reshape(4, 4)
