@@ -26,6 +26,12 @@ class TrainConfig(PlainConfig):
     Loss: ``n_pixels`` mask pixels per crop, ``n_negatives`` negative keys,
     ``key_noise``, ``mask_weight``, ``aux_weight`` (auxiliary regression of
     symmetry-canonical coordinates, for models that output them).
+    ``ring_negatives``: ``((obj_id, n), ...)``, for nearly rotationally symmetric parts
+    whose small features fix the rotation about their axis (a keyed bushing): ``n`` more
+    negatives per pixel, its true surface point turned about the part's axis of inertia by
+    an angle uniform in ``[ring_min_deg, 360 - ring_min_deg]`` (not SurfEmb, whose negatives
+    are uniform surface samples: of 1,024 only the ~10 % on the pixel's ring compete with
+    the positive on the azimuth alone). Empty: none (SurfEmb).
     Optimisation: ``steps``, ``batch_size``, ``lr`` (query network), ``lr_keys`` (key
     models), ``warmup``, ``weight_decay``.
     Book-keeping: ``save_every``, ``val_every``, ``val_size`` (held-out crops),
@@ -45,6 +51,8 @@ class TrainConfig(PlainConfig):
     roll_deg: float = 8.0
     n_surface: int = 4096
     object_weights: tuple[tuple[int, float], ...] = ()
+    ring_negatives: tuple[tuple[int, int], ...] = ()
+    ring_min_deg: float = 30.0
     pool_size: int = 512
     n_environments: int = 6
     render_per_step: int = 4

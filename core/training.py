@@ -384,6 +384,65 @@ def _pick_pixels(mask: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tens
     return idx
 
 
+def inertia_axis(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """The axis of a nearly rotationally symmetric mesh: through its centre of mass, along the
+    principal axis of inertia whose moment differs most from the other two.
+
+    Returns:
+        a point (3,) and a unit direction (3,), float64, object frame (mm).
+    """
+    m = np.asarray(mesh.principal_inertia_components, dtype=np.float64)
+    vecs = np.asarray(mesh.principal_inertia_vectors, dtype=np.float64)
+    gap = [min(abs(m[i] - m[j]) for j in range(3) if j != i) for i in range(3)]
+    axis = vecs[int(np.argmax(gap))]
+    return np.asarray(mesh.center_mass, dtype=np.float64), axis / np.linalg.norm(axis)
+
+
+@dataclass
+class Ring:
+    """Ring negatives of one object (``TrainConfig.ring_negatives``): ``n`` per pixel, about
+    the axis through ``centre`` (3,) along ``axis`` (3,) (float32, mm), turned by at least
+    ``min_rad``."""
+
+    centre: torch.Tensor
+    axis: torch.Tensor
+    n: int
+    min_rad: float
+
+    def negatives(self, pts: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+        """(P, 3) surface points -> (P, n, 3): each turned about the axis by n random angles
+        (Rodrigues), uniform in ``[min_rad, 2 pi - min_rad]``."""
+        u = torch.rand(pts.shape[0], self.n, generator=gen)
+        theta = self.min_rad + u * (2 * math.pi - 2 * self.min_rad)
+        c, s = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
+        v = (pts - self.centre)[:, None, :]  # (P, 1, 3)
+        a = self.axis
+        along = (v * a).sum(-1, keepdim=True) * a
+        across = torch.linalg.cross(a.expand_as(v), v, dim=-1)
+        return self.centre + v * c + across * s + along * (1 - c)
+
+
+def ring_specs(dataset: BopDataset, obj_ids: list[int], cfg: TrainConfig) -> list[Ring | None]:
+    """Per object index, its :class:`Ring` (``cfg.ring_negatives``) or None."""
+    wanted = dict(cfg.ring_negatives)
+    out: list[Ring | None] = []
+    for o in obj_ids:
+        n = int(wanted.get(o, 0))
+        if n <= 0:
+            out.append(None)
+            continue
+        centre, axis = inertia_axis(dataset.mesh(o))
+        out.append(
+            Ring(
+                torch.tensor(centre, dtype=torch.float32),
+                torch.tensor(axis, dtype=torch.float32),
+                n,
+                math.radians(cfg.ring_min_deg),
+            )
+        )
+    return out
+
+
 def surfemb_loss(
     model,
     out: torch.Tensor,
@@ -392,6 +451,7 @@ def surfemb_loss(
     cfg: TrainConfig,
     gen: torch.Generator,
     canon: list[Callable[[torch.Tensor], torch.Tensor]] | None = None,
+    rings: list[Ring | None] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """SurfEmb's loss: InfoNCE on mask pixels + mask BCE (+ auxiliary coordinates).
 
@@ -405,6 +465,8 @@ def surfemb_loss(
         canon: per object index, maps (N, 3) mm points to normalised symmetry-canonical
             coordinates: targets of the output channels after the queries, if any
             (smooth L1 on mask pixels, weight ``aux_weight``).
+        rings: per object index, its ring negatives (:func:`ring_specs`) or None: each
+            pixel's InfoNCE also competes with its own ``n`` turned surface points.
 
     Returns:
         the loss and its parts (``nce``, ``bce``, ``aux``) as floats.
@@ -426,18 +488,25 @@ def surfemb_loss(
             continue
         S = surface[o]
         neg_pts = S[torch.randint(len(S), (cfg.n_negatives,), generator=gen)]
-        k = model.keys_index(o, torch.cat([pos_pts, neg_pts]))
+        ring = rings[o] if rings is not None else None
+        ring_pts = ring.negatives(pos_pts, gen).reshape(-1, 3) if ring is not None else S[:0]
+        k = model.keys_index(o, torch.cat([pos_pts, neg_pts, ring_pts]))
         if cfg.key_noise > 0:
             k = k + cfg.key_noise * torch.randn(k.shape, generator=gen)
-        k_pos, k_neg = k[: len(pos_pts)], k[len(pos_pts) :]
+        n_pos, n_neg = len(pos_pts), cfg.n_negatives
+        k_pos, k_neg = k[:n_pos], k[n_pos : n_pos + n_neg]
+        k_ring = k[n_pos + n_neg :].reshape(n_pos, -1, E)  # (P, n or 0, E)
         start = 0
         for b, p in zip(crops, picks, strict=True):
             if len(p) == 0:
                 continue
             q = queries[b, p]  # (P, E)
             kp = k_pos[start : start + len(p)]
+            kr = k_ring[start : start + len(p)]
             start += len(p)
-            lg = torch.cat([(q * kp).sum(-1, keepdim=True), q @ k_neg.T], dim=1)
+            lg = torch.cat(
+                [(q * kp).sum(-1, keepdim=True), q @ k_neg.T, (q[:, None] * kr).sum(-1)], dim=1
+            )
             nce_terms.append(-torch.log_softmax(lg, dim=1)[:, 0].mean())
             if aux_maps is not None and canon is not None and cfg.aux_weight > 0:
                 target = canon[o](coords[b, p])
@@ -744,6 +813,7 @@ def train(
         weight_decay=cfg.weight_decay,
     )
     canon = canonical_targets(dataset, model)
+    rings = ring_specs(dataset, list(dataset.obj_ids), cfg)
     step = 0
     history: list[dict[str, float]] = []
     val_log: list[dict[str, float]] = []
@@ -795,7 +865,7 @@ def train(
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, cfg) * (cfg.lr_keys / cfg.lr if g["name"] == "keys" else 1)
             out = model.forward_images(batch.rgb, batch.obj_index)
-            loss, stats = surfemb_loss(model, out, batch, surface, cfg, gen, canon)
+            loss, stats = surfemb_loss(model, out, batch, surface, cfg, gen, canon, rings)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)

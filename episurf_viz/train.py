@@ -74,6 +74,23 @@ def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
     return tuple(out)
 
 
+def _ring_negatives(text: str) -> tuple[tuple[int, int], ...]:
+    """``7=8`` -> ((7, 8),) (argparse type; the dataset check comes later)."""
+    out = []
+    for part in text.split(","):
+        o, sep, n = part.partition("=")
+        try:
+            pair = (int(o), int(n))
+        except ValueError:
+            pair = None
+        if not sep or pair is None or pair[1] < 0:
+            raise argparse.ArgumentTypeError(
+                f"expected OBJ_ID=COUNT pairs with counts >= 0, comma-separated, got {part!r}"
+            )
+        out.append(pair)
+    return tuple(out)
+
+
 def _widths(text: str) -> tuple[int, ...]:
     """``32,48,96`` -> (32, 48, 96): channel widths, each 1 to 1024 (argparse type)."""
     try:
@@ -164,6 +181,14 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         + " on any other dataset)",
     )
     p.add_argument(
+        "--ring-negatives",
+        type=_ring_negatives,
+        default=None,
+        help="extra negatives per pixel for nearly rotationally symmetric parts: the pixel's "
+        "surface point turned about the part's axis of inertia, e.g. 7=8 (default: none, "
+        "as SurfEmb)",
+    )
+    p.add_argument(
         "--widths",
         type=_widths,
         default=None,
@@ -247,6 +272,7 @@ _FIELDS = (
     "pool_size",
     "render_per_step",
     "object_weights",
+    "ring_negatives",
 )
 
 
@@ -285,6 +311,11 @@ def train_command(args: argparse.Namespace) -> int:
     torch.set_num_threads(threads)
     cfg = train_config_from_args(args, dataset.root)
     target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
+    unknown = sorted({o for o, _ in cfg.ring_negatives} - set(dataset.obj_ids))
+    if unknown:
+        raise DataError(
+            f"--ring-negatives: objects {unknown} are not in the dataset ({list(dataset.obj_ids)})"
+        )
     dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
     model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
     for name in ("widths", "dec_widths"):

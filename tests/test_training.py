@@ -227,3 +227,49 @@ def test_default_scene_model_is_the_committed_one(scene_run_learned):
     assert sr.model.name == "compact"
     assert sr.model_spec == str(WEIGHTS)
     assert sr.run.result.errors["mssd_mm"] < 0.1 * sr.diameter, sr.run.result.errors
+
+
+def test_ring_negatives_turn_points_about_the_axis_of_a_keyed_bushing(sample_dataset):
+    """Object 7's axis of inertia is its axis of revolution (z through (0, ~2.5) mm); ring
+    negatives keep each point's radius and height about it and turn it by an angle in
+    [ring_min_deg, 360 - ring_min_deg]."""
+    import math
+
+    from core.training import inertia_axis, ring_specs
+
+    centre, axis = inertia_axis(sample_dataset.mesh(7))
+    assert abs(abs(axis[2]) - 1.0) < 1e-3, axis
+    assert abs(centre[0]) < 0.5 and 1.5 < centre[1] < 3.5, centre
+    cfg = TrainConfig(ring_negatives=((7, 6),), ring_min_deg=30.0)
+    rings = ring_specs(sample_dataset, list(sample_dataset.obj_ids), cfg)
+    idx = list(sample_dataset.obj_ids).index(7)
+    assert [r is not None for r in rings].count(True) == 1 and rings[idx].n == 6
+    ring = rings[idx]
+    pts = torch.as_tensor(np.asarray(sample_dataset.mesh(7).vertices[:200]), dtype=torch.float32)
+    turned = ring.negatives(pts, torch.Generator().manual_seed(0))  # (200, 6, 3)
+    assert turned.shape == (200, 6, 3)
+    a, c = ring.axis.double(), ring.centre.double()
+    v0, v1 = (pts.double() - c)[:, None].expand(-1, 6, -1), turned.double() - c
+    h0, h1 = (v0 * a).sum(-1), (v1 * a).sum(-1)
+    r0, r1 = (v0 - h0[..., None] * a), (v1 - h1[..., None] * a)
+    torch.testing.assert_close(h1, h0, atol=1e-3, rtol=0)
+    torch.testing.assert_close(r1.norm(dim=-1), r0.norm(dim=-1), atol=1e-3, rtol=0)
+    far = r0.norm(dim=-1) > 5.0  # the angle is defined away from the axis
+    cos = (r0 * r1).sum(-1) / (r0.norm(dim=-1) * r1.norm(dim=-1))
+    angle = torch.arccos(cos.clamp(-1, 1))[far]
+    assert angle.min() >= math.radians(30.0) - 1e-3 and angle.max() <= math.pi + 1e-6
+
+
+def test_training_with_ring_negatives_runs_and_lowers_the_loss(tiny_dataset, tmp_path):
+    obj = int(tiny_dataset.obj_ids[0])
+    cfg = _cfg(steps=20, pool_size=4, render_per_step=0, val_every=20, save_every=20,
+               ring_negatives=((obj, 4),))  # fmt: skip
+    losses = []
+    train(
+        tiny_dataset,
+        tmp_path / "m.pt",
+        cfg,
+        progress=lambda e: losses.append(e.stats["loss"]) if e.kind == "step" else None,
+    )
+    assert len(losses) == 20 and all(np.isfinite(losses))
+    assert np.mean(losses[-4:]) < np.mean(losses[:4])
