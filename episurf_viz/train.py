@@ -22,6 +22,7 @@ import argparse
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 from episurf_viz.paths import sample_scenes_path
 
@@ -57,38 +58,32 @@ def _resolution(text: str) -> int:
     return v
 
 
-def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
-    """``7=4,1=2`` -> ((7, 4.0), (1, 2.0)) (argparse type; the dataset check comes later)."""
+def _id_pairs(text: str, convert, ok, what: str) -> tuple[tuple[int, Any], ...]:
+    """``OBJ_ID=VALUE`` pairs, comma-separated (argparse type; the dataset check comes later):
+    each value through ``convert`` and accepted by ``ok``; ``what`` names them in the error."""
     out = []
     for part in text.split(","):
-        o, sep, w = part.partition("=")
+        o, sep, v = part.partition("=")
         try:
-            pair = (int(o), float(w))
+            pair = (int(o), convert(v))
         except ValueError:
             pair = None
-        if not sep or pair is None or not (pair[1] > 0 and pair[1] < float("inf")):
+        if not sep or pair is None or not ok(pair[1]):
             raise argparse.ArgumentTypeError(
-                f"expected OBJ_ID=WEIGHT pairs with weights > 0, comma-separated, got {part!r}"
+                f"expected OBJ_ID={what} pairs, comma-separated, got {part!r}"
             )
         out.append(pair)
     return tuple(out)
+
+
+def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
+    """``7=4,1=2`` -> ((7, 4.0), (1, 2.0))."""
+    return _id_pairs(text, float, lambda w: 0 < w < float("inf"), "WEIGHT (> 0)")
 
 
 def _ring_negatives(text: str) -> tuple[tuple[int, int], ...]:
-    """``7=8`` -> ((7, 8),) (argparse type; the dataset check comes later)."""
-    out = []
-    for part in text.split(","):
-        o, sep, n = part.partition("=")
-        try:
-            pair = (int(o), int(n))
-        except ValueError:
-            pair = None
-        if not sep or pair is None or pair[1] < 0:
-            raise argparse.ArgumentTypeError(
-                f"expected OBJ_ID=COUNT pairs with counts >= 0, comma-separated, got {part!r}"
-            )
-        out.append(pair)
-    return tuple(out)
+    """``7=8`` -> ((7, 8),)."""
+    return _id_pairs(text, int, lambda n: n >= 0, "COUNT (>= 0)")
 
 
 def _widths(text: str) -> tuple[int, ...]:

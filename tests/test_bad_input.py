@@ -344,6 +344,14 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         ["train", "--out", "{u}/m.pt", "--widths", "32,48,96,160,160"],
         ("--widths", "one fewer"),
     ),
+    "train ring negatives negative": (
+        ["train", "--out", "{u}/m.pt", "--ring-negatives", "7=-1"],
+        ("--ring-negatives", "OBJ_ID=COUNT", "7=-1"),
+    ),
+    "train ring negatives of an unknown object": (
+        ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--ring-negatives", "99=4"],
+        ("--ring-negatives", "[99]"),
+    ),
     "train weight of an unknown object": (
         ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--object-weights", "99=2"],
         ("object_weights", "object 99"),
