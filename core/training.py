@@ -32,8 +32,10 @@ renders never coincide with training renders.
 Loss (:func:`surfemb_loss`), as SurfEmb: for up to ``n_pixels`` mask pixels per
 crop, InfoNCE of the query against the key of the pixel's true surface point
 versus ``n_negatives`` keys of random surface samples of the same object
-(shared by the crops of one object in a batch), plus the binary cross-entropy of
-the mask logits against the amodal mask; keys get Gaussian noise (``key_noise``)
+(shared by the crops of one object in a batch; with ``ring_negatives``, not SurfEmb,
+also the pixel's own surface point turned about a nearly symmetric part's axis: negatives
+that differ from the positive by the rotation about the axis alone), plus the binary
+cross-entropy of the mask logits against the amodal mask; keys get Gaussian noise (``key_noise``)
 while training. Models with auxiliary output channels (the compact model's
 ``aux_coords``) also regress each mask pixel's symmetry-canonical object
 coordinates (:class:`core.models.oracle.SymmetryCanonicalizer`, normalised by

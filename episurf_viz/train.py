@@ -31,6 +31,11 @@ SAMPLE_OBJECT_WEIGHTS = ((7, 4.0), (1, 2.0))
 keyed bushing (7) and the plain box (1), the two objects whose pose hinges on small or
 no features, are drawn 4x and 2x as often. Any other dataset: all objects alike."""
 
+SAMPLE_RING_NEGATIVES = ((7, 8),)
+"""``--ring-negatives`` when training on the sample scenes (the shipped model's recipe since
+session 16): 8 ring negatives per pixel of the keyed bushing (7), the nearly rotationally
+symmetric part. Any other dataset: none (SurfEmb)."""
+
 
 def _model_default(name: str):
     """A default hyper-parameter of the compact model (torch-free, for ``--help``)."""
@@ -180,8 +185,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         type=_ring_negatives,
         default=None,
         help="extra negatives per pixel for nearly rotationally symmetric parts: the pixel's "
-        "surface point turned about the part's axis of inertia, e.g. 7=8 (default: none, "
-        "as SurfEmb)",
+        "surface point turned about the part's axis of inertia, e.g. 7=8 (default: "
+        + ",".join(f"{o}={n}" for o, n in SAMPLE_RING_NEGATIVES)
+        + " on the sample scenes, none on any other dataset, as SurfEmb)",
     )
     p.add_argument(
         "--widths",
@@ -273,7 +279,8 @@ _FIELDS = (
 
 def train_config_from_args(args: argparse.Namespace, dataset_root: Path):
     """The :class:`TrainConfig` of a ``train`` command line: its defaults, the options given,
-    and :data:`SAMPLE_OBJECT_WEIGHTS` on the sample scenes unless ``--object-weights`` is."""
+    and on the sample scenes :data:`SAMPLE_OBJECT_WEIGHTS` and :data:`SAMPLE_RING_NEGATIVES`
+    unless ``--object-weights`` / ``--ring-negatives`` are given."""
     from core.train_config import TrainConfig
 
     cfg = TrainConfig()
@@ -284,6 +291,8 @@ def train_config_from_args(args: argparse.Namespace, dataset_root: Path):
     on_samples = Path(dataset_root).resolve() == sample_scenes_path().resolve()
     if on_samples and getattr(args, "object_weights", None) is None:
         cfg.object_weights = SAMPLE_OBJECT_WEIGHTS
+    if on_samples and getattr(args, "ring_negatives", None) is None:
+        cfg.ring_negatives = SAMPLE_RING_NEGATIVES
     check_train_config(cfg)
     return cfg
 

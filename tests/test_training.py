@@ -79,21 +79,31 @@ def test_renders_have_amodal_targets(tiny_dataset):
 
 
 def test_train_defaults_weigh_the_sample_objects_only(tiny_dataset):
-    """`train` on the sample scenes uses the shipped model's object weights; on any other
-    dataset all objects weigh alike; --object-weights always wins."""
+    """`train` on the sample scenes uses the shipped model's object weights and ring
+    negatives; on any other dataset all objects weigh alike and none has ring negatives;
+    the options always win."""
     import argparse
 
-    from episurf_viz.train import SAMPLE_OBJECT_WEIGHTS, add_train_arguments, train_config_from_args
+    from episurf_viz.train import (
+        SAMPLE_OBJECT_WEIGHTS,
+        SAMPLE_RING_NEGATIVES,
+        add_train_arguments,
+        train_config_from_args,
+    )
 
     p = argparse.ArgumentParser()
     add_train_arguments(p)
     samples = sample_scenes_path()
-    assert train_config_from_args(p.parse_args([]), samples).object_weights == SAMPLE_OBJECT_WEIGHTS
-    assert train_config_from_args(p.parse_args([]), tiny_dataset.root).object_weights == ()
-    given = p.parse_args(["--object-weights", "2=3"])
-    assert train_config_from_args(given, samples).object_weights == ((2, 3.0),)
+    on_samples = train_config_from_args(p.parse_args([]), samples)
+    assert on_samples.object_weights == SAMPLE_OBJECT_WEIGHTS
+    assert on_samples.ring_negatives == SAMPLE_RING_NEGATIVES == ((7, 8),)
+    other = train_config_from_args(p.parse_args([]), tiny_dataset.root)
+    assert other.object_weights == () and other.ring_negatives == ()
+    given = p.parse_args(["--object-weights", "2=3", "--ring-negatives", "2=0"])
+    cfg = train_config_from_args(given, samples)
+    assert cfg.object_weights == ((2, 3.0),) and cfg.ring_negatives == ((2, 0),)
     rest = train_config_from_args(p.parse_args([]), samples)
-    rest.object_weights = ()
+    rest.object_weights, rest.ring_negatives = (), ()
     assert rest == TrainConfig()  # nothing else differs from the library's defaults
 
 
