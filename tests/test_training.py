@@ -209,12 +209,12 @@ def _mode_errors(dataset: BopDataset, model, scene_id: int, obj_id: int | None =
 def test_committed_model_modes_near_gt(sample_dataset):
     """The shipped model on sample scene 000001 (every instance of its first 4-view group,
     4 views each, visible-mask pixels). Measured: pooled over the five objects, the mode
-    of p(c | u) is within 10 % of the diameter of the GT point at 62 % of the pixels
-    (median 5.3 %); per object 73 / 99 / 96 % for objects 2 / 4 / 6 (2-fold, continuous,
-    continuous + flip); mask IoU >= 0.93. The asymmetric box (object 1: 33 %) and the
-    nearly round keyed part (object 7: 12 %, the key is subtle, so p(c | u) spreads
-    around the ring) are the model's known weak spots, left for the debugger to show.
-    (The model before object weighting: 86 / 96 / 93 %, object 1 35 %, object 7 10 %.)"""
+    of p(c | u) is within 10 % of the diameter of the GT point at 69 % of the pixels
+    (median 4.0 %); per object 73 / 98 / 96 % for objects 2 / 4 / 6 (2-fold, continuous,
+    continuous + flip); mask IoU >= 0.91. The asymmetric box (object 1: 43 %) and the
+    nearly round keyed part (object 7: 34 %; 12 % before ring negatives, when p(c | u)
+    spread around the ring) are the model's weaker spots, left for the debugger to show.
+    (The model before ring negatives: 62 % pooled, 73 / 99 / 96 %, object 1 33 %.)"""
     assert WEIGHTS.is_file(), "sample_scenes/correspondence_model.pt is part of the repository"
     assert WEIGHTS.stat().st_size <= 10e6
     model = load_model_file(WEIGHTS, sample_dataset)
