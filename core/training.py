@@ -412,20 +412,28 @@ class Ring:
     min_rad: float
 
     def negatives(self, pts: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-        """(P, 3) surface points -> (P, n, 3): each turned about the axis by n random angles
-        (Rodrigues), uniform in ``[min_rad, 2 pi - min_rad]``."""
+        """(P, 3) surface points -> (P, n, 3): each turned about the axis by n random angles,
+        uniform in ``[min_rad, 2 pi - min_rad]``."""
+        from core.geometry import axis_angle_to_matrix
+
         u = torch.rand(pts.shape[0], self.n, generator=gen)
         theta = self.min_rad + u * (2 * math.pi - 2 * self.min_rad)
-        c, s = torch.cos(theta)[..., None], torch.sin(theta)[..., None]
-        v = (pts - self.centre)[:, None, :]  # (P, 1, 3)
-        a = self.axis
-        along = (v * a).sum(-1, keepdim=True) * a
-        across = torch.linalg.cross(a.expand_as(v), v, dim=-1)
-        return self.centre + v * c + across * s + along * (1 - c)
+        R = axis_angle_to_matrix(theta[..., None] * self.axis)  # (P, n, 3, 3)
+        v = (pts - self.centre)[:, None, :, None]  # (P, 1, 3, 1)
+        return self.centre + (R @ v)[..., 0]
 
 
 def ring_specs(dataset: BopDataset, obj_ids: list[int], cfg: TrainConfig) -> list[Ring | None]:
-    """Per object index, its :class:`Ring` (``cfg.ring_negatives``) or None."""
+    """Per object index, its :class:`Ring` (``cfg.ring_negatives``) or None; DataError for
+    an object the dataset does not have or a negative count."""
+    for entry in cfg.ring_negatives:
+        if len(entry) != 2:
+            raise DataError(f"ring_negatives: expected (obj_id, count) pairs, got {entry!r}")
+        o, n = entry
+        if o not in obj_ids:
+            raise DataError(f"ring_negatives: object {o} is not in the dataset ({obj_ids})")
+        if not (isinstance(n, int) and n >= 0):
+            raise DataError(f"ring_negatives: the count of object {o} must be >= 0, got {n!r}")
     wanted = dict(cfg.ring_negatives)
     out: list[Ring | None] = []
     for o in obj_ids:

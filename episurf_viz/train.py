@@ -310,16 +310,12 @@ def train_command(args: argparse.Namespace) -> int:
 
     from core.errors import DataError
     from core.train_config import CompactConfig
-    from core.training import TrainEvent, target_probabilities, train
+    from core.training import TrainEvent, ring_specs, target_probabilities, train
 
     torch.set_num_threads(threads)
     cfg = train_config_from_args(args, dataset.root)
     target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
-    unknown = sorted({o for o, _ in cfg.ring_negatives} - set(dataset.obj_ids))
-    if unknown:
-        raise DataError(
-            f"--ring-negatives: objects {unknown} are not in the dataset ({list(dataset.obj_ids)})"
-        )
+    ring_specs(dataset, list(dataset.obj_ids), cfg)  # likewise
     dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
     model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
     for name in ("widths", "dec_widths"):

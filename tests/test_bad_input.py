@@ -350,7 +350,7 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     ),
     "train ring negatives of an unknown object": (
         ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--ring-negatives", "99=4"],
-        ("--ring-negatives", "[99]"),
+        ("ring_negatives", "object 99"),
     ),
     "train weight of an unknown object": (
         ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--object-weights", "99=2"],

@@ -270,6 +270,17 @@ def test_ring_negatives_turn_points_about_the_axis_of_a_keyed_bushing(sample_dat
     assert angle.min() >= math.radians(30.0) - 1e-3 and angle.max() <= math.pi + 1e-6
 
 
+def test_ring_negatives_of_unknown_objects_or_negative_counts_are_data_errors(tiny_dataset):
+    from core.errors import DataError
+    from core.training import ring_specs
+
+    ids = list(tiny_dataset.obj_ids)
+    for bad, words in ((((99, 4),), "object 99"), (((ids[0], -1),), "must be >= 0")):
+        with pytest.raises(DataError, match=words):
+            ring_specs(tiny_dataset, ids, TrainConfig(ring_negatives=bad))
+    assert ring_specs(tiny_dataset, ids, TrainConfig()) == [None] * len(ids)
+
+
 def test_training_with_ring_negatives_runs_and_lowers_the_loss(tiny_dataset, tmp_path):
     obj = int(tiny_dataset.obj_ids[0])
     cfg = _cfg(steps=20, pool_size=4, render_per_step=0, val_every=20, save_every=20,
