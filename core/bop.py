@@ -248,6 +248,10 @@ class GtInstance:
 # --------------------------------------------------------------------------- scene
 
 
+RECENT_IMAGES = 16
+"""Images (RGB and depth) a :class:`Scene` keeps after reading them (a 4-view set: 8)."""
+
+
 @dataclass
 class Scene:
     """One scene folder of a split, e.g. ``test/000001``. Images load lazily."""
@@ -333,18 +337,40 @@ class Scene:
         self._cache[key] = out
         return out
 
-    def rgb(self, im_id: int) -> np.ndarray:
-        """(H, W, 3) uint8 RGB image (grey images are expanded to 3 channels)."""
-        img = read_image(_find_image(self.path / "rgb", f"{im_id:06d}"), cv2.IMREAD_COLOR)
+    def _recent(self, key: tuple, read) -> np.ndarray:
+        """``read()``, kept (read-only) for the :data:`RECENT_IMAGES` last keys: an eval set
+        crops the same few images again for every refinement start."""
+        recent = self._cache.setdefault("recent", {})
+        if key in recent:
+            recent[key] = recent.pop(key)  # most recent last
+            return recent[key]
+        img = read()
+        img.flags.writeable = False
+        recent[key] = img
+        while len(recent) > RECENT_IMAGES:
+            del recent[next(iter(recent))]
         return img
 
+    def rgb(self, im_id: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image (grey images are expanded to 3 channels); read-only."""
+        path = self.path / "rgb"
+        return self._recent(
+            ("rgb", im_id), lambda: read_image(_find_image(path, f"{im_id:06d}"), cv2.IMREAD_COLOR)
+        )
+
     def depth(self, im_id: int) -> np.ndarray:
-        """(H, W) float32 depth in mm (0 = no measurement)."""
-        path = _find_image(self.path / "depth", f"{im_id:06d}")
-        d = read_image(path)
-        if d.ndim != 2:
-            raise DataError(f"{path}: depth must be a single-channel image, got shape {d.shape}")
-        return d.astype(np.float32) * np.float32(self.camera(im_id).depth_scale)
+        """(H, W) float32 depth in mm (0 = no measurement); read-only."""
+
+        def read() -> np.ndarray:
+            path = _find_image(self.path / "depth", f"{im_id:06d}")
+            d = read_image(path)
+            if d.ndim != 2:
+                raise DataError(
+                    f"{path}: depth must be a single-channel image, got shape {d.shape}"
+                )
+            return d.astype(np.float32) * np.float32(self.camera(im_id).depth_scale)
+
+        return self._recent(("depth", im_id), read)
 
     def _mask(self, folder: str, im_id: int, gt_id: int) -> np.ndarray:
         path = _find_image(self.path / folder, f"{im_id:06d}_{gt_id:06d}")

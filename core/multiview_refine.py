@@ -33,7 +33,11 @@ __all__ = ["crops_at_pose", "refine_over_views"]
 
 
 def crops_at_pose(
-    dataset: BopDataset, crops: CropSet, world_T_obj: np.ndarray, pad: float = 1.2
+    dataset: BopDataset,
+    crops: CropSet,
+    world_T_obj: np.ndarray,
+    pad: float = 1.2,
+    with_gt: bool = True,
 ) -> CropSet:
     """The views of ``crops`` cropped again around the object at ``world_T_obj``.
 
@@ -41,10 +45,12 @@ def crops_at_pose(
         crops: linked crops (their images, cameras and GT index are reused).
         world_T_obj: (4, 4) pose, mm.
         pad: crop side / longer side of the projected hull's bounding box (as the GT crops).
+        with_gt: also the GT masks and object coordinates in the new crops (what the oracle
+            model reads; a ray cast per view).
 
     Returns:
-        A :class:`CropSet` with the views where the object is in front of the camera (GT masks
-        and coordinates included, which the oracle model needs), ``world_T_obj`` the GT.
+        A :class:`CropSet` with the views where the object is in front of the camera,
+        ``world_T_obj`` the GT.
     """
     scene = dataset.scene(crops.scene_id)
     mesh = dataset.mesh(crops.obj_id)
@@ -55,7 +61,7 @@ def crops_at_pose(
         if np.any(depth <= 1e-6):
             continue
         box = crop_box(uv, pad)
-        views.append(make_crop_view(scene, v.im_id, v.gt_id, res=v.res, box=box))
+        views.append(make_crop_view(scene, v.im_id, v.gt_id, res=v.res, box=box, with_gt=with_gt))
     return dataclasses.replace(crops, views=views)
 
 
@@ -82,7 +88,7 @@ def refine_over_views(
         pose itself if no view could be cropped).
     """
     cfg = config or EstimatorConfig()
-    at_pose = crops_at_pose(dataset, crops, world_T_obj)
+    at_pose = crops_at_pose(dataset, crops, world_T_obj, with_gt=model.reads_gt)
     if not at_pose.views:
         return np.array(world_T_obj, dtype=np.float64), at_pose
     dev = torch.device(device)

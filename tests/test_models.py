@@ -18,7 +18,7 @@ from core.errors import DataError
 from core.models.base import CorrespondenceModel
 from core.models.checkpoint import load_model_file, save_model_file
 from core.models.compact import CompactConfig, CompactQueryNet, build_compact
-from core.models.surfemb import SurfEmbModel
+from core.models.surfemb import SIREN_BLOCK, Siren, SurfEmbModel
 
 TSV_PATH = Path("/work/shared/notes/surfemb-state-dict.tsv")
 # zlib + base64 of /work/shared/notes/surfemb-state-dict.tsv (the parameter names, shapes
@@ -331,3 +331,17 @@ def test_compact_stage_counts(sample_dataset):
         CompactQueryNet(CompactConfig(n_objs=7, res=80, widths=(8,) * 5, dec_widths=(8,) * 4))
     with pytest.raises(DataError, match="one fewer"):
         CompactQueryNet(CompactConfig(n_objs=7, dec_widths=(96, 64)))
+
+
+@pytest.mark.parametrize("n", [0, 1, SIREN_BLOCK, 2 * SIREN_BLOCK + 5, 3 * SIREN_BLOCK + 700])
+def test_siren_inference_blocks_are_the_autograd_forward(n):
+    """Inference runs the key MLP in blocks, in place: bitwise the autograd forward's keys."""
+    torch.manual_seed(3)
+    mlp = Siren(3, 128, 2, 12)
+    x = torch.randn(n, 3)
+    with_grad = mlp(x)
+    assert with_grad.requires_grad
+    with torch.no_grad():
+        blocks = mlp(x)
+    assert blocks.shape == (n, 12)
+    assert torch.equal(blocks, with_grad.detach())

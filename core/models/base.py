@@ -34,6 +34,9 @@ class CorrespondenceModel(Protocol):
 
     name: str
     emb_dim: int
+    reads_gt: bool
+    """The model reads the crops' GT masks and object coordinates (the oracle); learned
+    models see the RGB only, so crops made for them need no GT."""
 
     def infer(self, views: list[CropView], obj_id: int) -> ModelOutput:
         """Mask logits and queries for crops of object ``obj_id`` (all crops the same size)."""

@@ -172,6 +172,7 @@ class CompactModel(nn.Module):
     """
 
     name = "compact"
+    reads_gt = False
 
     def __init__(self, cfg: CompactConfig, objects: ObjectMap):
         super().__init__()

@@ -139,6 +139,7 @@ class OracleModel:
     """
 
     name = "oracle"
+    reads_gt = True
 
     def __init__(self, dataset: BopDataset, config: OracleConfig | None = None):
         self.config = config or OracleConfig()

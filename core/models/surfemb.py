@@ -89,7 +89,30 @@ class Siren(nn.Module):
         self.net = nn.Sequential(*mods)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
+        """Keys (N, n_out) of points (N, n_in). Without autograd (inference), in blocks of
+        :data:`SIREN_BLOCK` points with each layer's scaling and sine in place: the (block,
+        hidden) activations stay in cache (~3x faster on the CPU than whole (65,536, 128)
+        tensors written to memory by every operation; the same numbers, tested: a last block
+        of under 64 points joins the one before, since the CPU's matrix product rounds
+        differently for a handful of rows)."""
+        if torch.is_grad_enabled():
+            return self.net(x)
+        *layers, last = self.net
+        starts = list(range(0, len(x), SIREN_BLOCK)) or [0]
+        if len(starts) > 1 and len(x) - starts[-1] < 64:
+            starts.pop()
+        out = []
+        for a, b in zip(starts, starts[1:] + [len(x)], strict=True):
+            h = x[a:b]
+            for layer in layers:
+                h = layer.linear(h).mul_(layer.omega).sin_()
+            out.append(last(h))
+        return torch.cat(out) if len(out) != 1 else out[0]
+
+
+SIREN_BLOCK = 2048
+"""Points per block of :meth:`Siren.forward` at inference (1 MB of float32 activations at
+128 hidden features)."""
 
 
 def bounding_sphere(mesh) -> tuple[np.ndarray, float]:
@@ -357,6 +380,7 @@ class SurfEmbModel(nn.Module):
     """
 
     name = "surfemb"
+    reads_gt = False
 
     def __init__(
         self,
