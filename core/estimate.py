@@ -28,7 +28,7 @@ from core.config import EstimatorConfig
 from core.crops import CropSet
 from core.geometry import transform_points
 from core.models.base import CorrespondenceModel
-from core.problem import Problem, prepare_problem
+from core.problem import Normalisers, Problem, prepare_problem
 from core.sampling import DrawBatch, Uniforms, draw_batch, line_segments, sample_u1
 from core.single_view import estimate_single_view
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
@@ -160,6 +160,7 @@ def estimate_pose(
     device: torch.device | str = "cpu",
     progress: Progress | None = None,
     keys_cache: KeysCache | None = None,
+    normalisers: Normalisers | None = None,
 ) -> Run:
     """Estimate ``world_T_obj`` of one instance from its linked crops.
 
@@ -173,6 +174,9 @@ def estimate_pose(
         progress: called with the name of each stage as it starts.
         keys_cache: reuse the surface samples' keys across calls with this model (see
             :func:`core.surface.surface_keys`).
+        normalisers: share the full-key score normalisers with other estimates of the same
+            crops (:class:`core.problem.Normalisers`; eval's multi-view and single-view
+            estimates of a set): each pixel's value computed once.
     """
     cfg = config or EstimatorConfig()
     trace = trace or NullTrace()
@@ -201,6 +205,7 @@ def estimate_pose(
             dev,
             mesh=mesh,
             keys_at=lambda pts: model.keys(obj_id, pts),
+            normalisers=normalisers,
         )
     syms = symmetry_transforms(info)
     gt = (

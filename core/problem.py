@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ class Problem:
         mesh: the object's mesh (mm), for refinement's per-pixel surface points.
         keys_at: the model's key function, points (n, 3) object frame mm -> keys (n, E)
             float32 on the device (refinement's keys at those points).
+        normalisers: the full-key normalisers of low-resolution query images (stage 5's
+            score, the single-view sampling), shared with other estimates of the same crops
+            when the caller passes one store (:class:`Normalisers`).
     """
 
     obj_id: int
@@ -61,10 +64,59 @@ class Problem:
     diameter: float
     mesh: trimesh.Trimesh | None = None
     keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None
+    normalisers: Normalisers = field(default_factory=lambda: Normalisers())
 
     @property
     def device(self) -> torch.device:
         return self.keys.device
+
+
+class Normalisers:
+    """Full-key normalisers ``lse_u = logsumexp_j(q_u · k_j)`` of query images, per pixel,
+    computed where first needed and kept for whichever estimate reads the same image next.
+
+    An eval set estimates each crop several times (in the multi-view estimate and alone,
+    single-view): stage 5's score and the single-view sampling read this normaliser over all
+    N (70,000) keys at the same low-resolution pixels, which costs as much as the rest of the
+    score. An image is found by its content (the same queries bit for bit and the same keys
+    values), so a store can be shared freely: a changed model, crop or surface sampling finds
+    nothing and computes afresh. Values are those of :func:`logsumexp_subset` over all keys,
+    whichever estimate computed them (up to float32 rounding: a pixel computed in another
+    block of pixels).
+
+    Args:
+        max_images: images kept (the least recently used is dropped first).
+    """
+
+    def __init__(self, max_images: int = 16):
+        self.max_images = max_images
+        self._images: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def image(self, q: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+        """The normaliser image of queries ``q`` (S, E) against ``keys`` (N, E), found by
+        their values or new: an (S,) float32 tensor owned by the store, NaN where not
+        computed yet (fill it with :meth:`fill`)."""
+        for i, (q_, keys_, lse) in enumerate(self._images):
+            same_keys = keys_ is keys or (keys_.shape == keys.shape and torch.equal(keys_, keys))
+            if q_.shape == q.shape and torch.equal(q_, q) and same_keys:
+                self._images.append(self._images.pop(i))  # most recently used last
+                return lse
+        lse = torch.full(q.shape[:1], math.nan, device=q.device)
+        self._images.append((q.clone(), keys, lse))
+        del self._images[: -self.max_images]
+        return lse
+
+    def __len__(self) -> int:
+        """Images kept."""
+        return len(self._images)
+
+    @staticmethod
+    def fill(lse: torch.Tensor, q: torch.Tensor, keys: torch.Tensor, pixels: torch.Tensor) -> None:
+        """Compute ``lse`` (S,) at ``pixels`` (flat indices) where it is still NaN, from the
+        queries ``q`` (S, E) and all ``keys``."""
+        todo = pixels[torch.isnan(lse[pixels])]
+        if len(todo):
+            lse[todo] = logsumexp_subset(q[todo], keys, 0, None)
 
 
 def logsumexp_subset(
@@ -141,10 +193,12 @@ def prepare_problem(
     mesh: trimesh.Trimesh | None = None,
     keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None,
     u2_tables: bool = True,
+    normalisers: Normalisers | None = None,
 ) -> Problem:
     """Move model outputs and cameras to ``device`` and cache per-pixel terms.
 
-    ``mesh`` and ``keys_at`` (see :class:`Problem`) are needed by refinement only.
+    ``mesh`` and ``keys_at`` (see :class:`Problem`) are needed by refinement only;
+    ``normalisers``: a store shared with other estimates (default: the problem's own).
     ``u2_tables=False`` skips stage 3's u2 normaliser (no pixel may be drawn as u2): for a
     problem that is only refined.
     """
@@ -188,4 +242,5 @@ def prepare_problem(
         diameter=diameter,
         mesh=mesh,
         keys_at=keys_at,
+        normalisers=Normalisers() if normalisers is None else normalisers,
     )

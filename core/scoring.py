@@ -49,7 +49,7 @@ import torch
 import torch.nn.functional as Fnn
 
 from core.geometry import scale_intrinsics
-from core.problem import Problem, logsumexp_subset
+from core.problem import Normalisers, Problem, logsumexp_subset
 from core.score_kernel import corr_sums, splat_indices
 from core.splat import splat_visible
 
@@ -61,9 +61,11 @@ class ScoreMaps:
     Attributes:
         K: (V, 3, 3) float32 intrinsics at low resolution; ``s``: low-res side.
         log_m, log_not_m: (V, s*s) pooled log sigmoid(±mask logit) (d x d, then 3x3).
-        q: (V, s*s, E) average-pooled queries.
-        lse: (V, s*s) float32 ``logsumexp_j(q_u · k_j)``; NaN where not computed yet (filled
-            on demand by :func:`fill_lse`, for the pixels that scoring reads).
+        q: (V, s*s, E) average-pooled queries (:func:`pooled_queries`).
+        lse: V (s*s,) float32 images ``logsumexp_j(q_u · k_j)``; NaN where not computed yet
+            (filled on demand by :func:`fill_lse`, for the pixels that scoring reads). Over
+            all keys they are the problem's :class:`~core.problem.Normalisers` images, shared
+            with other estimates of the same crops.
         nbr: (s*s, 9) int64 the 3x3 neighbourhood of each pixel (row-major, itself at 4),
             ``s*s`` (a padding row) where a neighbour is off the image.
         key_idx: indices of the keys the normaliser is estimated from, or None (all keys).
@@ -75,7 +77,7 @@ class ScoreMaps:
     log_m: torch.Tensor
     log_not_m: torch.Tensor
     q: torch.Tensor
-    lse: torch.Tensor
+    lse: list[torch.Tensor]
     nbr: torch.Tensor
     key_idx: torch.Tensor | None = None
     cull_backfaces: bool = False
@@ -110,40 +112,54 @@ def score_maps(
             many random keys (drawn here, once, from ``generator``).
         cull_backfaces: see :class:`ScoreMaps`.
     """
-    V, r, E, d = problem.V, problem.r, problem.E, downsample
+    V, d = problem.V, downsample
     logits = problem.mask_logits[:, None]  # (V, 1, r, r)
     pooled = [
         Fnn.max_pool2d(Fnn.max_pool2d(Fnn.logsigmoid(lg), d), 3, stride=1, padding=1)[:, 0]
         for lg in (logits, -logits)
     ]
     s = pooled[0].shape[-1]
-    q = problem.queries.reshape(V, r, r, E).permute(0, 3, 1, 2)
-    q_low = Fnn.avg_pool2d(q, d).permute(0, 2, 3, 1).reshape(V, s * s, E).contiguous()
+    q_low = pooled_queries(problem, d)
     key_idx = None
     if lse_keys and lse_keys < problem.N:
         key_idx = torch.randperm(problem.N, generator=generator)[:lse_keys].to(problem.device)
+        lse = [torch.full((s * s,), math.nan, device=problem.device) for _ in range(V)]
+    else:
+        lse = [problem.normalisers.image(q_low[v], problem.keys) for v in range(V)]
     return ScoreMaps(
         K=scale_intrinsics(problem.K, 1.0 / d).float(),
         s=s,
         log_m=pooled[0].reshape(V, -1),
         log_not_m=pooled[1].reshape(V, -1),
         q=q_low,
-        lse=torch.full((V, s * s), math.nan, device=problem.device),
+        lse=lse,
         nbr=neighbours3x3(s, problem.device),
         key_idx=key_idx,
         cull_backfaces=cull_backfaces,
     )
 
 
+def pooled_queries(problem: Problem, downsample: int) -> torch.Tensor:
+    """(V, s*s, E) float32 queries average-pooled over ``downsample`` x ``downsample`` pixels
+    (floor), as the reference's score and single-view sampling see them (one computation for
+    both: the :class:`~core.problem.Normalisers` find an image by its exact values)."""
+    V, r, E = problem.V, problem.r, problem.E
+    q = problem.queries.reshape(V, r, r, E).permute(0, 3, 1, 2)
+    q_low = Fnn.avg_pool2d(q, downsample)
+    s = q_low.shape[-1]
+    return q_low.permute(0, 2, 3, 1).reshape(V, s * s, E).contiguous()
+
+
 def fill_lse(problem: Problem, maps: ScoreMaps, view: int, pixels: torch.Tensor) -> None:
     """Compute ``maps.lse[view]`` at ``pixels`` (flat indices) where it is still NaN."""
-    todo = pixels[torch.isnan(maps.lse[view, pixels])]
-    if len(todo) == 0:
+    lse = maps.lse[view]
+    if maps.key_idx is None:
+        Normalisers.fill(lse, maps.q[view], problem.keys, pixels)
         return
-    keys, offset = problem.keys, 0.0
-    if maps.key_idx is not None:  # the subset drawn once in score_maps
-        keys, offset = keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
-    maps.lse[view, todo] = logsumexp_subset(maps.q[view, todo], keys, 0, None) + offset
+    todo = pixels[torch.isnan(lse[pixels])]
+    if len(todo):  # estimated from the subset drawn once in score_maps
+        keys, offset = problem.keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
+        lse[todo] = logsumexp_subset(maps.q[view, todo], keys, 0, None) + offset
 
 
 def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:
@@ -199,7 +215,7 @@ def corr_log_p(
     """
     E = maps.q.shape[-1]
     q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
-    lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])  # off-image: -inf
+    lse_pad = torch.cat([maps.lse[view], maps.lse[view].new_full((1,), math.inf)])  # off: -inf
     q9 = q_pad[maps.nbr].reshape(-1, 9 * E)  # (s*s, 9 E): each pixel's neighbourhood, one row
     lse9 = lse_pad[maps.nbr]  # (s*s, 9)
     out = torch.empty(len(pix), device=pix.device, dtype=maps.q.dtype)
@@ -250,7 +266,7 @@ def corr_scores(
         keys = problem.keys.contiguous().numpy()
         return torch.from_numpy(corr_sums(idx.contiguous().numpy(), q, lse, keys, maps.nbr.numpy()))
     q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
-    lse_pad = torch.cat([maps.lse[view], maps.lse.new_full((1,), math.inf)])
+    lse_pad = torch.cat([maps.lse[view], maps.lse[view].new_full((1,), math.inf)])
     qt = torch.cat([q_pad, -lse_pad[:, None]], 1)  # (s*s + 1, E + 1) augmented queries
     # augmented keys, with row N = a dummy for empty pixels (finite products, masked out)
     kt = torch.cat([problem.keys, problem.keys.new_ones(N, 1)], 1)

@@ -55,8 +55,9 @@ from core.crops import CropSet
 from core.geometry import scale_intrinsics
 from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
-from core.problem import KEY_TILE, Problem
+from core.problem import KEY_TILE, Normalisers, Problem
 from core.sampling import sample_inverse_cdf
+from core.scoring import pooled_queries
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
 from core.trace import MaskSamples, Result, Trace
 
@@ -138,17 +139,15 @@ class LowRes:
 
 
 def low_res(problem: Problem, downsample: int, view: int = 0) -> LowRes:
-    """Average-pool the mask logits and queries of ``view`` by ``downsample`` (floor)."""
-    r, E, d = problem.r, problem.E, downsample
+    """Average-pool the mask logits and queries of ``view`` by ``downsample`` (floor); the
+    queries as stage 5's score pools them (:func:`core.scoring.pooled_queries`)."""
+    d = downsample
     logits = Fnn.avg_pool2d(problem.mask_logits[view][None, None], d)[0, 0]  # (s, s)
-    s = logits.shape[-1]
-    q = problem.queries[view].reshape(r, r, E).permute(2, 0, 1)[None]
-    q_low = Fnn.avg_pool2d(q, d)[0].permute(1, 2, 0).reshape(s * s, E).contiguous()
     return LowRes(
         K=scale_intrinsics(problem.K[view], 1.0 / d),
-        s=s,
+        s=logits.shape[-1],
         log_mask=Fnn.logsigmoid(logits).reshape(-1),
-        queries=q_low,
+        queries=pooled_queries(problem, d)[view],
     )
 
 
@@ -175,6 +174,7 @@ def sample_rows_two_level(
     scale: float = 1.0,
     block: int = 128,
     chunk: int = 8192,
+    shift: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Draw one column per draw from ``p(c | row) ∝ exp(scale * q[row] · keys[c])``.
 
@@ -187,6 +187,11 @@ def sample_rows_two_level(
         keys: (N, E) float32.
         row: (D,) int64 row of each draw; u: (D,) float64 uniforms in [0, 1).
         scale: factor on the logits (alpha).
+        shift: (U,) float32 per row, subtracted from the scaled logits before ``exp``: at
+            least their max and within ~60 of it, e.g. ``scale`` times the row's
+            logsumexp (:class:`~core.problem.Normalisers`); None: the exact row max, an
+            extra pass over all keys. (The distribution is the same; the exponentials differ
+            by a constant factor per row, so the block sums round differently.)
 
     Returns:
         (D,) int64 key indices.
@@ -205,8 +210,8 @@ def sample_rows_two_level(
     tile = max(block, KEY_TILE // block * block)
     rows = max(1, (1 << 18) // min(N, tile))  # ~1 MB of logits a tile: in cache
     for sl in torch.arange(U, device=dev).split(rows):
-        qs, mx = q[sl], None
-        for kt in keys.split(tile):
+        qs, mx = q[sl], None if shift is None else shift[sl, None].to(torch.float32)
+        for kt in keys.split(tile) if shift is None else ():
             lg = qs @ kt.T  # (b, tile)
             if scale != 1.0:
                 lg.mul_(scale)
@@ -263,12 +268,20 @@ def sample_rows_two_level(
 
 
 def sample_correspondences(
-    low: LowRes, keys: torch.Tensor, n: int, alpha: float, generator: torch.Generator, chunk: int
+    low: LowRes,
+    keys: torch.Tensor,
+    n: int,
+    alpha: float,
+    generator: torch.Generator,
+    chunk: int,
+    lse: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``n`` sets of 4 (pixel, sample) pairs from the joint distribution (module doc, 1.).
 
     Uniforms come from ``generator`` (CPU, float64): first 4n for the pixels, then 4n for
-    the samples.
+    the samples. ``lse`` (s*s,): the normaliser image of ``low.queries`` over ``keys``
+    (:class:`~core.problem.Normalisers`), filled here at the drawn pixels (where stage 5's
+    score reads it again); ``alpha`` times it shifts the logits before ``exp``.
 
     Returns:
         pix (n, 4) int64 flat low-res pixel indices ``y * s + x`` and c_idx (n, 4) int64.
@@ -279,7 +292,11 @@ def sample_correspondences(
     w = pixel_log_weights(low, keys, alpha)
     pix = sample_inverse_cdf(w[None], u_pix)[0][0]  # (4n,)
     distinct, row = torch.unique(pix, return_inverse=True)
-    c_idx = sample_rows_two_level(low.queries[distinct], keys, row, u_c, alpha, chunk=chunk)
+    Normalisers.fill(lse, low.queries, keys, distinct)
+    shift = alpha * lse[distinct]
+    c_idx = sample_rows_two_level(
+        low.queries[distinct], keys, row, u_c, alpha, chunk=chunk, shift=shift
+    )
     return pix.reshape(n, 4), c_idx.reshape(n, 4)
 
 
@@ -393,7 +410,10 @@ def single_view_hypotheses(
     """
     low = low_res(problem, cfg.downsample, view)
     n, s = cfg.n_draws, low.s
-    pix_flat, c_idx = sample_correspondences(low, problem.keys, n, cfg.alpha, generator, cfg.chunk)
+    lse = problem.normalisers.image(low.queries, problem.keys)
+    pix_flat, c_idx = sample_correspondences(
+        low, problem.keys, n, cfg.alpha, generator, cfg.chunk, lse
+    )
     u_root = torch.rand(n, generator=generator, dtype=torch.float64).to(problem.device)
     pix = torch.stack([pix_flat % s, pix_flat // s], dim=-1)  # (n, 4, 2) x, y
     uv = pix.double()

@@ -39,6 +39,7 @@ from core.estimate import estimate_pose
 from core.groups import LinkedInstance, dataset_groups, linked_instances
 from core.metrics import mspd, mssd, vsd
 from core.multiview_refine import refine_over_views
+from core.problem import Normalisers
 from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
 from core.results_csv import ResultRow, write_results
 from core.stages import timed
@@ -217,11 +218,18 @@ class SetEvaluator:
             "im_ids": list(inst.im_ids),
         }
         self._gt_depth, self._sensor_depth = {}, {}
+        self._normalisers = Normalisers()  # the set's crops, estimated together and alone
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
             run = estimate_pose(
-                crops, self.model, self.ds, config=self.cfg, trace=trace, keys_cache=self._keys
+                crops,
+                self.model,
+                self.ds,
+                config=self.cfg,
+                trace=trace,
+                keys_cache=self._keys,
+                normalisers=self._normalisers,
             )
             t_multi = time.perf_counter() - t0
             what = "multi_view" if len(crops) > 1 else "single_view"
@@ -252,7 +260,14 @@ class SetEvaluator:
                 r1, t_sv = run1, out["time_multi_s"]
             else:
                 t0 = time.perf_counter()
-                r1 = estimate_pose(one, self.model, self.ds, config=self.cfg, keys_cache=self._keys)
+                r1 = estimate_pose(
+                    one,
+                    self.model,
+                    self.ds,
+                    config=self.cfg,
+                    keys_cache=self._keys,
+                    normalisers=self._normalisers,
+                )
                 t_sv = time.perf_counter() - t0
                 prof.add_estimate("single_view estimate", r1.result.timings, t_sv)
             score = r1.result.score

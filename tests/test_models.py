@@ -18,7 +18,7 @@ from core.errors import DataError
 from core.models.base import CorrespondenceModel
 from core.models.checkpoint import load_model_file, save_model_file
 from core.models.compact import CompactConfig, CompactQueryNet, build_compact
-from core.models.surfemb import SIREN_BLOCK, Siren, SurfEmbModel
+from core.models.surfemb import SIREN_BLOCK, ObjectMap, Siren, SurfEmbModel
 
 TSV_PATH = Path("/work/shared/notes/surfemb-state-dict.tsv")
 # zlib + base64 of /work/shared/notes/surfemb-state-dict.tsv (the parameter names, shapes
@@ -145,7 +145,6 @@ def test_lightning_checkpoint_round_trip(surfemb, sample_dataset, tmp_path):
     assert set(loaded.state_dict()) == set(surfemb.state_dict())
     for k, v in surfemb.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v), k
-    from core.models.surfemb import ObjectMap
 
     surfemb.set_objects(ObjectMap.from_dataset(sample_dataset, [3, 5]))
     views = [_view(_rgb(32, 1), 5)]
@@ -249,7 +248,6 @@ def test_a_file_that_is_no_checkpoint_is_named_as_such(sample_dataset, tmp_path,
 
 
 def test_rotation_ensemble_is_equivariant(surfemb, sample_dataset):
-    from core.models.surfemb import ObjectMap
 
     surfemb.set_objects(ObjectMap.from_dataset(sample_dataset, [1, 2]))
     rgb = _rgb(32, 3)
@@ -345,3 +343,17 @@ def test_siren_inference_blocks_are_the_autograd_forward(n):
         blocks = mlp(x)
     assert blocks.shape == (n, 12)
     assert torch.equal(blocks, with_grad.detach())
+
+
+def test_a_crops_outputs_do_not_depend_on_the_other_crops(sample_dataset, surfemb):
+    """Inference runs one crop at a time: a crop's mask logits and queries are the same bit
+    for bit alone and in a batch (what lets its estimates share normalisers)."""
+    compact = build_compact(sample_dataset, CompactConfig(n_objs=7, res=64), seed=3)
+    surfemb.set_objects(ObjectMap.from_dataset(sample_dataset, [1, 2]))
+    for model, obj in ((compact, 4), (surfemb, 2)):
+        views = [_view(_rgb(64, k), obj) for k in range(3)]
+        together = model.infer(views, obj)
+        for k, v in enumerate(views):
+            alone = model.infer([v], obj)
+            assert torch.equal(together.queries[k], alone.queries[0])
+            assert torch.equal(together.mask_logits[k], alone.mask_logits[0])

@@ -21,7 +21,7 @@ from core.estimate import estimate_pose
 from core.groups import dataset_groups, linked_instances
 from core.models.oracle import OracleModel
 from core.p3p import p3p
-from core.problem import prepare_problem
+from core.problem import Normalisers, prepare_problem
 from core.single_view import (
     LowRes,
     SingleViewConfig,
@@ -207,7 +207,13 @@ def test_correspondences_follow_the_joint_distribution(alpha):
     table = (sigmoid[:, None] * torch.softmax(low.queries.double() @ keys.double().T, -1)) ** alpha
     probs = (table / table.sum()).reshape(-1).numpy()
     n = 50_000
-    pix, c = sample_correspondences(low, keys, n, alpha, torch.Generator().manual_seed(1), 4096)
+    lse = Normalisers().image(low.queries, keys)
+    gen = torch.Generator().manual_seed(1)
+    pix, c = sample_correspondences(low, keys, n, alpha, gen, 4096, lse)
+    drawn = torch.unique(pix)
+    assert not lse[drawn].isnan().any()  # filled where drawn, as the full-key logsumexp
+    exact = torch.logsumexp(low.queries[drawn].double() @ keys.double().T, -1)
+    torch.testing.assert_close(lse[drawn].double(), exact, rtol=1e-6, atol=1e-5)
     counts = np.bincount((pix * keys.shape[0] + c).reshape(-1).numpy(), minlength=probs.size)
     assert _chi2_pvalue(counts, probs) > 1e-4
     # the test has power: the pixel marginal without alpha's correction term is rejected
@@ -227,10 +233,16 @@ def test_two_level_sampler_with_blocks_and_a_tail():
     row = torch.arange(3).repeat_interleave(20_000)
     u = torch.rand(len(row), generator=g, dtype=F64)
     idx = sample_rows_two_level(q, keys, row, u, scale=0.7, block=4, chunk=7000)
+    # shifted by scale x logsumexp instead of the max pass: the same distribution, and the
+    # same draws wherever the rounding of the block sums decides nothing
+    shift = 0.7 * torch.logsumexp(q @ keys.T, -1) + torch.tensor([0.0, 3.0, 40.0])
+    shifted = sample_rows_two_level(q, keys, row, u, scale=0.7, block=4, chunk=7000, shift=shift)
+    assert (shifted == idx).float().mean() > 0.999
     for r in range(3):
         p = torch.softmax(0.7 * (q[r].double() @ keys.double().T), -1).numpy()
-        counts = np.bincount(idx[row == r].numpy(), minlength=11)
-        assert _chi2_pvalue(counts, p) > 1e-4, r
+        for draws in (idx, shifted):
+            counts = np.bincount(draws[row == r].numpy(), minlength=11)
+            assert _chi2_pvalue(counts, p) > 1e-4, r
 
 
 def test_root_choice_is_uniform_over_valid_roots():
@@ -311,3 +323,37 @@ def test_single_crops_recover_the_pose_with_the_oracle(sample_dataset, oracle):
         assert run.result.method == "single_view"
         d = sample_dataset.object(inst.obj_id).diameter
         assert run.result.errors["mssd_mm"] < 0.1 * d, (inst.scene_id, inst.obj_id)
+
+
+def test_single_view_estimates_share_the_multi_view_normalisers(sample_dataset, oracle):
+    """With one store, the single-view estimate of a crop reads the full-key normaliser that
+    the set's multi-view estimate computed (the same image object, filled further), each
+    pixel the exact logsumexp over all keys, and the estimate is the one without sharing."""
+    from core.scoring import pooled_queries
+
+    crops = gt_crop_set(sample_dataset, scene_id=1)
+    cfg = EstimatorConfig(
+        n_surface=20_000, n_mask_samples=1000, n_hypotheses=100, sv_n_hypotheses=3000
+    )
+    keys_cache, store = {}, Normalisers()
+    kw = dict(config=cfg, keys_cache=keys_cache)
+    multi = estimate_pose(crops, oracle, sample_dataset, normalisers=store, **kw)
+    assert len(store) == len(crops.views) > 1
+    d = cfg.score_downsample
+    q0 = pooled_queries(multi.problem, d)[0]
+    lse0 = store.image(q0, multi.problem.keys)
+    before = int((~lse0.isnan()).sum())
+    assert before > 0
+    single = estimate_pose(_one_view(crops), oracle, sample_dataset, normalisers=store, **kw)
+    assert len(store) == len(crops.views)  # view 0's image found, no new one
+    assert store.image(pooled_queries(single.problem, d)[0], single.problem.keys) is lse0
+    filled = (~lse0.isnan()).nonzero()[:, 0]
+    assert len(filled) > before
+    exact = torch.logsumexp(q0[filled].double() @ multi.problem.keys.double().T, -1)
+    torch.testing.assert_close(lse0[filled].double(), exact, rtol=1e-6, atol=1e-5)
+    alone = estimate_pose(_one_view(crops), oracle, sample_dataset, **kw)
+    np.testing.assert_allclose(single.result.world_T_obj, alone.result.world_T_obj, atol=1e-6)
+    assert single.result.score == pytest.approx(alone.result.score, abs=1e-5)
+    other = Normalisers()
+    other.image(q0 + 1.0, multi.problem.keys)
+    assert other.image(q0, multi.problem.keys) is not other.image(q0 + 1.0, multi.problem.keys)

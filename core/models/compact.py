@@ -211,17 +211,23 @@ class CompactModel(nn.Module):
 
     @torch.no_grad()
     def infer(self, views: list[CropView], obj_id: int) -> ModelOutput:
-        """Mask logits (V, r, r) and queries (V, r, r, E) for crops of ``obj_id``."""
+        """Mask logits (V, r, r) and queries (V, r, r, E) for crops of ``obj_id``.
+
+        One crop per forward pass: a crop's outputs are the same bit for bit whichever
+        crops it comes with (a batch of 4 rounds differently, ~4e-6), so the estimates of
+        one crop alone and in a multi-view set share their normalisers
+        (:class:`core.problem.Normalisers`); no slower on the CPU."""
         i = self.objects.index(obj_id)
         rgb = crops_to_tensor(views).to(self.device)
         r = rgb.shape[-1]
         x = imagenet_normalise(resize_images(rgb, self.cfg.res))
-        obj = torch.full((len(views),), i, dtype=torch.int64, device=self.device)
-        if self.cfg.rot_ensemble:
-            out = rotation_ensemble(lambda t: self.cnn(t, obj)[:, : 1 + self.emb_dim], x)
-        else:
-            out = self.cnn(x, obj)[:, : 1 + self.emb_dim]
-        out = resize_maps(out, r).float()
+        obj = torch.full((1,), i, dtype=torch.int64, device=self.device)
+
+        def maps(t: torch.Tensor) -> torch.Tensor:
+            return self.cnn(t, obj.expand(len(t)))[:, : 1 + self.emb_dim]
+
+        one = [rotation_ensemble(maps, c) if self.cfg.rot_ensemble else maps(c) for c in x.split(1)]
+        out = resize_maps(torch.cat(one), r).float()
         queries = out[:, 1:].permute(0, 2, 3, 1) * self.cfg.query_scale
         return ModelOutput(mask_logits=out[:, 0].contiguous(), queries=queries.contiguous())
 

@@ -376,7 +376,9 @@ class SurfEmbModel(nn.Module):
         objects: object ids of the network indices with their bounding spheres
             (``None``: set later with :meth:`set_objects`; needed by ``infer`` / ``keys``).
         rot_ensemble: average outputs over the 4 90-degree rotations (SurfEmb's inference).
-        batch: crops per CNN forward pass at inference.
+        batch: crops per CNN forward pass at inference (1: a crop's outputs are the same bit
+            for bit whichever crops it comes with; larger batches round differently, ~4e-6,
+            and may be faster on a GPU).
     """
 
     name = "surfemb"
@@ -391,7 +393,7 @@ class SurfEmbModel(nn.Module):
         separate_decoders: bool = True,
         objects: ObjectMap | None = None,
         rot_ensemble: bool = True,
-        batch: int = 8,
+        batch: int = 1,
     ):
         super().__init__()
         self.hparams = {
