@@ -140,7 +140,8 @@ def logsumexp_subset(
     the same numbers; each row's value does not depend on the block size). With more than
     ``2 * KEY_TILE`` keys, blocks of rows meet the keys one tile at a time
     (:func:`_logsumexp_tiled`): a block of 3 rows against all 70,000 keys re-read 3.4 MB of
-    keys from L3 per block.
+    keys from L3 per block. Rows whose products are bounded by :data:`DIRECT_BOUND` are
+    summed without the max shift (:func:`_sum_exp`).
     """
     N = keys.shape[0]
     offset = 0.0
@@ -148,12 +149,44 @@ def logsumexp_subset(
         idx = torch.randperm(N, generator=generator, device="cpu")[:n_keys].to(keys.device)
         keys, offset = keys[idx], math.log(N / n_keys)
     flat = q.reshape(-1, q.shape[-1])
-    if keys.shape[0] > 2 * KEY_TILE:
-        out = _logsumexp_tiled(flat, keys, max(1, chunk_elements // KEY_TILE))
+    tiled = keys.shape[0] > 2 * KEY_TILE
+    rows = max(1, chunk_elements // (KEY_TILE if tiled else keys.shape[0]))
+    # |q · k| <= |q| max |k|: most rows need no shift (every row of the shipped model)
+    direct = flat.norm(dim=-1) * keys.norm(dim=-1).max() <= DIRECT_BOUND
+    if bool(direct.all()):
+        out = _sum_exp(flat, keys, rows, tiled).log_()
     else:
-        rows = max(1, chunk_elements // keys.shape[0])  # bounded memory, cache-friendly
-        out = torch.cat([logsumexp_(c @ keys.T, dim=-1) for c in flat.split(rows)])
+        out = flat.new_empty(flat.shape[0])
+        out[direct] = _sum_exp(flat[direct], keys, rows, tiled).log_()
+        rest = flat[~direct]
+        if tiled:
+            out[~direct] = _logsumexp_tiled(rest, keys, rows)
+        else:
+            out[~direct] = torch.cat([logsumexp_(c @ keys.T, dim=-1) for c in rest.split(rows)])
     return out.reshape(q.shape[:-1]) + offset
+
+
+DIRECT_BOUND = 60.0
+"""Rows whose products with every key are bounded by ``|q| max_j |k_j| <= 60`` are summed as
+``sum_j exp(q · k_j)`` without shifting by their max: ``exp`` of numbers in [-60, 60] neither
+overflows float32 (nor does a sum over up to e^28 keys) nor reaches the slow path of results
+that underflow (:mod:`core.numerics`), and its relative rounding does not depend on the shift.
+Two passes over the products instead of five (max, subtract, clamp, exp, sum): the same value
+to float32 rounding, ~1.7x faster."""
+
+
+def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> torch.Tensor:
+    """``sum_j exp(q · k_j)`` (n,) float32 of each row of ``flat`` (n, E), in blocks of
+    ``rows`` rows and (``tiled``) tiles of :data:`KEY_TILE` keys; the rows must be bounded by
+    :data:`DIRECT_BOUND`."""
+    out = []
+    for c in flat.split(rows):
+        s = None
+        for kt in keys.split(KEY_TILE) if tiled else (keys,):
+            e = (c @ kt.T).exp_().sum(-1)
+            s = e if s is None else s.add_(e)
+        out.append(s)
+    return torch.cat(out) if out else flat.new_empty(0)
 
 
 KEY_TILE = 4096

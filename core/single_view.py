@@ -55,7 +55,7 @@ from core.crops import CropSet
 from core.geometry import scale_intrinsics
 from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
-from core.problem import KEY_TILE, Normalisers, Problem
+from core.problem import DIRECT_BOUND, KEY_TILE, Normalisers, Problem
 from core.sampling import sample_inverse_cdf
 from core.scoring import pooled_queries
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
@@ -189,9 +189,11 @@ def sample_rows_two_level(
         scale: factor on the logits (alpha).
         shift: (U,) float32 per row, subtracted from the scaled logits before ``exp``: at
             least their max and within ~60 of it, e.g. ``scale`` times the row's
-            logsumexp (:class:`~core.problem.Normalisers`); None: the exact row max, an
-            extra pass over all keys. (The distribution is the same; the exponentials differ
-            by a constant factor per row, so the block sums round differently.)
+            logsumexp (:class:`~core.problem.Normalisers`), or none at all in a block of
+            rows whose logits are bounded by :data:`~core.problem.DIRECT_BOUND`; None: the
+            exact row max, an extra pass over all keys. (The distribution is the same; the
+            exponentials differ by a constant factor per row, so the block sums round
+            differently.)
 
     Returns:
         (D,) int64 key indices.
@@ -208,6 +210,7 @@ def sample_rows_two_level(
     # as one pass over all keys would: the same numbers; a pass over all 70,000 keys per
     # block of 3 rows re-read the keys from L3 every time)
     tile = max(block, KEY_TILE // block * block)
+    kmax = keys.norm(dim=-1).max() if N else 0.0
     rows = max(1, (1 << 18) // min(N, tile))  # ~1 MB of logits a tile: in cache
     for sl in torch.arange(U, device=dev).split(rows):
         qs, mx = q[sl], None if shift is None else shift[sl, None].to(torch.float32)
@@ -217,12 +220,18 @@ def sample_rows_two_level(
                 lg.mul_(scale)
             t = lg.amax(-1, keepdim=True)
             mx = t if mx is None else torch.maximum(mx, t)
+        # given a shift, a block of bounded logits needs none (DIRECT_BOUND): 2 passes fewer
+        unshifted = shift is not None and bool(
+            (abs(scale) * qs.norm(dim=-1) * kmax <= DIRECT_BOUND).all()
+        )
+        if unshifted:
+            mx = torch.zeros_like(mx)
         sums = []
         for kt in keys.split(tile):
             lg = qs @ kt.T
             if scale != 1.0:
                 lg.mul_(scale)
-            p = lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()
+            p = lg.exp_() if unshifted else lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()
             n_full = kt.shape[0] // block * block  # only the last tile has a partial block
             sums.append(p[:, :n_full].reshape(len(sl), -1, block).sum(-1))
             if n_full < kt.shape[0]:

@@ -169,14 +169,21 @@ def test_compiled_refinement_pass_equals_the_torch_path():
 def test_normaliser_over_key_tiles_equals_the_float64_logsumexp():
     """``logsumexp_subset`` over all keys, one pass (few keys) or a running max and sum over
     key tiles (many keys, any row block), equals float64 ``torch.logsumexp`` to float32
-    rounding, for flat and sharp distributions."""
-    from core.problem import KEY_TILE, logsumexp_subset
+    rounding, for flat and sharp distributions: rows bounded by ``DIRECT_BOUND`` summed
+    without a shift (0.3), the others shifted by their max (6: a few keys dominate each row,
+    the products reach ~130, whose exponentials overflow float32), and both in one call."""
+    from core.problem import DIRECT_BOUND, KEY_TILE, logsumexp_subset
 
     g = torch.Generator().manual_seed(0)
     for n_keys in (3 * KEY_TILE + 17, KEY_TILE):  # tiled (a partial last tile) and one pass
         keys = torch.randn(n_keys, 12, generator=g)
-        for scale in (0.3, 6.0):  # 6: a few keys dominate each row
+        kmax = keys.norm(dim=1).max()
+        half = (torch.rand(300, 1, generator=g) < 0.5).float()
+        mixed = 0.3 * half + 6.0 * (1 - half)
+        for scale, share in ((0.3, 1.0), (6.0, 0.0), (mixed, half.mean())):
             q = torch.randn(300, 12, generator=g) * scale
+            direct = q.norm(dim=1) * kmax <= DIRECT_BOUND
+            assert direct.float().mean() == share
             want = torch.logsumexp(q.double() @ keys.double().T, -1)
             for chunk in (1 << 12, 1 << 18):  # 1 row or 64 rows a block: the same values
                 got = logsumexp_subset(q, keys, 0, None, chunk_elements=chunk)

@@ -225,11 +225,13 @@ def test_correspondences_follow_the_joint_distribution(alpha):
         assert _chi2_pvalue(counts, wrong) < 1e-6
 
 
-def test_two_level_sampler_with_blocks_and_a_tail():
+@pytest.mark.parametrize("sharpness", [1.0, 40.0])
+def test_two_level_sampler_with_blocks_and_a_tail(sharpness):
     """Several blocks, a partial last block, repeated rows: each row's draws follow
-    ``softmax(scale * q_row · k)``."""
+    ``softmax(scale * q_row · k)``; with a given shift, bounded logits are not shifted at
+    all (1), sharp ones (40: logits ~200, whose exponentials overflow) by the shift."""
     g = torch.Generator().manual_seed(5)
-    q, keys = torch.randn(3, 2, generator=g), 2 * torch.randn(11, 2, generator=g)
+    q, keys = sharpness * torch.randn(3, 2, generator=g), 2 * torch.randn(11, 2, generator=g)
     row = torch.arange(3).repeat_interleave(20_000)
     u = torch.rand(len(row), generator=g, dtype=F64)
     idx = sample_rows_two_level(q, keys, row, u, scale=0.7, block=4, chunk=7000)
