@@ -23,14 +23,18 @@ def _max(x: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def exp_shifted(
-    x: torch.Tensor, dim: int = -1, exact_zeros: bool = True
+    x: torch.Tensor, dim: int = -1, exact_zeros: bool = True, unshifted: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``exp(x - max(x))`` along ``dim`` (clamped below), and the max (keepdim).
 
     With ``exact_zeros``, entries that are -inf (excluded) give exactly 0; rows whose max
-    is -inf give zeros and a max of -inf.
+    is -inf give zeros and a max of -inf. ``unshifted``: a bool per row (``x``'s shape
+    without ``dim``), rows exponentiated as ``exp(x)`` (the caller bounds them: no overflow,
+    no slow path), the same values as alone.
     """
     m, safe_m = _max(x, dim)
+    if unshifted is not None:
+        safe_m = torch.where(unshifted.unsqueeze(dim), 0.0, safe_m)
     e = (x - safe_m).clamp_min_(EXP_FLOOR).exp_()
     return (e.masked_fill_(x == float("-inf"), 0.0) if exact_zeros else e), m
 

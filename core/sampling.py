@@ -20,7 +20,7 @@ from core.geometry import (
     triangulate_rays,
 )
 from core.numerics import exp_shifted
-from core.problem import Problem
+from core.problem import DIRECT_BOUND, Problem
 
 
 @dataclass
@@ -42,7 +42,11 @@ class Uniforms:
 
 
 def sample_inverse_cdf(
-    logits: torch.Tensor, u: torch.Tensor, block: int = 128, finite: bool = False
+    logits: torch.Tensor,
+    u: torch.Tensor,
+    block: int = 128,
+    finite: bool = False,
+    bounded: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw indices from categorical distributions given by unnormalised log-probabilities.
 
@@ -53,6 +57,10 @@ def sample_inverse_cdf(
         logits: (B, n) log-probabilities up to a constant; -inf = excluded (probability 0).
         u: (B, k) uniforms in [0, 1).
         finite: the caller guarantees no -inf entries (skips the exact-zero pass).
+        bounded: (B,) bool, with ``finite``: rows whose logits the caller bounds by
+            :data:`~core.problem.DIRECT_BOUND` in absolute value, exponentiated without the
+            shift by their max (the same distribution; a row's draws do not depend on the
+            other rows; all rows bounded: three passes fewer).
 
     Returns:
         idx (B, k) int64 and valid (B,) bool (False where every entry is excluded).
@@ -60,8 +68,11 @@ def sample_inverse_cdf(
     B, n = logits.shape
     k = u.shape[1]
     block = min(block, n)
-    p, m = exp_shifted(logits, dim=-1, exact_zeros=not finite)
-    valid = torch.isfinite(m[:, 0])
+    if finite and bounded is not None and bool(bounded.all()):
+        p, valid = logits.exp(), torch.ones(B, dtype=torch.bool, device=logits.device)
+    else:
+        p, m = exp_shifted(logits, dim=-1, exact_zeros=not finite, unshifted=bounded)
+        valid = torch.isfinite(m[:, 0])
     nb, tail = -(-n // block), n % block
     sums = p.unfold(1, block, block).sum(-1)  # (B, n // block): full blocks, no copy
     if tail:
@@ -94,10 +105,14 @@ def sample_u1(problem: Problem, n: int, generator: torch.Generator) -> tuple[tor
     return view.to(problem.device), pix.to(problem.device)
 
 
+def u1_queries(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """(B, E) queries of pixels ``pix`` (B, 2) (x, y) of views ``view`` (B,)."""
+    return problem.queries[view, pix[:, 1] * problem.r + pix[:, 0]]
+
+
 def c_logits(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     """log p(c | u1) up to a constant for every surface sample: (B, N) = q_u1 · k."""
-    q = problem.queries[view, pix[:, 1] * problem.r + pix[:, 0]]
-    return q @ problem.keys.T
+    return u1_queries(problem, view, pix) @ problem.keys.T
 
 
 C_ROWS_CPU = 16
@@ -113,16 +128,20 @@ def sample_c(
     """Stage 2: draw C surface samples per u1 from p(c | u1) with the uniforms ``u`` (B, C).
 
     Every step is per row, so the rows are drawn in blocks (:data:`C_ROWS_CPU` on the CPU,
-    all at once elsewhere) with the same results.
+    all at once elsewhere) with the same results; rows bounded by
+    :data:`~core.problem.DIRECT_BOUND` are exponentiated without a shift.
 
     Returns:
         c_idx (B, C) int64 and, with ``keep``, the logits (B, N) (else None).
     """
     rows = C_ROWS_CPU if problem.device.type == "cpu" else max(1, len(view))
     idx, logs = [], []
+    kmax = problem.keys.norm(dim=-1).max()
     for s in range(0, len(view), rows):
-        lg = c_logits(problem, view[s : s + rows], pix[s : s + rows])
-        idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True)[0])
+        q = u1_queries(problem, view[s : s + rows], pix[s : s + rows])
+        lg = q @ problem.keys.T  # c_logits
+        bounded = q.norm(dim=-1) * kmax <= DIRECT_BOUND  # |q · k| <= |q| max |k|
+        idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0])
         if keep:
             logs.append(lg)
     if not idx:  # no u1s

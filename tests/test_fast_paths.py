@@ -192,18 +192,35 @@ def test_normaliser_over_key_tiles_equals_the_float64_logsumexp():
 
 
 def test_surface_draws_in_row_blocks_equal_one_batch():
-    """Stage 2 draws its u1s' samples in blocks of rows on the CPU; every step is per row,
-    so the draws equal those of one batch exactly."""
-    from core.sampling import c_logits, sample_c, sample_inverse_cdf, sample_u1
+    """Stage 2 draws its u1s' samples in blocks of rows on the CPU; every step is per row
+    (bounded rows unshifted, the others shifted by their max: view 1's sharp queries), so
+    the draws equal those of one batch, and of each u1 alone, exactly."""
+    from core.problem import DIRECT_BOUND
+    from core.sampling import c_logits, sample_c, sample_inverse_cdf, sample_u1, u1_queries
 
     p = _small_problem(r=24, N=5000, V=2, seed=1)
+    p.queries[1] *= 30.0  # logits of ~400: exp overflows without the shift
     g = torch.Generator().manual_seed(3)
     view, pix = sample_u1(p, 203, g)  # not a multiple of the block
     u = torch.rand(203, 5, generator=g, dtype=torch.float64)
-    want, _ = sample_inverse_cdf(c_logits(p, view, pix), u, finite=True)
+    bounded = u1_queries(p, view, pix).norm(dim=-1) * p.keys.norm(dim=-1).max() <= DIRECT_BOUND
+    assert bounded[view == 0].all() and (~bounded[view == 1]).float().mean() > 0.9
+    want, _ = sample_inverse_cdf(c_logits(p, view, pix), u, finite=True, bounded=bounded)
     got, logits = sample_c(p, view, pix, u, keep=True)
     assert torch.equal(got, want) and got.shape == (203, 5)
     assert torch.equal(logits, c_logits(p, view, pix))
+    for i in (0, 1, 2, 100, 202):
+        alone, _ = sample_c(p, view[i : i + 1], pix[i : i + 1], u[i : i + 1])
+        assert torch.equal(alone[0], got[i])
+    # the same distribution either way: against the float64 softmax for a bounded row
+    i = int(bounded.nonzero()[0, 0])
+    many = torch.rand(20_000, 1, generator=g, dtype=torch.float64)
+    rows = (view[i].repeat(20_000), pix[i].repeat(20_000, 1))
+    draws, _ = sample_c(p, *rows, many)
+    probs = torch.softmax(c_logits(p, view[i : i + 1], pix[i : i + 1])[0].double(), -1)
+    top = probs.argsort(descending=True)[:20]
+    freq = torch.bincount(draws[:, 0], minlength=5000)[top].double() / 20_000
+    torch.testing.assert_close(freq, probs[top], atol=0.01, rtol=0.0)
 
 
 def test_compiled_splat_keeps_the_nearest_sample_ties_to_the_lower_index():
