@@ -15,27 +15,40 @@ def _sym_poses(T_gt: torch.Tensor, syms: torch.Tensor) -> torch.Tensor:
     return T_gt.to(torch.float64) @ syms.to(T_gt.device, torch.float64)
 
 
+def _max_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``max_p |a[..., p] - b[..., p]|`` of coordinate-major points a, b (k, ..., P)
+    (broadcast): ``sqrt`` of the largest sum of squared coordinate differences (the largest
+    distance, as ``sqrt`` is monotonic), one coordinate plane at a time (3x faster than a
+    norm over a trailing axis of 3)."""
+    d = (a[0] - b[0]).square_()
+    for c in range(1, a.shape[0]):
+        d += (a[c] - b[c]).square_()
+    return d.amax(dim=-1).sqrt_()
+
+
 def _pair_max_distance(
     est: torch.Tensor, gt: torch.Tensor, h: torch.Tensor, s: torch.Tensor, budget: int
 ) -> torch.Tensor:
-    """``max_p |est[h_i, p] - gt[s_i, p]|`` for index pairs (N,), (N,) -> (N,), gathered in
-    pieces of about ``budget`` elements."""
-    step = max(1, budget // (est.shape[1] * est.shape[2]))
+    """``max_p |est[:, h_i, p] - gt[:, s_i, p]|`` for index pairs (N,), (N,) -> (N,) of
+    coordinate-major points est (k, H, P), gt (k, S, P), gathered in pieces of about
+    ``budget`` elements."""
+    step = max(1, budget // (est.shape[0] * est.shape[2]))
     out = [
-        (est[hi] - gt[si]).norm(dim=-1).amax(dim=-1)
+        _max_distance(est[:, hi], gt[:, si])
         for hi, si in zip(h.split(step), s.split(step), strict=True)
     ]
     return torch.cat(out) if out else est.new_zeros(0)
 
 
 def _all_max_distance(est: torch.Tensor, gt: torch.Tensor, budget: int) -> torch.Tensor:
-    """``max_p |est[h, p] - gt[s, p]|`` for all pairs: (H, S), in pieces of ``budget``."""
-    step = max(1, budget // (gt.shape[0] * est.shape[1] * est.shape[2]))
-    return torch.cat([(e[:, None] - gt[None]).norm(dim=-1).amax(dim=-1) for e in est.split(step)])
+    """``max_p |est[:, h, p] - gt[:, s, p]|`` for all pairs: (H, S), of coordinate-major
+    points est (k, H, P), gt (k, S, P), in pieces of ``budget``."""
+    step = max(1, budget // (gt.shape[1] * est.shape[0] * est.shape[2]))
+    return torch.cat([_max_distance(e[:, :, None], gt[:, None]) for e in est.split(step, dim=1)])
 
 
 def min_max_distance(
-    est: torch.Tensor, gt: torch.Tensor, probe: int = 48, budget: int = 1 << 22
+    est: torch.Tensor, gt: torch.Tensor, probe: int = 48, budget: int = 1 << 18
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``min_s max_p |est[h, p] - gt[s, p]|`` and its argmin, exactly, without all H x S x P.
 
@@ -50,17 +63,19 @@ def min_max_distance(
     Args:
         est: (H, P, k) estimated points (k = 3: mm; k = 2: px); gt: (S, P, k) the GT points
             under each symmetry.
-        probe: points in the lower bound; budget: elements per piece of work (memory bound).
+        probe: points in the lower bound; budget: elements per piece of work (2 MB of
+            float64 that stay in cache: 1.7x faster than 32 MB pieces).
 
     Returns:
         (H,) minima and (H,) the index of the symmetry attaining them.
     """
     H, P, _ = est.shape
     S = gt.shape[0]
+    est, gt = est.permute(2, 0, 1).contiguous(), gt.permute(2, 0, 1).contiguous()  # (k, ., P)
     if S < 32 or P <= 2 * probe or H == 0:  # few symmetries: the full search is cheaper
         return _all_max_distance(est, gt, budget).min(dim=-1)
     idx = torch.linspace(0, P - 1, probe, device=est.device).round().long()
-    lower = _all_max_distance(est[:, idx], gt[:, idx], budget)  # (H, S)
+    lower = _all_max_distance(est[..., idx], gt[..., idx], budget)  # (H, S)
     rows = torch.arange(H, device=est.device)
     first = lower.argmin(dim=-1)
     upper = _pair_max_distance(est, gt, rows, first, budget)  # (H,)

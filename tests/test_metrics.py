@@ -120,9 +120,12 @@ def test_min_max_distance_is_the_full_search_for_any_sets():
     gt = torch.randn(80, 500, 3, generator=g, dtype=torch.float64)
     gt[7] = est[3] + 1e-3  # one clear winner
     best, arg = min_max_distance(est, gt)
-    full = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1)
+    # every distance: sqrt of the largest sum of squares, as min_max_distance computes it
+    full = ((est[:, None] - gt[None]) ** 2).sum(-1).amax(dim=-1).sqrt()
     assert torch.equal(best, full.min(dim=-1).values)
     assert torch.equal(arg, full.min(dim=-1).indices) and int(arg[3]) == 7
+    norms = (est[:, None] - gt[None]).norm(dim=-1).amax(dim=-1)
+    torch.testing.assert_close(best, norms.min(dim=-1).values, rtol=1e-15, atol=0.0)
 
 
 def test_discrete_sets_have_no_continuous_structure():
