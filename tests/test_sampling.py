@@ -34,6 +34,22 @@ def test_inverse_cdf_matches_reference(n: int) -> None:
     assert idx.min() >= 0 and idx.max() < n
 
 
+def test_many_draws_per_row_search_one_cdf_with_the_same_draws() -> None:
+    """With at least as many draws as entries (the single-view pixels) a row's CDF is
+    searched whole: the draws of the two-level path (the same uniforms in small batches)
+    and of the float64 reference."""
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 5476, generator=g, dtype=torch.float64) * 3
+    logits[:, :100] = float("-inf")
+    u = torch.rand(2, 20_000, generator=g, dtype=torch.float64)
+    whole, valid = sample_inverse_cdf(logits, u)
+    assert valid.all()
+    batches = torch.cat([sample_inverse_cdf(logits, c)[0] for c in u.split(5000, dim=1)], 1)
+    assert torch.equal(whole, batches)
+    assert np.array_equal(whole.numpy(), reference_inverse_cdf(logits.numpy(), u.numpy()))
+    assert whole.min() >= 100
+
+
 def test_excluded_entries_are_never_drawn_and_empty_rows_are_flagged() -> None:
     n = 1000  # 7 full blocks of 128 and a tail of 104
     g = torch.Generator().manual_seed(0)
