@@ -89,7 +89,33 @@ def min_max_distance(
     return full.min(dim=-1)
 
 
-def mssd(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor, syms: torch.Tensor):
+def _coordinate_major(x: torch.Tensor) -> torch.Tensor:
+    """``x`` (S, P, k) as a view of coordinate-major memory (k, S, P), the layout
+    :func:`min_max_distance` reads (so that it copies nothing)."""
+    return x.permute(2, 0, 1).contiguous().permute(1, 2, 0)
+
+
+def symmetric_points(T_gt: torch.Tensor, pts: torch.Tensor, syms: torch.Tensor) -> torch.Tensor:
+    """(S, P, 3) float64 model points ``pts`` (P, 3) at the GT pose ``T_gt`` (4, 4) composed
+    with each symmetry (S, 4, 4): the GT side of :func:`mssd`, for callers that score several
+    estimates against one GT at different times."""
+    pts = pts.to(T_gt.device, torch.float64)
+    return _coordinate_major(transform_points(_sym_poses(T_gt, syms), pts))
+
+
+def symmetric_pixels(K: torch.Tensor, gt_points: torch.Tensor) -> torch.Tensor:
+    """(S, P, 2) projections with intrinsics ``K`` (3, 3) of :func:`symmetric_points` (in
+    the camera frame): the GT side of :func:`mspd`."""
+    return _coordinate_major(project(K.to(torch.float64), gt_points))
+
+
+def mssd(
+    T_est: torch.Tensor,
+    T_gt: torch.Tensor,
+    pts: torch.Tensor,
+    syms: torch.Tensor,
+    gt_points: torch.Tensor | None = None,
+):
     """Maximum symmetry-aware surface distance, mm.
 
     ``min_S max_x |T_est x - T_gt S x|`` over model points x.
@@ -98,12 +124,13 @@ def mssd(T_est: torch.Tensor, T_gt: torch.Tensor, pts: torch.Tensor, syms: torch
         T_est: (H, 4, 4) estimates; T_gt: (4, 4) GT (same frame, e.g. world_T_obj).
         pts: (P, 3) model points (BOP: the mesh vertices), mm.
         syms: (S, 4, 4) symmetry transforms, identity included.
+        gt_points: :func:`symmetric_points` of (T_gt, pts, syms), if already computed.
 
     Returns:
         (H,) errors and (H,) index of the best symmetry.
     """
     pts = pts.to(T_est.device, torch.float64)
-    gt = transform_points(_sym_poses(T_gt, syms), pts)  # (S, P, 3)
+    gt = symmetric_points(T_gt, pts, syms) if gt_points is None else gt_points  # (S, P, 3)
     est = transform_points(T_est.to(torch.float64), pts)  # (H, P, 3)
     return min_max_distance(est, gt)
 
@@ -115,18 +142,22 @@ def mspd(
     pts: torch.Tensor,
     syms: torch.Tensor,
     image_width: int,
+    gt_pixels: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Maximum symmetry-aware projection distance, px scaled by 640 / image width.
 
     Args:
         cam_T_obj_est: (H, 4, 4); cam_T_obj_gt: (4, 4); K: (3, 3) image intrinsics.
+        gt_pixels: :func:`symmetric_pixels` of the GT, if already computed.
 
     Returns:
         (H,) errors.
     """
     pts = pts.to(cam_T_obj_est.device, torch.float64)
     K = K.to(torch.float64)
-    gt = project(K, transform_points(_sym_poses(cam_T_obj_gt, syms), pts))  # (S, P, 2)
+    if gt_pixels is None:
+        gt_pixels = symmetric_pixels(K, symmetric_points(cam_T_obj_gt, pts, syms))
+    gt = gt_pixels  # (S, P, 2)
     est = project(K, transform_points(cam_T_obj_est.to(torch.float64), pts))  # (H, P, 2)
     return min_max_distance(est, gt)[0] * (640.0 / image_width)
 

@@ -37,7 +37,7 @@ from core.depth_refine import depth_refine
 from core.errors import DataError
 from core.estimate import estimate_pose
 from core.groups import LinkedInstance, dataset_groups, linked_instances
-from core.metrics import mspd, mssd, vsd
+from core.metrics import mspd, mssd, symmetric_pixels, symmetric_points, vsd
 from core.multiview_refine import refine_over_views
 from core.problem import Normalisers
 from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
@@ -194,6 +194,7 @@ class SetEvaluator:
         self._renderers: dict[tuple[int, int], Any] = {}
         self._gt_depth: dict[tuple[int, int], np.ndarray] = {}  # GT depth renders of one set
         self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
+        self._gt_points: dict[tuple, tuple] = {}  # per GT: its symmetric points and pixels
         self._keys: KeysCache = {}  # the model's keys of each object's surface samples
 
     def _renderer(self, w: int, h: int):
@@ -217,7 +218,7 @@ class SetEvaluator:
             "obj_id": inst.obj_id,
             "im_ids": list(inst.im_ids),
         }
-        self._gt_depth, self._sensor_depth = {}, {}
+        self._gt_depth, self._sensor_depth, self._gt_points = {}, {}, {}
         self._normalisers = Normalisers()  # the set's crops, estimated together and alone
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
@@ -337,9 +338,14 @@ class SetEvaluator:
             d_est = ren.depth_only([mesh], [cam_T_obj], v.K)
             for g in gts:
                 G = torch.tensor(g.cam_T_obj)
-                e_mssd.append(float(mssd(T, G, pts, syms)[0][0]) / info.diameter)
-                e_mspd.append(float(mspd(T, G, torch.tensor(v.K), pts, syms, w)[0]))
                 key = (v.im_id, g.gt_id)
+                K = torch.tensor(v.K)
+                if key not in self._gt_points:  # the same GT for every variant
+                    at_gt = symmetric_points(G, pts, syms)
+                    self._gt_points[key] = (at_gt, symmetric_pixels(K, at_gt))
+                at_gt, px_gt = self._gt_points[key]
+                e_mssd.append(float(mssd(T, G, pts, syms, at_gt)[0][0]) / info.diameter)
+                e_mspd.append(float(mspd(T, G, K, pts, syms, w, px_gt)[0]))
                 if key not in self._gt_depth:  # the same GT renders for every variant
                     self._gt_depth[key] = ren.depth_only([mesh], [g.cam_T_obj], v.K)
                 e_vsd.append(

@@ -214,3 +214,24 @@ def test_results_csv_round_trip(tmp_path):
     path.write_text(lines[0] + "\n1,5,3,0.7,1 2 3,4 5 6,1\n")
     with pytest.raises(DataError, match="line 2"):
         read_results(path)
+
+
+def test_errors_against_precomputed_gt_points_are_the_same():
+    """An eval scores every variant against one GT: MSSD and MSPD from the GT's symmetric
+    points and pixels computed once equal the errors computed from scratch, bit for bit."""
+    from core.metrics import symmetric_pixels, symmetric_points
+
+    syms, _, _ = _bushing_symmetries(True)
+    g = torch.Generator().manual_seed(2)
+    pts = torch.randn(700, 3, generator=g, dtype=torch.float64) * 30
+    gt = torch.eye(4, dtype=torch.float64)
+    gt[:3, 3] = torch.tensor([5.0, -3.0, 400.0])
+    est = gt.repeat(5, 1, 1)
+    est[:, :3, 3] += torch.randn(5, 3, generator=g, dtype=torch.float64) * 4
+    K = torch.tensor([[600.0, 0, 320], [0, 600, 240], [0, 0, 1]], dtype=torch.float64)
+    at_gt = symmetric_points(gt, pts, syms)
+    assert at_gt.shape == (len(syms), 700, 3)
+    for a, b in zip(mssd(est, gt, pts, syms), mssd(est, gt, pts, syms, at_gt), strict=True):
+        assert torch.equal(a, b)
+    px = symmetric_pixels(K, at_gt)
+    assert torch.equal(mspd(est, gt, K, pts, syms, 640), mspd(est, gt, K, pts, syms, 640, px))
