@@ -77,7 +77,8 @@ def keyed_lookup_grad(
         gA, gb: (V, 3, 3), (V, 3) float64 outputs: ``d sum / d A``, ``d sum / d b``.
 
     Returns:
-        The sum over the real points (float64; the objective is it over the point count).
+        The sum over the real points (float64; the objective is it over the point count), or
+        NaN (and NaN gradients) as soon as a lookup reads a NaN.
     """
     V = pts.shape[0]
     r = img.shape[1]
@@ -139,6 +140,10 @@ def keyed_lookup_grad(
                 s10 = 0.0
                 s11 = 0.0
             total += (1.0 - ty) * ((1.0 - tx) * s00 + tx * s01) + ty * ((1.0 - tx) * s10 + tx * s11)
+            if total != total:  # a D not computed yet: the caller fills it and calls again
+                gA[:] = np.nan
+                gb[:] = np.nan
+                return total
             # d term / d (u, w); the position is u itself up to rounding
             du = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * dix
             dw = ((1.0 - tx) * (s10 - s00) + tx * (s11 - s01)) * diy
