@@ -20,10 +20,11 @@ the crop resolution (d = 3, floor: a 224 px crop gives s = 74):
 How it is computed here without the reference's (s*s, N) tables (5,476 x 70,000 floats per
 view): the normaliser ``logsumexp_j`` is computed exactly, over all keys, only at the pixels
 that some hypothesis renders or neighbours (the only ones ``P`` ever reads), in place in 1 MB
-blocks; ``P(u, c_u)`` is evaluated per rendered pixel u (:func:`corr_scores`): the 9
-neighbours' augmented queries ``[q_u', -lse_u']`` of u are multiplied, in one batched matmul
-per block of pixels, with the augmented keys ``[k_c, 1]`` of the samples the hypotheses show
-at u, and the per-hypothesis sums are accumulated in float64. Same numbers (to float32
+blocks, and kept per crop in the problem's :class:`~core.problem.Normalisers` (the
+single-view sampling and other estimates of the same crop read it again); ``P(u, c_u)`` is
+evaluated per rendered pixel u (:func:`corr_scores`): the 9 neighbours' augmented queries
+``[q_u', -lse_u']`` of u are multiplied, in one batched matmul per block of pixels, with the
+augmented keys ``[k_c, 1]`` of the samples the hypotheses show at u, and the per-hypothesis sums are accumulated in float64. Same numbers (to float32
 rounding: the per-pair loop :func:`corr_log_p`, summed in float32 as before, was further from
 a float64 evaluation, 9e-5 against 1e-5 nats per pixel on sample scene 1), a fraction of the
 work. On the CPU the rendering and the pooled sums are compiled loops
