@@ -24,7 +24,8 @@ blocks, and kept per crop in the problem's :class:`~core.problem.Normalisers` (t
 single-view sampling and other estimates of the same crop read it again); ``P(u, c_u)`` is
 evaluated per rendered pixel u (:func:`corr_scores`): the 9 neighbours' augmented queries
 ``[q_u', -lse_u']`` of u are multiplied, in one batched matmul per block of pixels, with the
-augmented keys ``[k_c, 1]`` of the samples the hypotheses show at u, and the per-hypothesis sums are accumulated in float64. Same numbers (to float32
+augmented keys ``[k_c, 1]`` of the samples the hypotheses show at u, and the per-hypothesis
+sums are accumulated in float64. Same numbers (to float32
 rounding: the per-pair loop :func:`corr_log_p`, summed in float32 as before, was further from
 a float64 evaluation, 9e-5 against 1e-5 nats per pixel on sample scene 1), a fraction of the
 work. On the CPU the rendering and the pooled sums are compiled loops
