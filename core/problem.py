@@ -172,7 +172,7 @@ DIRECT_BOUND = 60.0
 overflows float32 (nor does a sum over up to e^28 keys) nor reaches the slow path of results
 that underflow (:mod:`core.numerics`), and its relative rounding does not depend on the shift.
 Two passes over the products instead of five (max, subtract, clamp, exp, sum): the same value
-to float32 rounding, ~1.7x faster."""
+to float32 rounding, 2x faster for 4,096 keys and 1.6x for 70,000 (one CPU thread)."""
 
 
 def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> torch.Tensor:

@@ -189,8 +189,8 @@ def sample_rows_two_level(
         scale: factor on the logits (alpha).
         shift: (U,) float32 per row, subtracted from the scaled logits before ``exp``: at
             least their max and within ~60 of it, e.g. ``scale`` times the row's
-            logsumexp (:class:`~core.problem.Normalisers`), or none at all in a block of
-            rows whose logits are bounded by :data:`~core.problem.DIRECT_BOUND`; None: the
+            logsumexp (:class:`~core.problem.Normalisers`), or none at all for a row whose
+            logits are bounded by :data:`~core.problem.DIRECT_BOUND`; None: the
             exact row max, an extra pass over all keys. (The distribution is the same; the
             exponentials differ by a constant factor per row, so the block sums round
             differently.)
@@ -220,12 +220,11 @@ def sample_rows_two_level(
                 lg.mul_(scale)
             t = lg.amax(-1, keepdim=True)
             mx = t if mx is None else torch.maximum(mx, t)
-        # given a shift, a block of bounded logits needs none (DIRECT_BOUND): 2 passes fewer
-        unshifted = shift is not None and bool(
-            (abs(scale) * qs.norm(dim=-1) * kmax <= DIRECT_BOUND).all()
-        )
-        if unshifted:
-            mx = torch.zeros_like(mx)
+        unshifted = False
+        if shift is not None:  # rows of bounded logits need no shift (DIRECT_BOUND), per row
+            bounded = (abs(scale) * qs.norm(dim=-1) * kmax <= DIRECT_BOUND)[:, None]
+            mx = torch.where(bounded, 0.0, mx)
+            unshifted = bool(bounded.all())  # then two passes fewer, the same numbers
         sums = []
         for kt in keys.split(tile):
             lg = qs @ kt.T

@@ -223,15 +223,7 @@ class SetEvaluator:
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
-            run = estimate_pose(
-                crops,
-                self.model,
-                self.ds,
-                config=self.cfg,
-                trace=trace,
-                keys_cache=self._keys,
-                normalisers=self._normalisers,
-            )
+            run = self._estimate(crops, trace)
             t_multi = time.perf_counter() - t0
             what = "multi_view" if len(crops) > 1 else "single_view"
             prof.add_estimate(f"{what} estimate", run.result.timings, t_multi)
@@ -251,6 +243,18 @@ class SetEvaluator:
         out["profile"] = prof.seconds
         return out
 
+    def _estimate(self, crops: CropSet, trace: MemoryTrace | None = None):
+        """``estimate_pose`` with the worker's keys and the set's normalisers."""
+        return estimate_pose(
+            crops,
+            self.model,
+            self.ds,
+            config=self.cfg,
+            trace=trace,
+            keys_cache=self._keys,
+            normalisers=self._normalisers,
+        )
+
     def _single_view_rows(self, crops: CropSet, want: set, out: dict, prof: Profile, run1) -> None:
         """The single-view rows: SurfEmb's estimate from each crop alone, its depth refinement
         and the multi-view refinement of both over the set's views (one row per crop each)."""
@@ -261,14 +265,7 @@ class SetEvaluator:
                 r1, t_sv = run1, out["time_multi_s"]
             else:
                 t0 = time.perf_counter()
-                r1 = estimate_pose(
-                    one,
-                    self.model,
-                    self.ds,
-                    config=self.cfg,
-                    keys_cache=self._keys,
-                    normalisers=self._normalisers,
-                )
+                r1 = self._estimate(one)
                 t_sv = time.perf_counter() - t0
                 prof.add_estimate("single_view estimate", r1.result.timings, t_sv)
             score = r1.result.score
