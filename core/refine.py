@@ -64,7 +64,7 @@ from core.geometry import (
     transform_points,
 )
 from core.problem import Problem, logsumexp_subset
-from core.refine_kernel import keyed_lookup_grad, missing_denominators
+from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad, missing_denominators
 
 OUTSIDE_LOG_P = -2.0
 """With ``outside_penalty``: ``log p(c | u) / log N`` of a point projecting off the crop or
@@ -222,6 +222,7 @@ class RefineObjective:
             self.img_np = self.img.permute(0, 2, 3, 1).numpy()  # (V, r, r, E + 1)
             C = p.cam_T_world.cpu().numpy()
             self.C_np, self.c_np = C[:, :3, :3].copy(), C[:, :3, 3].copy()
+            self.buf_np = np.empty((self.pts_np.shape[1], BUF_COLUMNS))  # the kernel's scratch
 
     def _fill_denominators(self, grid: torch.Tensor) -> None:
         """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
@@ -298,6 +299,7 @@ class RefineObjective:
             OUTSIDE_LOG_P * math.log(self.p.N),
             gA,
             gb,
+            self.buf_np,
         )
         total = keyed_lookup_grad(*args)
         if math.isnan(total):

@@ -153,17 +153,19 @@ def test_compiled_refinement_pass_equals_the_torch_path():
         assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])
 
     # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
-    from core.refine_kernel import keyed_lookup_grad
+    from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad
 
     img = fast.img_np
     pts = np.zeros((1, 1, 3))
     A, b = np.eye(3)[None].copy(), np.zeros((1, 3))
     gA, gb = np.empty((1, 3, 3)), np.empty((1, 3))
     keys = fast.keys_np[:1, :1].copy()
-    total = keyed_lookup_grad(
-        pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys, False, 0.0, gA, gb
-    )
+    args = (pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys)
+    total = keyed_lookup_grad(*args, False, 0.0, gA, gb, np.empty((1, BUF_COLUMNS)))
     assert np.isfinite(total) and not gA.any() and not gb.any()
+    # with the outside penalty it scores the penalty, no gradient either
+    total = keyed_lookup_grad(*args, True, -7.0, gA, gb, np.empty((1, BUF_COLUMNS)))
+    assert total == -7.0 and not gA.any() and not gb.any()
 
 
 def test_normaliser_over_key_tiles_equals_the_float64_logsumexp():
