@@ -28,10 +28,11 @@ Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread
 CPU): on the CPU an evaluation is one compiled function over the points
 (:mod:`core.refine_kernel`, numba, three passes per view: the positions, the lookups and key
 products, the gradient in the camera poses in closed form; the images and keys stored in
-float32, which they are, and read into float64 arithmetic), then the chain to the 6 parameters in numpy (the Rodrigues
-derivative in closed form, :func:`core.geometry.axis_angle_to_matrix_jacobian`): ~2.5 ms per
-objective + gradient against ~25 ms for the torch path (autograd through ``grid_sample`` and
-the projection, which CUDA and float32 still use). The two agree to float64 rounding
+float32, which they are, and read into float64 arithmetic), then the chain to the 6
+parameters in numpy (the Rodrigues derivative in closed form,
+:func:`core.geometry.axis_angle_to_matrix_jacobian`): ~2.5 ms per objective + gradient
+against ~25 ms for the torch path (autograd through ``grid_sample`` and the projection,
+which CUDA and float32 still use). The two agree to float64 rounding
 (relative 1e-13, tested); BFGS amplifies that difference along the way (iterates differ by
 up to ~1 mm mid-run) and the refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54
 held-out sets), or anywhere along a flat valley of the objective (a symmetric object's
