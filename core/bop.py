@@ -249,7 +249,8 @@ class GtInstance:
 
 
 RECENT_IMAGES = 16
-"""Images (RGB and depth) a :class:`Scene` keeps after reading them (a 4-view set: 8)."""
+"""Images (RGB and depth) a :class:`BopDataset` keeps after reading them, over all its
+scenes (a 4-view set reads 8)."""
 
 
 @dataclass
@@ -338,9 +339,11 @@ class Scene:
         return out
 
     def _recent(self, key: tuple, read) -> np.ndarray:
-        """``read()``, kept (read-only) for the :data:`RECENT_IMAGES` last keys: an eval set
-        crops the same few images again for every refinement start."""
-        recent = self._cache.setdefault("recent", {})
+        """``read()``, kept (read-only) among the dataset's :data:`RECENT_IMAGES` most recently
+        read images (all scenes together, so memory stays bounded over a long eval): an eval
+        set crops the same few images again for every refinement start."""
+        recent = self.dataset._recent_images
+        key = (self.scene_id, *key)
         if key in recent:
             recent[key] = recent.pop(key)  # most recent last
             return recent[key]
@@ -407,6 +410,7 @@ class BopDataset:
         self.models_path = self._resolve(models, MODELS_DIRS, "models")
         self.split_path = self._resolve(split, SPLIT_DIRS, "split")
         self._scenes: dict[int, Scene] = {}
+        self._recent_images: dict[tuple, np.ndarray] = {}  # see Scene._recent
 
     def _resolve(self, name: str | None, candidates: Sequence[str], what: str) -> Path:
         names = [name] if name else list(candidates)

@@ -70,6 +70,7 @@ import torch.nn.functional as F
 
 from core.bop import BopDataset
 from core.errors import DataError
+from core.geometry import axis_angle_to_matrix
 from core.train_config import TrainConfig
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -414,8 +415,6 @@ class Ring:
     def negatives(self, pts: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
         """(P, 3) surface points -> (P, n, 3): each turned about the axis by n random angles,
         uniform in ``[min_rad, 2 pi - min_rad]``."""
-        from core.geometry import axis_angle_to_matrix
-
         u = torch.rand(pts.shape[0], self.n, generator=gen)
         theta = self.min_rad + u * (2 * math.pi - 2 * self.min_rad)
         R = axis_angle_to_matrix(theta[..., None] * self.axis)  # (P, n, 3, 3)

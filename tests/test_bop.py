@@ -233,3 +233,28 @@ def test_scene_command_rejects_bad_input_with_one_line(tmp_path, capsys):
         errors = [x for x in err.splitlines() if x.startswith("episurf-viz: error:")]
         assert len(errors) == 1 and message in errors[0] and "Traceback" not in err, (argv, err)
     assert existing.read_bytes() == b"user data"
+
+
+def test_recent_images_are_kept_read_only_and_bounded_over_all_scenes():
+    """An eval set crops the same images again: a dataset keeps its RECENT_IMAGES latest
+    RGB and depth images (read-only, the same array again), over all scenes together."""
+    import cv2
+
+    from core.bop import RECENT_IMAGES
+
+    ds = BopDataset(sample_scenes_path())
+    scenes = [ds.scene(s) for s in ds.scene_ids]
+    first = scenes[0].rgb(scenes[0].image_ids[0])
+    assert scenes[0].rgb(scenes[0].image_ids[0]) is first
+    assert not first.flags.writeable
+    with pytest.raises(ValueError):
+        first[0, 0] = 0
+    path = next((scenes[0].path / "rgb").glob(f"{scenes[0].image_ids[0]:06d}.*"))
+    assert np.array_equal(first, cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB))
+    for sc in scenes:  # more images than kept, over several scenes
+        for im in sc.image_ids[:6]:
+            sc.rgb(im)
+            sc.depth(im)
+    assert len(ds._recent_images) == RECENT_IMAGES
+    assert scenes[0].rgb(scenes[0].image_ids[0]) is not first  # dropped, read again
+    assert np.array_equal(scenes[0].rgb(scenes[0].image_ids[0]), first)
