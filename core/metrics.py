@@ -155,11 +155,10 @@ def mspd(
     """
     pts = pts.to(cam_T_obj_est.device, torch.float64)
     K = K.to(torch.float64)
-    if gt_pixels is None:
+    if gt_pixels is None:  # (S, P, 2)
         gt_pixels = symmetric_pixels(K, symmetric_points(cam_T_obj_gt, pts, syms))
-    gt = gt_pixels  # (S, P, 2)
     est = project(K, transform_points(cam_T_obj_est.to(torch.float64), pts))  # (H, P, 2)
-    return min_max_distance(est, gt)[0] * (640.0 / image_width)
+    return min_max_distance(est, gt_pixels)[0] * (640.0 / image_width)
 
 
 def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_index: torch.Tensor):

@@ -111,12 +111,19 @@ class Normalisers:
         return len(self._images)
 
     @staticmethod
-    def fill(lse: torch.Tensor, q: torch.Tensor, keys: torch.Tensor, pixels: torch.Tensor) -> None:
+    def fill(
+        lse: torch.Tensor,
+        q: torch.Tensor,
+        keys: torch.Tensor,
+        pixels: torch.Tensor,
+        offset: float = 0.0,
+    ) -> None:
         """Compute ``lse`` (S,) at ``pixels`` (flat indices) where it is still NaN, from the
-        queries ``q`` (S, E) and all ``keys``."""
+        queries ``q`` (S, E) and ``keys``, plus ``offset`` (``log(N / n)`` for a subset of n of
+        the N keys)."""
         todo = pixels[torch.isnan(lse[pixels])]
         if len(todo):
-            lse[todo] = logsumexp_subset(q[todo], keys, 0, None)
+            lse[todo] = logsumexp_subset(q[todo], keys, 0, None) + offset
 
 
 def logsumexp_subset(
@@ -151,8 +158,7 @@ def logsumexp_subset(
     flat = q.reshape(-1, q.shape[-1])
     tiled = keys.shape[0] > 2 * KEY_TILE
     rows = max(1, chunk_elements // (KEY_TILE if tiled else keys.shape[0]))
-    # |q · k| <= |q| max |k|: most rows need no shift (every row of the shipped model)
-    direct = flat.norm(dim=-1) * keys.norm(dim=-1).max() <= DIRECT_BOUND
+    direct = bounded_rows(flat, keys)  # most rows (every row of the shipped model)
     if bool(direct.all()):
         out = _sum_exp(flat, keys, rows, tiled).log_()
     else:
@@ -173,6 +179,13 @@ overflows float32 (nor does a sum over up to e^28 keys) nor reaches the slow pat
 that underflow (:mod:`core.numerics`), and its relative rounding does not depend on the shift.
 Two passes over the products instead of five (max, subtract, clamp, exp, sum): the same value
 to float32 rounding, 2x faster for 4,096 keys and 1.6x for 70,000 (one CPU thread)."""
+
+
+def bounded_rows(q: torch.Tensor, keys: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """(n,) bool: the rows of ``q`` (n, E) whose logits ``scale * q · k_j`` are bounded by
+    :data:`DIRECT_BOUND` for every key of ``keys`` (N, E), as ``|q| max_j |k_j|`` bounds them."""
+    kmax = keys.norm(dim=-1).max() if len(keys) else keys.new_zeros(())
+    return abs(scale) * q.norm(dim=-1) * kmax <= DIRECT_BOUND
 
 
 def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> torch.Tensor:

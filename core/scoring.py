@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as Fnn
 
 from core.geometry import scale_intrinsics
-from core.problem import Normalisers, Problem, logsumexp_subset
+from core.problem import Normalisers, Problem
 from core.score_kernel import corr_sums, splat_indices
 from core.splat import splat_visible
 
@@ -154,14 +154,10 @@ def pooled_queries(problem: Problem, downsample: int) -> torch.Tensor:
 
 def fill_lse(problem: Problem, maps: ScoreMaps, view: int, pixels: torch.Tensor) -> None:
     """Compute ``maps.lse[view]`` at ``pixels`` (flat indices) where it is still NaN."""
-    lse = maps.lse[view]
-    if maps.key_idx is None:
-        Normalisers.fill(lse, maps.q[view], problem.keys, pixels)
-        return
-    todo = pixels[torch.isnan(lse[pixels])]
-    if len(todo):  # estimated from the subset drawn once in score_maps
-        keys, offset = problem.keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
-        lse[todo] = logsumexp_subset(maps.q[view, todo], keys, 0, None) + offset
+    keys, offset = problem.keys, 0.0
+    if maps.key_idx is not None:  # estimated from the subset drawn once in score_maps
+        keys, offset = keys[maps.key_idx], math.log(problem.N / len(maps.key_idx))
+    Normalisers.fill(maps.lse[view], maps.q[view], keys, pixels, offset)
 
 
 def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:
