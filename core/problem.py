@@ -18,59 +18,6 @@ from core.numerics import EXP_FLOOR, logsumexp_
 from core.surface import SurfaceSamples
 
 
-@dataclass
-class Problem:
-    """Everything the stages read, on one device.
-
-    Attributes:
-        obj_id: object id; ``V`` views; ``r`` crop size; ``N`` surface samples; ``E`` emb dim.
-        K: (V, 3, 3) float64 crop intrinsics; ``cam_T_world``, ``world_T_cam``: (V, 4, 4) float64.
-        F: (V, V, 3, 3) float64 fundamental matrices, ``F[a, b]`` maps pixels of view a to
-            lines of view b (zero on the diagonal).
-        mask_logits: (V, r, r) float32; ``log_mask``: (V, r*r) log sigmoid(logits).
-        queries: (V, r*r, E) float32.
-        keys: (N, E) float32; ``points``, ``normals``: (N, 3) float32 object frame, mm.
-        lse: (V, r*r) float32 ``logsumexp_j(q·k_j)`` per pixel (estimated from
-            ``config.lse_keys`` keys) where the mask probability is at least
-            ``config.mask_floor``; elsewhere ``log N``, the value for a zero query.
-        u2_base: (V, r*r) float32 ``log sigmoid(mask) - lse``, the c-independent part of
-            log p(u2 | u1, c); -inf below the mask floor (never drawn as u2).
-        diameter: object diameter, mm (for scale-aware steps).
-        mesh: the object's mesh (mm), for refinement's per-pixel surface points.
-        keys_at: the model's key function, points (n, 3) object frame mm -> keys (n, E)
-            float32 on the device (refinement's keys at those points).
-        normalisers: the full-key normalisers of low-resolution query images (stage 5's
-            score, the single-view sampling), shared with other estimates of the same crops
-            when the caller passes one store (:class:`Normalisers`).
-    """
-
-    obj_id: int
-    V: int
-    r: int
-    N: int
-    E: int
-    K: torch.Tensor
-    cam_T_world: torch.Tensor
-    world_T_cam: torch.Tensor
-    F: torch.Tensor
-    mask_logits: torch.Tensor
-    log_mask: torch.Tensor
-    queries: torch.Tensor
-    keys: torch.Tensor
-    points: torch.Tensor
-    normals: torch.Tensor
-    lse: torch.Tensor
-    u2_base: torch.Tensor
-    diameter: float
-    mesh: trimesh.Trimesh | None = None
-    keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None
-    normalisers: Normalisers = field(default_factory=lambda: Normalisers())
-
-    @property
-    def device(self) -> torch.device:
-        return self.keys.device
-
-
 class Normalisers:
     """Full-key normalisers ``lse_u = logsumexp_j(q_u · k_j)`` of query images, per pixel,
     computed where first needed and kept for whichever estimate reads the same image next.
@@ -124,6 +71,59 @@ class Normalisers:
         todo = pixels[torch.isnan(lse[pixels])]
         if len(todo):
             lse[todo] = logsumexp_subset(q[todo], keys, 0, None) + offset
+
+
+@dataclass
+class Problem:
+    """Everything the stages read, on one device.
+
+    Attributes:
+        obj_id: object id; ``V`` views; ``r`` crop size; ``N`` surface samples; ``E`` emb dim.
+        K: (V, 3, 3) float64 crop intrinsics; ``cam_T_world``, ``world_T_cam``: (V, 4, 4) float64.
+        F: (V, V, 3, 3) float64 fundamental matrices, ``F[a, b]`` maps pixels of view a to
+            lines of view b (zero on the diagonal).
+        mask_logits: (V, r, r) float32; ``log_mask``: (V, r*r) log sigmoid(logits).
+        queries: (V, r*r, E) float32.
+        keys: (N, E) float32; ``points``, ``normals``: (N, 3) float32 object frame, mm.
+        lse: (V, r*r) float32 ``logsumexp_j(q·k_j)`` per pixel (estimated from
+            ``config.lse_keys`` keys) where the mask probability is at least
+            ``config.mask_floor``; elsewhere ``log N``, the value for a zero query.
+        u2_base: (V, r*r) float32 ``log sigmoid(mask) - lse``, the c-independent part of
+            log p(u2 | u1, c); -inf below the mask floor (never drawn as u2).
+        diameter: object diameter, mm (for scale-aware steps).
+        mesh: the object's mesh (mm), for refinement's per-pixel surface points.
+        keys_at: the model's key function, points (n, 3) object frame mm -> keys (n, E)
+            float32 on the device (refinement's keys at those points).
+        normalisers: the full-key normalisers of low-resolution query images (stage 5's
+            score, the single-view sampling), shared with other estimates of the same crops
+            when the caller passes one store (:class:`Normalisers`).
+    """
+
+    obj_id: int
+    V: int
+    r: int
+    N: int
+    E: int
+    K: torch.Tensor
+    cam_T_world: torch.Tensor
+    world_T_cam: torch.Tensor
+    F: torch.Tensor
+    mask_logits: torch.Tensor
+    log_mask: torch.Tensor
+    queries: torch.Tensor
+    keys: torch.Tensor
+    points: torch.Tensor
+    normals: torch.Tensor
+    lse: torch.Tensor
+    u2_base: torch.Tensor
+    diameter: float
+    mesh: trimesh.Trimesh | None = None
+    keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None
+    normalisers: Normalisers = field(default_factory=Normalisers)
+
+    @property
+    def device(self) -> torch.device:
+        return self.keys.device
 
 
 def logsumexp_subset(

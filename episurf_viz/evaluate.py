@@ -192,9 +192,11 @@ class SetEvaluator:
         self.model = load_model(settings.model, self.ds, seed=settings.seed)
         self.cfg = EstimatorConfig.from_dict(json.loads(settings.config))
         self._renderers: dict[tuple[int, int], Any] = {}
-        self._gt_depth: dict[tuple[int, int], np.ndarray] = {}  # GT depth renders of one set
+        # per GT of the current set, (im_id, gt_id): its symmetric model points and pixels and
+        # its depth render, the same for every variant's rows
+        self._gt: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor, np.ndarray]] = {}
         self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
-        self._gt_points: dict[tuple, tuple] = {}  # per GT: its symmetric points and pixels
+        self._normalisers = Normalisers()  # the set's crops, estimated together and alone
         self._keys: KeysCache = {}  # the model's keys of each object's surface samples
 
     def _renderer(self, w: int, h: int):
@@ -218,8 +220,7 @@ class SetEvaluator:
             "obj_id": inst.obj_id,
             "im_ids": list(inst.im_ids),
         }
-        self._gt_depth, self._sensor_depth, self._gt_points = {}, {}, {}
-        self._normalisers = Normalisers()  # the set's crops, estimated together and alone
+        self._gt, self._sensor_depth, self._normalisers = {}, {}, Normalisers()
         trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
         if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
             t0 = time.perf_counter()
@@ -337,18 +338,17 @@ class SetEvaluator:
                 G = torch.tensor(g.cam_T_obj)
                 key = (v.im_id, g.gt_id)
                 K = torch.tensor(v.K)
-                if key not in self._gt_points:  # the same GT for every variant
+                if key not in self._gt:
                     at_gt = symmetric_points(G, pts, syms)
-                    self._gt_points[key] = (at_gt, symmetric_pixels(K, at_gt))
-                at_gt, px_gt = self._gt_points[key]
+                    depth_gt = ren.depth_only([mesh], [g.cam_T_obj], v.K)
+                    self._gt[key] = (at_gt, symmetric_pixels(K, at_gt), depth_gt)
+                at_gt, px_gt, depth_gt = self._gt[key]
                 e_mssd.append(float(mssd(T, G, pts, syms, at_gt)[0][0]) / info.diameter)
                 e_mspd.append(float(mspd(T, G, K, pts, syms, w, px_gt)[0]))
-                if key not in self._gt_depth:  # the same GT renders for every variant
-                    self._gt_depth[key] = ren.depth_only([mesh], [g.cam_T_obj], v.K)
                 e_vsd.append(
                     vsd(
                         d_est,
-                        self._gt_depth[key],
+                        depth_gt,
                         depth_test,
                         v.K,
                         VSD_DELTA_TLESS,
