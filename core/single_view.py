@@ -52,6 +52,7 @@ import torch.nn.functional as Fnn
 
 from core.config import EstimatorConfig
 from core.crops import CropSet
+from core.draw_kernel import two_level_draws
 from core.geometry import scale_intrinsics
 from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
@@ -175,6 +176,7 @@ def sample_rows_two_level(
     block: int = 128,
     chunk: int = 8192,
     shift: torch.Tensor | None = None,
+    compiled: bool | None = None,
 ) -> torch.Tensor:
     """Draw one column per draw from ``p(c | row) ∝ exp(scale * q[row] · keys[c])``.
 
@@ -194,6 +196,9 @@ def sample_rows_two_level(
             exact row max, an extra pass over all keys. (The distribution is the same; the
             exponentials differ by a constant factor per row, so the block sums round
             differently.)
+        compiled: the second level (a draw's block, then its key) in one compiled loop
+            (:func:`core.draw_kernel.two_level_draws`); None: on the CPU. Otherwise torch
+            passes over chunks of ``chunk`` draws (CUDA; tests compare the two).
 
     Returns:
         (D,) int64 key indices.
@@ -238,6 +243,14 @@ def sample_rows_two_level(
         cb[sl] = torch.cumsum(torch.cat(sums, 1).double(), dim=-1)
     # the keys as nb blocks of `block` (the last one zero-padded): a draw's block is one row
     kblocks = torch.cat([keys, keys.new_zeros(nb * block - N, keys.shape[1])])
+    if compiled is None:
+        compiled = dev.type == "cpu"
+    if compiled:
+        kb = kblocks.reshape(nb, block, -1).transpose(1, 2).contiguous()  # (nb, E, block)
+        out_np = np.empty(row.shape[0], dtype=np.int64)
+        args = (q.float().contiguous(), kb, m, cb, row.long(), u.double())
+        two_level_draws(*(a.numpy() for a in args), scale, N, EXP_FLOOR, out_np)
+        return torch.from_numpy(out_np)
     kblocks = kblocks.reshape(nb, block * keys.shape[1])
     out = torch.empty(row.shape[0], dtype=torch.int64, device=dev)
     ar = torch.arange(block, device=dev)

@@ -240,11 +240,34 @@ def test_two_level_sampler_with_blocks_and_a_tail(sharpness):
     shift = 0.7 * torch.logsumexp(q @ keys.T, -1) + torch.tensor([0.0, 3.0, 40.0])
     shifted = sample_rows_two_level(q, keys, row, u, scale=0.7, block=4, chunk=7000, shift=shift)
     assert (shifted == idx).float().mean() > 0.999
+    # the torch passes (CUDA's path) and the compiled loop (the CPU's): the same draws up to
+    # the rounding of the entries
+    torch_path = [
+        sample_rows_two_level(q, keys, row, u, 0.7, 4, 7000, s, compiled=False)
+        for s in (None, shift)
+    ]
+    for a, b in zip(torch_path, (idx, shifted)):
+        assert (a == b).float().mean() > 0.999
     for r in range(3):
         p = torch.softmax(0.7 * (q[r].double() @ keys.double().T), -1).numpy()
-        for draws in (idx, shifted):
+        for draws in (idx, shifted, *torch_path):
             counts = np.bincount(draws[row == r].numpy(), minlength=11)
             assert _chi2_pvalue(counts, p) > 1e-4, r
+
+
+def test_two_level_compiled_draws_equal_the_torch_path():
+    """Embedding-sized rows (E = 12, 1,000 keys: 7 blocks of 128 and a tail of 104), the
+    shift of the single-view sampler: the compiled loop draws what the torch passes draw."""
+    g = torch.Generator().manual_seed(11)
+    q, keys = torch.randn(50, 12, generator=g), torch.randn(1000, 12, generator=g)
+    row = torch.randint(0, 50, (20_000,), generator=g)
+    u = torch.rand(len(row), generator=g, dtype=F64)
+    shift = torch.logsumexp(q @ keys.T, -1)
+    a = sample_rows_two_level(q, keys, row, u, shift=shift)
+    b = sample_rows_two_level(q, keys, row, u, shift=shift, compiled=False)
+    assert (a == b).float().mean() > 0.9995
+    assert len(torch.unique(a)) > 900  # draws spread over the keys, tail block included
+    assert bool((a >= 896).any()) and int(a.max()) < 1000
 
 
 def test_root_choice_is_uniform_over_valid_roots():
