@@ -246,7 +246,7 @@ def test_two_level_sampler_with_blocks_and_a_tail(sharpness):
         sample_rows_two_level(q, keys, row, u, 0.7, 4, 7000, s, compiled=False)
         for s in (None, shift)
     ]
-    for a, b in zip(torch_path, (idx, shifted)):
+    for a, b in zip(torch_path, (idx, shifted), strict=True):
         assert (a == b).float().mean() > 0.999
     for r in range(3):
         p = torch.softmax(0.7 * (q[r].double() @ keys.double().T), -1).numpy()
