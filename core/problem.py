@@ -181,10 +181,19 @@ Two passes over the products instead of five (max, subtract, clamp, exp, sum): t
 to float32 rounding, 2x faster for 4,096 keys and 1.6x for 70,000 (one CPU thread)."""
 
 
-def bounded_rows(q: torch.Tensor, keys: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+def max_norm(keys: torch.Tensor) -> torch.Tensor:
+    """``max_j |k_j|`` of ``keys`` (N, E), a 0-d tensor (0 without keys)."""
+    return keys.norm(dim=-1).max() if len(keys) else keys.new_zeros(())
+
+
+def bounded_rows(
+    q: torch.Tensor, keys: torch.Tensor, scale: float = 1.0, kmax: torch.Tensor | None = None
+) -> torch.Tensor:
     """(n,) bool: the rows of ``q`` (n, E) whose logits ``scale * q · k_j`` are bounded by
-    :data:`DIRECT_BOUND` for every key of ``keys`` (N, E), as ``|q| max_j |k_j|`` bounds them."""
-    kmax = keys.norm(dim=-1).max() if len(keys) else keys.new_zeros(())
+    :data:`DIRECT_BOUND` for every key of ``keys`` (N, E), as ``|q| max_j |k_j|`` bounds them
+    (``kmax``: :func:`max_norm` of the keys, when the caller has it: a pass over the keys
+    fewer per block of rows)."""
+    kmax = max_norm(keys) if kmax is None else kmax
     return abs(scale) * q.norm(dim=-1) * kmax <= DIRECT_BOUND
 
 

@@ -301,6 +301,7 @@ class RefineObjective:
             gA,
             gb,
             self.buf_np,
+            np.zeros(2),  # from view 0; where a view read a missing D, from that view on
         )
         total = keyed_lookup_grad(*args)
         if math.isnan(total):
@@ -309,7 +310,7 @@ class RefineObjective:
             D = self.img_np[..., p.E]
             if missing_denominators(self.pts_np, self.lengths_np, A, b, self.K_np, D, todo):
                 self._fill_at(torch.from_numpy(todo))
-                total = keyed_lookup_grad(*args)
+                total = keyed_lookup_grad(*args)  # goes on at the view that read a NaN
         G = np.einsum("vji,vjk->ik", self.C_np, gA)  # dJ/dR = sum_v C_v^T gA_v
         g_t = np.einsum("vji,vj->i", self.C_np, gb)
         g_w = np.einsum("ij,kij->k", G, dR)

@@ -20,7 +20,7 @@ from core.geometry import (
     triangulate_rays,
 )
 from core.numerics import exp_shifted
-from core.problem import Problem, bounded_rows
+from core.problem import Problem, bounded_rows, max_norm
 
 
 @dataclass
@@ -143,10 +143,11 @@ def sample_c(
     """
     rows = C_ROWS_CPU if problem.device.type == "cpu" else max(1, len(view))
     idx, logs = [], []
+    kmax = max_norm(problem.keys)
     for s in range(0, len(view), rows):
         q = u1_queries(problem, view[s : s + rows], pix[s : s + rows])
         lg = q @ problem.keys.T  # c_logits
-        bounded = bounded_rows(q, problem.keys)
+        bounded = bounded_rows(q, problem.keys, kmax=kmax)
         idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0])
         if keep:
             logs.append(lg)

@@ -56,7 +56,7 @@ from core.draw_kernel import two_level_draws
 from core.geometry import scale_intrinsics
 from core.numerics import EXP_FLOOR, logsumexp
 from core.p3p import p3p
-from core.problem import KEY_TILE, Normalisers, Problem, bounded_rows
+from core.problem import KEY_TILE, Normalisers, Problem, bounded_rows, max_norm
 from core.sampling import sample_inverse_cdf
 from core.scoring import pooled_queries
 from core.stages import GroundTruth, Progress, make_result, refine_stage, score_stage, timed, to_np
@@ -215,6 +215,7 @@ def sample_rows_two_level(
     # as one pass over all keys would: the same numbers; a pass over all 70,000 keys per
     # block of 3 rows re-read the keys from L3 every time)
     tile = max(block, KEY_TILE // block * block)
+    kmax = max_norm(keys)
     rows = max(1, (1 << 18) // min(N, tile))  # ~1 MB of logits a tile: in cache
     for sl in torch.arange(U, device=dev).split(rows):
         qs, mx = q[sl], None if shift is None else shift[sl, None].to(torch.float32)
@@ -226,7 +227,7 @@ def sample_rows_two_level(
             mx = t if mx is None else torch.maximum(mx, t)
         unshifted = False
         if shift is not None:  # rows of bounded logits need no shift (DIRECT_BOUND), per row
-            bounded = bounded_rows(qs, keys, scale)[:, None]
+            bounded = bounded_rows(qs, keys, scale, kmax)[:, None]
             mx = torch.where(bounded, 0.0, mx)
             unshifted = bool(bounded.all())  # then two passes fewer, the same numbers
         sums = []

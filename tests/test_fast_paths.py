@@ -87,6 +87,41 @@ def test_denominators_are_filled_exactly_where_the_lookups_read():
     assert torch.equal(filled, need[:, 0] > 0)
 
 
+def test_compiled_missing_pass_marks_the_windows_of_the_points_where_d_is_missing():
+    """:func:`core.refine_kernel.missing_denominators` marks, of the pixels within one of
+    each point's floor (x - 1 .. x + 2, clipped to the crop), those whose D is NaN and not yet
+    marked: the 4x4 max-pool formula of the torch path; points off the crop, behind the
+    camera and at its centre (0 / 0) included."""
+    from core.refine_kernel import missing_denominators
+
+    rng = np.random.default_rng(4)
+    V, r, n = 3, 24, 200
+    K = np.tile(np.array([[30.0, 0.0, 11.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]]), (V, 1, 1))
+    pts = rng.normal(size=(V, n, 3)) * [6.0, 6.0, 1.0] + [0.0, 0.0, 40.0]
+    pts[0, 0] = 0.0  # at the camera centre (A = I, b = 0 for view 0)
+    pts[1, :5, 2] = -40.0  # behind the camera
+    lengths = np.array([n, n - 20, 0])
+    A = np.tile(np.eye(3), (V, 1, 1))
+    b = np.zeros((V, 3))
+    D = rng.normal(size=(V, r, r)).astype(np.float32)
+    D[rng.random((V, r, r)) < 0.6] = np.nan
+    todo = np.zeros((V, r, r), dtype=np.bool_)
+    todo[0, :3] = True  # already marked: not counted again
+    before = todo.copy()
+    count = missing_denominators(pts, lengths, A, b, K, D, todo)
+    uvw = np.einsum("vij,vnj->vni", K, pts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uv = np.nan_to_num(uvw[..., :2] / uvw[..., 2:], nan=0.0).clip(0, r - 1)
+    f = np.floor(uv).astype(int)
+    hit = torch.zeros(V, r, r)
+    for v in range(V):
+        hit[v, f[v, : lengths[v], 1], f[v, : lengths[v], 0]] = 1.0
+    need = Fnn.max_pool2d(Fnn.pad(hit[:, None], (2, 1, 2, 1)), 4, stride=1)[:, 0].numpy() > 0
+    expected = before | (need & np.isnan(D))
+    assert np.array_equal(todo, expected)
+    assert count == int((expected & ~before).sum()) > 50 and not todo[2].any()
+
+
 def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
     """The hand-written backward of the keyed bilinear lookup gives autograd's gradient of
     ``grid_sample`` followed by the key products on a contiguous image, to the bit (values
@@ -117,12 +152,25 @@ def test_refinement_lookup_backward_equals_autograd_bit_for_bit():
             assert torch.equal(grad, grad_ref), (grad, grad_ref)
 
 
-def test_compiled_refinement_pass_equals_the_torch_path():
+def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     """The compiled CPU pass (:mod:`core.refine_kernel`) gives the torch path's objective and
     gradient to float64 rounding: small and large moves (points off the crop, clamped to the
     border), a camera behind which some points fall, with and without ``outside_penalty``;
     its lazy normaliser fill computes every pixel it reads (a finite value from an empty
-    ``D``) with the torch path's values."""
+    ``D``) with the torch path's values, and a pass resumed at the view that read a missing
+    ``D`` gives what one whole pass gives, bit for bit."""
+    import core.refine as refine_module
+
+    resumed_at = []
+    kernel = refine_module.keyed_lookup_grad
+
+    def spy(*args):
+        total = kernel(*args)
+        if math.isnan(total):
+            resumed_at.append(int(args[-1][0]))
+        return total
+
+    monkeypatch.setattr(refine_module, "keyed_lookup_grad", spy)
     p = _small_problem(r=20, N=50, V=2, seed=3)
     T0 = _random_poses(1, seed=5, deg=30.0, mm=5.0)[0]
     g = torch.Generator().manual_seed(1)
@@ -139,6 +187,8 @@ def test_compiled_refinement_pass_equals_the_torch_path():
             x[3:] += dz * p.world_T_cam[0, :3, 2]  # along camera 0's optical axis
             # the compiled pass with the closed-form chain to x; autograd through the torch path
             J_f, g_f = fast.value_and_grad(x.numpy())
+            J_f2, g_f2 = fast.value_and_grad(x.numpy())  # D complete: one pass from view 0
+            assert J_f2 == J_f and np.array_equal(g_f2, g_f)
             xr = x.clone().requires_grad_(True)
             J = slow.value(xr)
             (g_s,) = torch.autograd.grad(J, xr)
@@ -151,6 +201,13 @@ def test_compiled_refinement_pass_equals_the_torch_path():
         D_f, D_s = fast.img[:, p.E].double(), slow.img[:, p.E]
         both = ~torch.isnan(D_f) & ~torch.isnan(D_s)
         assert both.sum() > 100 and torch.equal(D_f[both], D_s[both])
+    # view 1's D dropped: the pass resumes at view 1, the gradient of view 0 kept
+    fast.img_np[1, ..., p.E] = np.nan
+    J_r, g_r = fast.value_and_grad(fast.x0)
+    assert resumed_at[-1] == 1 and 0 in resumed_at
+    J_w, g_w = fast.value_and_grad(fast.x0)
+    assert J_r == J_w and np.array_equal(g_r, g_w) and np.isfinite(g_r).all()
+
 
     # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
     from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad
@@ -161,10 +218,11 @@ def test_compiled_refinement_pass_equals_the_torch_path():
     gA, gb = np.empty((1, 3, 3)), np.empty((1, 3))
     keys = fast.keys_np[:1, :1].copy()
     args = (pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys)
-    total = keyed_lookup_grad(*args, False, 0.0, gA, gb, np.empty((1, BUF_COLUMNS)))
+    scratch = np.empty((1, BUF_COLUMNS))
+    total = keyed_lookup_grad(*args, False, 0.0, gA, gb, scratch, np.zeros(2))
     assert np.isfinite(total) and not gA.any() and not gb.any()
     # with the outside penalty it scores the penalty, no gradient either
-    total = keyed_lookup_grad(*args, True, -7.0, gA, gb, np.empty((1, BUF_COLUMNS)))
+    total = keyed_lookup_grad(*args, True, -7.0, gA, gb, scratch, np.zeros(2))
     assert total == -7.0 and not gA.any() and not gb.any()
 
 
