@@ -150,20 +150,45 @@ def ray_cast_coords(
 
     Returns:
         mask (H, W) bool and coords (H, W, 3) float32 object-frame mm (0 where no hit).
+
+    With the whole object in front of the camera, only the pixels within the bounding box of
+    its convex hull's projection are cast (a hit projects inside it: the same hits, ~2x fewer
+    rays in a crop around the object).
     """
     obj_T_cam = np.linalg.inv(cam_T_obj)
-    ys, xs = np.mgrid[0:height, 0:width]
+    x0, y0, x1, y1 = _hull_box(mesh, cam_T_obj, K, width, height)
+    ys, xs = np.mgrid[y0:y1, x0:x1]
     pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1).astype(np.float64)
     dirs_cam = pix @ np.linalg.inv(K).T
     dirs = dirs_cam @ obj_T_cam[:3, :3].T
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     origins = np.broadcast_to(obj_T_cam[:3, 3], dirs.shape)
     locs, ray_idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    flat = ys.ravel()[ray_idx] * width + xs.ravel()[ray_idx]
     mask = np.zeros(width * height, dtype=bool)
     coords = np.zeros((width * height, 3), dtype=np.float32)
-    mask[ray_idx] = True
-    coords[ray_idx] = locs
+    mask[flat] = True
+    coords[flat] = locs
     return mask.reshape(height, width), coords.reshape(height, width, 3)
+
+
+def _hull_box(
+    mesh: trimesh.Trimesh, cam_T_obj: np.ndarray, K: np.ndarray, width: int, height: int
+) -> tuple[int, int, int, int]:
+    """Pixel range ``x0 <= x < x1``, ``y0 <= y < y1`` whose centres can see the mesh: the
+    bounding box of its convex hull's projection, a pixel of margin for rounding, clipped to
+    the image; the whole image when a hull vertex is not in front of the camera."""
+    hull = mesh.convex_hull.vertices if len(mesh.vertices) > 64 else mesh.vertices
+    x_cam = np.asarray(hull) @ cam_T_obj[:3, :3].T + cam_T_obj[:3, 3]
+    if len(x_cam) == 0 or not np.all(x_cam[:, 2] > 1e-6):
+        return 0, 0, width, height
+    uvw = x_cam @ K.T
+    uv = uvw[:, :2] / uvw[:, 2:]
+    lo = np.floor(uv.min(0)).astype(np.int64) - 1
+    hi = np.ceil(uv.max(0)).astype(np.int64) + 2
+    x0, y0 = (int(v) for v in np.clip(lo, 0, [width, height]))
+    x1, y1 = (int(v) for v in np.clip(hi, 0, [width, height]))
+    return x0, y0, max(x0, x1), max(y0, y1)
 
 
 def make_crop_view(

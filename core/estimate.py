@@ -308,6 +308,7 @@ def estimate_pose(
         tri_idx, snr, poses = best_triplets(
             x_all[ok], c_all[ok], cfg.n_triplets, cfg.n_hypotheses, gen
         )
+    pose_err = gt.pose_err(poses) if trace.active and gt is not None else None
     if trace.active:
         trace.emit(
             Triplets(
@@ -315,12 +316,14 @@ def estimate_pose(
                 snr=to_np(snr),
                 poses=to_np(poses),
                 n_drawn=cfg.n_triplets,
-                pose_err=gt.pose_err(poses) if gt is not None else None,
+                pose_err=pose_err,
             )
         )
 
-    # ---- stages 5 and 6: scoring and refinement
-    poses, total, best, maps = score_stage(problem, poses, cfg, trace, gt, timings, gen, say)
+    # ---- stages 5 and 6: scoring and refinement (the hypotheses are the triplets' poses)
+    poses, total, best, maps = score_stage(
+        problem, poses, cfg, trace, gt, timings, gen, say, pose_err=pose_err
+    )
     world_T_obj = refine_stage(problem, poses[best], maps, cfg, trace, gt, timings, gen, say)
     run.result = make_result(
         problem,

@@ -10,13 +10,14 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
 
 from core.config import EstimatorConfig
 from core.crops import CropSet
-from core.metrics import mspd, mssd, rt_errors
+from core.metrics import mspd, mssd, rt_errors, symmetric_points
 from core.problem import Problem
 from core.refine import refine_pose
 from core.scoring import ScoreMaps, combine_scores, score_maps, score_poses
@@ -64,13 +65,19 @@ class GroundTruth:
             eval_points=torch.tensor(vertices[::step], dtype=torch.float64, device=device),
         )
 
-    def pose_err(self, world_T_obj: torch.Tensor, chunk: int = 100) -> np.ndarray:
-        """MSSD (mm) of poses (H, 4, 4) on the subset of model points."""
+    @cached_property
+    def _gt_points(self) -> torch.Tensor:
+        """The GT side of :func:`~core.metrics.mssd`, once (:func:`symmetric_points`)."""
+        return symmetric_points(self.world_T_obj, self.eval_points, self.syms)
+
+    def pose_err(self, world_T_obj: torch.Tensor, chunk: int = 1000) -> np.ndarray:
+        """MSSD (mm) of poses (H, 4, 4) on the subset of model points (``chunk`` poses at a
+        time: (chunk, P, 3) float64 points; the errors do not depend on it)."""
         errs = [
-            mssd(T, self.world_T_obj, self.eval_points, self.syms)[0]
+            mssd(T, self.world_T_obj, self.eval_points, self.syms, self._gt_points)[0]
             for T in world_T_obj.split(chunk)
         ]
-        return to_np(torch.cat(errs))
+        return to_np(torch.cat(errs)) if errs else np.zeros(0)
 
 
 @contextmanager
@@ -92,11 +99,14 @@ def score_stage(
     gen: torch.Generator,
     say: Progress,
     sort: bool = False,
+    pose_err: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, int, ScoreMaps]:
     """Stage 5: score hypotheses (H, 4, 4); returns (poses, totals, index of the best, the
     score maps for :func:`refine_stage`).
 
     With ``sort`` the hypotheses come back in descending score order (best = 0).
+    ``pose_err``: (H,) the GT errors of ``poses`` if the caller has them (the trace's
+    triplets), else computed for the trace when it has a GT.
     """
     say("score hypotheses")
     with timed(timings, "score", problem.device):
@@ -108,8 +118,11 @@ def score_stage(
         if sort:
             order = torch.argsort(total, descending=True)
             poses, ms, cs, per_view, total = (t[order] for t in (poses, ms, cs, per_view, total))
+            pose_err = None if pose_err is None else pose_err[to_np(order)]
         best = int(total.argmax())
     if trace.active:
+        if pose_err is None and gt is not None:
+            pose_err = gt.pose_err(poses)
         trace.emit(
             Hypotheses(
                 poses=to_np(poses),
@@ -118,7 +131,7 @@ def score_stage(
                 total=to_np(total),
                 per_view_total=to_np(per_view),
                 best=best,
-                pose_err=gt.pose_err(poses) if gt is not None else None,
+                pose_err=pose_err,
                 per_view_mask=to_np(ms),
                 per_view_corr=to_np(cs),
             )

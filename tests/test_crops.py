@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from core.crops import crop_affine, gt_crop_set
+from core.crops import crop_affine, gt_crop_set, ray_cast_coords
 from core.errors import DataError
 
 
@@ -67,3 +67,29 @@ def test_bad_selection_is_explained(sample_dataset):
         gt_crop_set(sample_dataset, 1, group=99)
     with pytest.raises(DataError, match="unknown object id 77"):
         gt_crop_set(sample_dataset, 1, obj_id=77)
+
+
+def test_ray_cast_within_the_hull_box_hits_what_every_pixel_hits(crops, sample_dataset):
+    """Rays cast only inside the box of the projected hull find every hit of rays through all
+    pixel centres (trimesh directly): crops around the object, a pose half out of the image,
+    and one with the object partly behind the camera (then every pixel is cast)."""
+    mesh = sample_dataset.mesh(crops.obj_id)
+    v = crops.views[0]
+    shifted = v.cam_T_obj.copy()
+    shifted[0, 3] += 0.6 * shifted[2, 3] * 112 / v.K_crop[0, 0]  # half out of the crop
+    behind = v.cam_T_obj.copy()
+    behind[2, 3] = 0.0  # the camera centre inside the object's extent
+    for cam_T_obj in (v.cam_T_obj, crops.views[-1].cam_T_obj, shifted, behind):
+        K = v.K_crop
+        mask, coords = ray_cast_coords(mesh, cam_T_obj, K, 224, 200)
+        obj_T_cam = np.linalg.inv(cam_T_obj)
+        ys, xs = np.mgrid[0:200, 0:224]
+        pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], 1) @ np.linalg.inv(K).T
+        dirs = pix @ obj_T_cam[:3, :3].T
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        origins = np.broadcast_to(obj_T_cam[:3, 3], dirs.shape)
+        locs, idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+        want = np.zeros(224 * 200, bool)
+        want[idx] = True
+        assert want.sum() > 500 and np.array_equal(mask.reshape(-1), want)
+        np.testing.assert_allclose(coords.reshape(-1, 3)[idx], locs, atol=1e-4)
