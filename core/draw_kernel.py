@@ -1,29 +1,80 @@
-"""The second level of the single-view sampler's inverse CDF in one compiled loop (CPU).
+"""Inverse-CDF draws of the samplers in compiled loops (CPU): stage 3's u2s along the epipolar
+lines (:func:`line_draws`) and the second level of the single-view sampler
+(:func:`two_level_draws`).
 
-:func:`core.single_view.sample_rows_two_level` draws a surface sample per draw from
-``p(c | row) ∝ exp(scale * q_row · k_c)`` over N samples in two levels: the cumulative block
-sums per row (computed once per distinct row, in torch), then per draw the block and the key
-within it. The torch path of the second level gathers a (draws, block, E) tensor of keys per
-chunk of draws (6 MB per 1,024 draws) and runs ~15 passes over (draws, block) tensors; this
-loop reads the block's keys in place (stored channels first, so that the products vectorise
-over the block) and searches the cumulative sums per draw. The same arithmetic in float32
-and float64 as the torch path, but the products and ``exp`` round differently (sums in
-another order, fused multiply-adds, libm's ``expf``): a draw whose uniform lies within a
-rounding of an entry's border can take the neighbouring entry (none of 80,000 draws of a
-real single-view estimate did). 3x faster than the torch path for 80,000 draws over 70,000
-samples (0.14 against 0.42 s, one CPU thread).
+- :func:`core.single_view.sample_rows_two_level` draws a surface sample per draw from
+  ``p(c | row) ∝ exp(scale * q_row · k_c)`` over N samples in two levels: the cumulative
+  block sums per row (computed once per distinct row, in torch), then per draw the block and
+  the key within it. Its torch path gathers a (draws, block, E) tensor of keys per chunk of
+  draws (6 MB per 1,024 draws) and runs ~15 passes over (draws, block) tensors; the loop
+  reads the block's keys in place (channels first, so that the products vectorise over the
+  block): 0.06 against 0.42 s for 80,000 draws over 70,000 samples (one CPU thread).
+- Stage 3 (:func:`core.sampling.draw_batch`) gathers the queries of every line pixel
+  ((B, V, L, E), 30 MB per batch of 500 u1s), forms (B, C, V, L) logits and samples them
+  with :func:`core.sampling.sample_inverse_cdf`; the loop forms each row's logits in place
+  and draws from it: 0.2 against 0.45 s for the 5,000 u1s of an estimate.
+
+Both compute what their torch paths compute, in float32 and float64 as they do, but round
+differently (products and sums in another order, fused multiply-adds, and :func:`_exp32`
+for ``exp``): a draw whose uniform lies within a rounding of an entry's border can take the
+neighbouring entry (none of 320,000 single-view draws of 4 real estimates did; 3 of 250,000
+u2 draws of 2). Tests compare the paths and the draws' frequencies with the distributions.
 
 Compiled with numba on first use (cached on disk afterwards).
 """
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
-__all__ = ["two_level_draws"]
+
+@intrinsic
+def _bits_to_float32(typingctx, x):
+    """An int32's bits as a float32 (LLVM bitcast)."""
+    sig = types.float32(types.int32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return sig, codegen
+
+
+_LOG2E = np.float32(1.4426950408889634)
+_LN2_HI = np.float32(0.693359375)
+_LN2_LO = np.float32(-2.12194440e-4)
+_P = tuple(
+    np.float32(c)
+    for c in (
+        1.9875691500e-4,
+        1.3981999507e-3,
+        8.3334519073e-3,
+        4.1665795894e-2,
+        1.6666665459e-1,
+        5.0000001201e-1,
+    )
+)
+
+
+@numba.njit(inline="always", fastmath={"contract"})
+def _exp32(x):
+    """``exp`` of a float32 in [-87, 88] (the loops' arguments: clamped at the exponent
+    floor, shifted by at most ~60), within 2 ulp (tested): Cody-Waite reduction by ln 2, a
+    degree-7 polynomial (Cephes' coefficients) and the power of two built in the exponent
+    bits. Unlike libm's ``expf`` (a call), LLVM inlines and vectorises it: the loops ~1.7x
+    faster."""
+    n = np.floor(x * _LOG2E + np.float32(0.5))
+    r = x - n * _LN2_HI
+    r = r - n * _LN2_LO
+    p = ((((_P[0] * r + _P[1]) * r + _P[2]) * r + _P[3]) * r + _P[4]) * r + _P[5]
+    p = p * (r * r) + r + np.float32(1.0)
+    return p * _bits_to_float32((np.int32(n) + np.int32(127)) << np.int32(23))
+
+
+__all__ = ["line_draws", "two_level_draws"]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
@@ -81,7 +132,7 @@ def two_level_draws(
         total = 0.0
         for i in range(block):
             x = p[i] * sc if sc != 1.0 else p[i]
-            v = math.exp(max(x - m, lo_clamp)) if j * block + i < n_keys else np.float32(0.0)
+            v = _exp32(max(x - m, lo_clamp)) if j * block + i < n_keys else np.float32(0.0)
             p[i] = v
             total += np.float64(v)
         t = frac * total
@@ -93,3 +144,100 @@ def two_level_draws(
                 k = i
                 break
         out[d] = min(j * block + k, n_keys - 1)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def line_draws(
+    queries: np.ndarray,
+    base: np.ndarray,
+    keys: np.ndarray,
+    c_idx: np.ndarray,
+    flat: np.ndarray,
+    valid: np.ndarray,
+    u: np.ndarray,
+    block: int,
+    floor: float,
+    out: np.ndarray,
+    ok: np.ndarray,
+) -> None:
+    """Stage 3's draws: per (u1, c), K raster samples from ``p(u2 | u1, c)`` along the epipolar
+    lines of all views, by the two-level inverse CDF of :func:`core.sampling.sample_inverse_cdf`
+    over the (V x L) line samples (blocks of ``block``, ``floor`` the exponent's clamp).
+
+    The logits ``u2_base(u2) + q_u2 · k_c`` (:func:`core.sampling.u2_logits`; -inf where the
+    raster sample is invalid or below the mask floor) are formed in place, each line pixel's
+    query read once for the C samples of its u1.
+
+    Args:
+        queries: (V, S, E) float32; base: (V, S) float32 ``u2_base``; keys: (N, E) float32.
+        c_idx: (B, C) int64 samples of each u1.
+        flat: (B, V, L) int64 raster pixels (flat); valid: (B, V, L) bool.
+        u: (B, C, K) float64 uniforms.
+        out: (B, C, K) int64 output, the drawn index ``v * L + l`` into the raster;
+            ok: (B, C) bool output, False where no line sample is possible (then every index
+            is ``V L - 1``, as the torch path gives).
+    """
+    B, V, L = flat.shape
+    C, K, E = c_idx.shape[1], u.shape[2], keys.shape[1]
+    n = V * L
+    nb = (n + block - 1) // block
+    lg = np.empty((C, n), np.float32)
+    cb = np.empty(nb, np.float32)
+    kc = np.empty((C, E), np.float32)
+    minus_inf = np.float32(-np.inf)
+    lo_clamp = np.float32(floor)
+    for b in range(B):
+        for ci in range(C):
+            for e in range(E):
+                kc[ci, e] = keys[c_idx[b, ci], e]
+        for v in range(V):
+            for i in range(L):
+                j = v * L + i
+                f = flat[b, v, i]
+                x0 = base[v, f]
+                if not valid[b, v, i] or x0 == minus_inf:
+                    for ci in range(C):
+                        lg[ci, j] = minus_inf
+                    continue
+                for ci in range(C):
+                    d = np.float32(0.0)
+                    for e in range(E):
+                        d += queries[v, f, e] * kc[ci, e]
+                    lg[ci, j] = x0 + d
+        for ci in range(C):
+            row = lg[ci]
+            m = minus_inf
+            for j in range(n):
+                m = max(m, row[j])
+            shift = m if m > minus_inf else np.float32(0.0)
+            for j in range(n):  # the row's exponentials, in place (0 for excluded samples)
+                x = row[j]
+                row[j] = np.float32(0.0) if x == minus_inf else _exp32(max(x - shift, lo_clamp))
+            acc = 0.0  # cumulative block sums, float64 accumulation of float32 values
+            for k in range(nb):
+                s = np.float32(0.0)
+                for j in range(k * block, min((k + 1) * block, n)):
+                    s += row[j]
+                acc += np.float64(s)
+                cb[k] = np.float32(acc)
+            ok[b, ci] = m > minus_inf
+            for t in range(K):
+                target = np.float32(u[b, ci, t] * np.float64(cb[nb - 1]))
+                lo, hi = 0, nb  # blocks whose cumulative sum <= target
+                while lo < hi:
+                    mid = (lo + hi) // 2
+                    if cb[mid] <= target:
+                        lo = mid + 1
+                    else:
+                        hi = mid
+                jb = min(lo, nb - 1)
+                rest = target - (cb[jb - 1] if jb > 0 else np.float32(0.0))
+                inner = 0.0
+                k_in = block - 1
+                for i in range(block):  # entries past the end weigh nothing
+                    j = jb * block + i
+                    inner += np.float64(row[j]) if j < n else 0.0
+                    if np.float32(inner) > rest:
+                        k_in = i
+                        break
+                out[b, ci, t] = min(jb * block + k_in, n - 1)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from core.draw_kernel import line_draws
 from core.geometry import (
     LineRaster,
     clip_lines_to_image,
@@ -19,7 +20,7 @@ from core.geometry import (
     rasterize_lines,
     triangulate_rays,
 )
-from core.numerics import exp_shifted
+from core.numerics import EXP_FLOOR, exp_shifted
 from core.problem import Problem, bounded_rows, max_norm
 
 
@@ -41,10 +42,14 @@ class Uniforms:
         return Uniforms(c.to(device), u2.to(device))
 
 
+CDF_BLOCK = 128
+"""Entries per block of the two-level inverse CDF (:func:`sample_inverse_cdf`)."""
+
+
 def sample_inverse_cdf(
     logits: torch.Tensor,
     u: torch.Tensor,
-    block: int = 128,
+    block: int = CDF_BLOCK,
     finite: bool = False,
     bounded: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -221,22 +226,37 @@ def draw_batch(
     u_c: torch.Tensor,
     u_u2: torch.Tensor,
     keep_full: bool = False,
+    compiled: bool | None = None,
 ) -> DrawBatch:
     """Stages 2 and 3 for a batch of u1s with given uniforms (deterministic).
 
     Args:
         view: (B,) int64; pix: (B, 2) int64 (x, y) crop pixels of u1.
         u_c: (B, C) and u_u2: (B, C, K) uniforms.
-        keep_full: keep the full distributions (for the trace and probes).
+        keep_full: keep the full distributions (for the trace and probes; the draws are the
+            same with or without).
+        compiled: stage 3's draws in one compiled loop (:func:`core.draw_kernel.line_draws`);
+            None: on the CPU. Otherwise :func:`u2_logits` and :func:`sample_inverse_cdf`
+            (CUDA): the same distribution, the draws equal up to the rounding of the logits
+            and their sums (tested).
     """
     B, C, K = u_u2.shape
     c_idx, logits_c = sample_c(problem, view, pix, u_c, keep_full)
     uv1 = pix.to(torch.float64)
     raster = epipolar_raster(problem, view, uv1)
-    lg = u2_logits(problem, raster, c_idx)  # (B, C, V, L)
-    V, L = lg.shape[2], lg.shape[3]
-    flat_idx, ok = sample_inverse_cdf(lg.reshape(B * C, V * L), u_u2.reshape(B * C, K))
-    flat_idx = flat_idx.reshape(B, C, K)
+    V, L = raster.valid.shape[1:]
+    if compiled is None:
+        compiled = problem.device.type == "cpu"
+    lg = u2_logits(problem, raster, c_idx) if keep_full or not compiled else None
+    if compiled:
+        flat_idx = torch.empty(B, C, K, dtype=torch.int64)
+        ok = torch.empty(B, C, dtype=torch.bool)
+        args = (problem.queries, problem.u2_base, problem.keys, c_idx, raster.flat, raster.valid)
+        args += (u_u2, CDF_BLOCK, EXP_FLOOR, flat_idx, ok)
+        line_draws(*(a.contiguous().numpy() if torch.is_tensor(a) else a for a in args))
+    else:
+        flat_idx, ok = sample_inverse_cdf(lg.reshape(B * C, V * L), u_u2.reshape(B * C, K))
+        flat_idx = flat_idx.reshape(B, C, K)
     view2 = flat_idx // L
     li = flat_idx % L
     bi = torch.arange(B, device=problem.device)[:, None, None].expand(B, C, K)

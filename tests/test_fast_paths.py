@@ -208,7 +208,6 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     J_w, g_w = fast.value_and_grad(fast.x0)
     assert J_r == J_w and np.array_equal(g_r, g_w) and np.isfinite(g_r).all()
 
-
     # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
     from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad
 
