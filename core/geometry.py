@@ -31,6 +31,8 @@ import numpy as np
 import roma
 import torch
 
+from core.raster_kernel import line_samples
+
 __all__ = [
     "LineRaster",
     "RayTriangulation",
@@ -333,7 +335,11 @@ class LineRaster(NamedTuple):
 
 
 def rasterize_lines(
-    lines: torch.Tensor, width: int, height: int, num_samples: int | None = None
+    lines: torch.Tensor,
+    width: int,
+    height: int,
+    num_samples: int | None = None,
+    compiled: bool | None = None,
 ) -> LineRaster:
     """Rasterise lines into the pixels of a W x H image (digital differential analyser).
 
@@ -350,6 +356,8 @@ def rasterize_lines(
         width, height: image size W, H.
         num_samples: padded length L; default ``max(W, H)``, the most any line can need
             (with a smaller L, the pixels past the first L of a line are dropped).
+        compiled: the per-sample pass in one compiled loop
+            (:func:`core.raster_kernel.line_samples`, the same numbers); None: on the CPU.
 
     Returns:
         :class:`LineRaster` with shapes (..., N, L, 2) / (..., N, L).
@@ -372,13 +380,25 @@ def rasterize_lines(
     )
     start = start.clamp_min(0)
     stop = torch.minimum(stop, size_major)
+    num_coef = torch.where(x_major, a, b)
+    den = torch.where(x_major, b, a)
+    den = torch.where(den.abs() > 0, den, torch.ones_like(den))
+    if compiled is None:
+        compiled = lines.device.type == "cpu" and lines.dtype == torch.float64
+    if compiled:
+        shape = x_major.shape
+        per_line = (x_major, start, stop, ok, num_coef, c, den, size_minor)
+        uv = torch.empty(*shape, L, 2, dtype=torch.float64)
+        pix = torch.empty(*shape, L, 2, dtype=torch.int64)
+        flat = torch.empty(*shape, L, dtype=torch.int64)
+        valid = torch.empty(*shape, L, dtype=torch.bool)
+        out = (t.view(-1, *t.shape[len(shape) :]).numpy() for t in (uv, pix, flat, valid))
+        line_samples(*(t.reshape(-1).contiguous().numpy() for t in per_line), width, *out)
+        return LineRaster(uv=uv, pix=pix, flat=flat, valid=valid)
     k = torch.arange(L, dtype=lines.dtype, device=lines.device)
     major = start[..., None] + k  # (..., N, L)
     valid = ok[..., None] & (major <= stop[..., None])
     # minor coordinate on the line: x-major: y = -(a x + c) / b ; y-major: x = -(b y + c) / a
-    num_coef = torch.where(x_major, a, b)
-    den = torch.where(x_major, b, a)
-    den = torch.where(den.abs() > 0, den, torch.ones_like(den))
     minor = -(num_coef[..., None] * major + c[..., None]) / den[..., None]
     minor = torch.minimum(minor.clamp_min(0), size_minor[..., None])
     major = torch.where(valid, major, torch.zeros_like(major))

@@ -304,6 +304,25 @@ def test_rasterize_lines_excludes_out_of_image_pixels() -> None:
     assert agree > 0.999
 
 
+def test_rasterize_lines_compiled_pass_equals_the_torch_path_bit_for_bit() -> None:
+    """The compiled per-sample pass (the CPU's) and the torch tensors (CUDA's): every output
+    the same bit for bit, for random, epipolar, far, degenerate and batched lines."""
+    K1, T1, K2, T2 = _two_cameras()
+    F = G.fundamental_from_cameras(K1, T1, K2, T2)
+    uv1 = torch.rand(300, 2, generator=_gen(9), dtype=F64) * 223
+    extra = torch.tensor([[0.0, 1.0, 500.0], [0.0, 0.0, 1.0], [1.0, -1.0, 0.0]], dtype=F64)
+    for lines, (W, H) in (
+        (_random_lines(400, 64, 48, 3), (64, 48)),
+        (torch.cat([G.epipolar_lines(F, uv1), extra]), (224, 224)),
+        (G.epipolar_lines(F, uv1).reshape(3, 100, 3), (224, 200)),
+    ):
+        fast = G.rasterize_lines(lines, W, H)
+        slow = G.rasterize_lines(lines, W, H, compiled=False)
+        assert fast.valid.sum() > 1000
+        for a, b in zip(fast, slow, strict=True):
+            assert a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b)
+
+
 # ---------------------------------------------------------------------------------------------
 # Triangulation
 # ---------------------------------------------------------------------------------------------
