@@ -146,7 +146,7 @@ def two_level_draws(
         out[d] = min(j * block + k, n_keys - 1)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
 def line_draws(
     queries: np.ndarray,
     base: np.ndarray,
@@ -178,7 +178,7 @@ def line_draws(
             is ``V L - 1``, as the torch path gives).
     """
     B, V, L = flat.shape
-    C, K, E = c_idx.shape[1], u.shape[2], keys.shape[1]
+    C, E = c_idx.shape[1], keys.shape[1]
     n = V * L
     nb = (n + block - 1) // block
     lg = np.empty((C, n), np.float32)
@@ -209,35 +209,47 @@ def line_draws(
             m = minus_inf
             for j in range(n):
                 m = max(m, row[j])
-            shift = m if m > minus_inf else np.float32(0.0)
-            for j in range(n):  # the row's exponentials, in place (0 for excluded samples)
-                x = row[j]
-                row[j] = np.float32(0.0) if x == minus_inf else _exp32(max(x - shift, lo_clamp))
-            acc = 0.0  # cumulative block sums, float64 accumulation of float32 values
-            for k in range(nb):
-                s = np.float32(0.0)
-                for j in range(k * block, min((k + 1) * block, n)):
-                    s += row[j]
-                acc += np.float64(s)
-                cb[k] = np.float32(acc)
             ok[b, ci] = m > minus_inf
-            for t in range(K):
-                target = np.float32(u[b, ci, t] * np.float64(cb[nb - 1]))
-                lo, hi = 0, nb  # blocks whose cumulative sum <= target
-                while lo < hi:
-                    mid = (lo + hi) // 2
-                    if cb[mid] <= target:
-                        lo = mid + 1
-                    else:
-                        hi = mid
-                jb = min(lo, nb - 1)
-                rest = target - (cb[jb - 1] if jb > 0 else np.float32(0.0))
-                inner = 0.0
-                k_in = block - 1
-                for i in range(block):  # entries past the end weigh nothing
-                    j = jb * block + i
-                    inner += np.float64(row[j]) if j < n else 0.0
-                    if np.float32(inner) > rest:
-                        k_in = i
-                        break
-                out[b, ci, t] = min(jb * block + k_in, n - 1)
+            shift = m if m > minus_inf else np.float32(0.0)
+            _draw_row(row, shift, u[b, ci], block, lo_clamp, cb, out[b, ci])
+
+
+@numba.njit(inline="always", fastmath={"contract", "reassoc"}, error_model="numpy")
+def _draw_row(row, shift, u, block, lo_clamp, cb, out):
+    """K draws (``u``: (K,) float64) from ``p_j ∝ exp(max(row_j - shift, lo_clamp))`` (0 for
+    -inf) over a row of n logits, into ``out`` (K,) int64: the block (of ``block`` entries)
+    by the cumulative block sums (``cb``: (nb,) float32 scratch), the entry by the block's
+    cumulative sums, as :func:`core.sampling.sample_inverse_cdf` (a row of zeros gives n - 1)."""
+    n = row.shape[0]
+    nb = (n + block - 1) // block
+    minus_inf = np.float32(-np.inf)
+    acc = 0.0  # cumulative block sums, float64 accumulation of float32 values
+    for k in range(nb):
+        s = np.float32(0.0)
+        for j in range(k * block, min((k + 1) * block, n)):
+            x = row[j]
+            s += np.float32(0.0) if x == minus_inf else _exp32(max(x - shift, lo_clamp))
+        acc += np.float64(s)
+        cb[k] = np.float32(acc)
+    for t in range(u.shape[0]):
+        target = np.float32(u[t] * np.float64(cb[nb - 1]))
+        lo, hi = 0, nb  # blocks whose cumulative sum <= target
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cb[mid] <= target:
+                lo = mid + 1
+            else:
+                hi = mid
+        jb = min(lo, nb - 1)
+        rest = target - (cb[jb - 1] if jb > 0 else np.float32(0.0))
+        inner = 0.0
+        k_in = block - 1
+        for i in range(block):  # entries past the end weigh nothing
+            j = jb * block + i
+            if j < n:
+                x = row[j]
+                inner += 0.0 if x == minus_inf else np.float64(_exp32(max(x - shift, lo_clamp)))
+            if np.float32(inner) > rest:
+                k_in = i
+                break
+        out[t] = min(jb * block + k_in, n - 1)

@@ -241,12 +241,12 @@ def draw_batch(
             and their sums (tested).
     """
     B, C, K = u_u2.shape
+    if compiled is None:
+        compiled = problem.device.type == "cpu"
     c_idx, logits_c = sample_c(problem, view, pix, u_c, keep_full)
     uv1 = pix.to(torch.float64)
     raster = epipolar_raster(problem, view, uv1)
     V, L = raster.valid.shape[1:]
-    if compiled is None:
-        compiled = problem.device.type == "cpu"
     lg = u2_logits(problem, raster, c_idx) if keep_full or not compiled else None
     if compiled:
         flat_idx = torch.empty(B, C, K, dtype=torch.int64)
