@@ -167,20 +167,27 @@ def _dilate3x3(m: torch.Tensor, s: int) -> torch.Tensor:
 
 
 def render_low(
-    problem: Problem, maps: ScoreMaps, view: int, cam_T_obj: torch.Tensor, compiled: bool = True
+    problem: Problem,
+    maps: ScoreMaps,
+    view: int,
+    cam_T_obj: torch.Tensor,
+    compiled: bool = True,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(b, s*s) int32 index of the visible surface sample per low-res pixel, -1 where none.
 
     ``cam_T_obj``: (b, 4, 4) float32 poses in camera ``view``. With ``compiled``, on the CPU
     without back-face culling, by the compiled z-buffer :func:`core.score_kernel.splat_indices`
     (the same pixels up to float32 rounding at pixel borders, tested); otherwise by
-    :func:`core.splat.splat_visible`.
+    :func:`core.splat.splat_visible`. ``out``: a contiguous (b, s*s) int32 tensor to write
+    (returned).
     """
     if compiled and cam_T_obj.device.type == "cpu" and not maps.cull_backfaces:
         K = maps.K[view].clone()
         K[:2, 2] += 0.5  # floor(u + 0.5) is the pixel
         M = (K @ cam_T_obj[:, :3, :].float()).contiguous()  # (b, 3, 4)
-        out = torch.empty(cam_T_obj.shape[0], maps.s * maps.s, dtype=torch.int32)
+        if out is None:
+            out = torch.empty(cam_T_obj.shape[0], maps.s * maps.s, dtype=torch.int32)
         pts = problem.points.float().T.contiguous()  # (3, N)
         splat_indices(pts.numpy(), M.numpy(), maps.s, 1e-3, out.numpy())
         return out
@@ -192,7 +199,8 @@ def render_low(
         maps.s,
         maps.s,
     )
-    return rend.index.reshape(cam_T_obj.shape[0], -1).to(torch.int32)
+    index = rend.index.reshape(cam_T_obj.shape[0], -1).to(torch.int32)
+    return index if out is None else out.copy_(index)
 
 
 def corr_log_p(
@@ -299,18 +307,25 @@ def score_poses(
     dev = problem.device
     mask_score = torch.empty(H, V, device=dev)
     corr_score = torch.empty(H, V, device=dev)
+    S = maps.s * maps.s
     for v in range(V):
         cam_T_obj = (problem.cam_T_world[v] @ world_T_obj).float()
-        idx = torch.cat(
-            [render_low(problem, maps, v, T) for T in cam_T_obj.split(chunk)]
-        )  # (H, s*s)
-        rendered = idx >= 0
-        any_rendered = rendered.any(0)
+        # per chunk of hypotheses, while its rendering is in cache: the mask score, the
+        # rendered pixel count and the union of rendered pixels (the same numbers per row as
+        # over all hypotheses at once, without (H, s*s) temporaries)
+        idx = torch.empty(H, S, dtype=torch.int32, device=dev)
+        any_rendered = torch.zeros(S, dtype=torch.bool, device=dev)
+        count = torch.empty(H, dtype=torch.int64, device=dev)
+        for a in range(0, H, chunk):
+            i = render_low(problem, maps, v, cam_T_obj[a : a + chunk], out=idx[a : a + chunk])
+            rendered = i >= 0
+            any_rendered |= rendered.any(0)
+            m = torch.where(rendered, maps.log_m[v], maps.log_not_m[v]).mean(-1)
+            mask_score[a : a + chunk, v] = m
+            count[a : a + chunk] = rendered.sum(-1)
         need = _dilate3x3(any_rendered, maps.s).nonzero()[:, 0]
         fill_lse(problem, maps, v, need)
-        mask_score[:, v] = torch.where(rendered, maps.log_m[v], maps.log_not_m[v]).mean(-1)
         pixels = any_rendered.nonzero()[:, 0]
-        count = rendered.sum(-1)
         total = torch.cat([corr_scores(problem, maps, v, i, pixels) for i in idx.split(chunk)])
         corr_score[:, v] = torch.where(count > 0, total / count.clamp_min(1), -math.inf).float()
     return mask_score, corr_score
