@@ -65,7 +65,12 @@ from core.geometry import (
     transform_points,
 )
 from core.problem import Problem, logsumexp_subset
-from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad, missing_denominators
+from core.refine_kernel import (
+    BUF_COLUMNS,
+    CORNER_COLUMNS,
+    keyed_lookup_grad,
+    missing_denominators,
+)
 
 OUTSIDE_LOG_P = -2.0
 """With ``outside_penalty``: ``log p(c | u) / log N`` of a point projecting off the crop or
@@ -224,6 +229,8 @@ class RefineObjective:
             C = p.cam_T_world.cpu().numpy()
             self.C_np, self.c_np = C[:, :3, :3].copy(), C[:, :3, 3].copy()
             self.buf_np = np.empty((self.pts_np.shape[1], BUF_COLUMNS))  # the kernel's scratch
+            # each point's last cell and its corners' products, kept between evaluations
+            self.corners_np = np.full((V, self.pts_np.shape[1], CORNER_COLUMNS), -1.0)
 
     def _fill_denominators(self, grid: torch.Tensor) -> None:
         """Compute ``D`` at every pixel that bilinear lookups at ``grid`` (V, 1, n, 2) read.
@@ -302,6 +309,7 @@ class RefineObjective:
             gb,
             self.buf_np,
             np.zeros(2),  # from view 0; where a view read a missing D, from that view on
+            self.corners_np,
         )
         total = keyed_lookup_grad(*args)
         if math.isnan(total):

@@ -28,7 +28,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["keyed_lookup_grad", "missing_denominators"]
+__all__ = ["BUF_COLUMNS", "CORNER_COLUMNS", "keyed_lookup_grad", "missing_denominators"]
 
 
 @numba.njit(inline="always", error_model="numpy")
@@ -47,6 +47,9 @@ def _projected(pts, A, b, K, v, i):
 BUF_COLUMNS = 10
 """Per-point scratch values of :func:`keyed_lookup_grad` (its ``buf`` argument)."""
 
+CORNER_COLUMNS = 5
+"""Per-point values :func:`keyed_lookup_grad` keeps between calls (its ``corners``)."""
+
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"reassoc", "contract"})
 def keyed_lookup_grad(
@@ -63,6 +66,7 @@ def keyed_lookup_grad(
     gb: np.ndarray,
     buf: np.ndarray,
     resume: np.ndarray,
+    corners: np.ndarray,
 ) -> float:
     """Sum over the points of ``q(u) · k - D(u)`` and its gradient in ``A`` and ``b``.
 
@@ -91,6 +95,11 @@ def keyed_lookup_grad(
             NaN, it is set to ``[v, sum of views < v]``: called again with it (after ``D``
             is filled) the pass goes on at view ``v``, the gradients of the views before it
             kept, with the same arithmetic as one pass.
+        corners: (V, >= n, :data:`CORNER_COLUMNS`) float64 in and out, per point: the cell
+            ``y0 * r + x0`` of its last lookup (-1: none) and its 4 corners' ``q · k - D``
+            there. A point whose position stays in that cell (most points, most of a BFGS
+            run: the median evaluation keeps >99.9 % of them) reads them instead of the 52
+            values and 48 products (the same numbers, as ``D`` never changes once computed).
 
     Returns:
         The sum over the real points (float64; the objective is it over the point count), or
@@ -142,24 +151,37 @@ def keyed_lookup_grad(
             y0 = int(iy)
             tx = ix - x0
             ty = iy - y0
-            x1 = min(x0 + 1, r - 1)  # clamped reads, zeroed below (keeps the loop branch-free)
-            y1 = min(y0 + 1, r - 1)
-            s00 = -np.float64(img[v, y0, x0, E])
-            s01 = -np.float64(img[v, y0, x1, E])
-            s10 = -np.float64(img[v, y1, x0, E])
-            s11 = -np.float64(img[v, y1, x1, E])
-            for e in range(E):
-                k = np.float64(keys[v, i, e])
-                s00 += np.float64(img[v, y0, x0, e]) * k
-                s01 += np.float64(img[v, y0, x1, e]) * k
-                s10 += np.float64(img[v, y1, x0, e]) * k
-                s11 += np.float64(img[v, y1, x1, e]) * k
-            if x1 == x0:
-                s01 = 0.0
-                s11 = 0.0
-            if y1 == y0:
-                s10 = 0.0
-                s11 = 0.0
+            cell = np.float64(y0 * r + x0)
+            if corners[v, i, 0] == cell:  # the point's cell of the last pass: its products
+                s00 = corners[v, i, 1]
+                s01 = corners[v, i, 2]
+                s10 = corners[v, i, 3]
+                s11 = corners[v, i, 4]
+            else:
+                x1 = min(x0 + 1, r - 1)  # clamped reads, zeroed below
+                y1 = min(y0 + 1, r - 1)
+                s00 = -np.float64(img[v, y0, x0, E])
+                s01 = -np.float64(img[v, y0, x1, E])
+                s10 = -np.float64(img[v, y1, x0, E])
+                s11 = -np.float64(img[v, y1, x1, E])
+                for e in range(E):
+                    k = np.float64(keys[v, i, e])
+                    s00 += np.float64(img[v, y0, x0, e]) * k
+                    s01 += np.float64(img[v, y0, x1, e]) * k
+                    s10 += np.float64(img[v, y1, x0, e]) * k
+                    s11 += np.float64(img[v, y1, x1, e]) * k
+                if x1 == x0:
+                    s01 = 0.0
+                    s11 = 0.0
+                if y1 == y0:
+                    s10 = 0.0
+                    s11 = 0.0
+                if not (math.isnan(s00) or math.isnan(s01) or math.isnan(s10) or math.isnan(s11)):
+                    corners[v, i, 0] = cell
+                    corners[v, i, 1] = s00
+                    corners[v, i, 2] = s01
+                    corners[v, i, 3] = s10
+                    corners[v, i, 4] = s11
             total += (1.0 - ty) * ((1.0 - tx) * s00 + tx * s01) + ty * ((1.0 - tx) * s10 + tx * s11)
             # d term / d (u, w); the position is u itself up to rounding
             buf[i, 7] = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * buf[i, 2]

@@ -200,7 +200,9 @@ class DrawBatch:
         x: (B, C, K, 3) float64 world mm; ``valid``: (B, C, K) bool.
         o1, d1: (B, 3) ray of u1; ``o2``, ``d2``: (B, C, K, 3) rays of the u2s (world).
         c_log: (B, N) log p(c|u1) (only with ``keep_full``); ``raster``, ``u2_log``:
-            (B, V, L) raster and (B, C, V, L) logits (only with ``keep_full``).
+            (B, V, L) raster and (B, C, V, L) logits (only with ``keep_full``; those of
+            :func:`u2_logits`, which the compiled u2 draws form again in their loop, equal up
+            to float32 rounding).
     """
 
     view: torch.Tensor

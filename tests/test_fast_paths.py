@@ -167,7 +167,7 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     def spy(*args):
         total = kernel(*args)
         if math.isnan(total):
-            resumed_at.append(int(args[-1][0]))
+            resumed_at.append(int(args[-2][0]))  # the resume argument
         return total
 
     monkeypatch.setattr(refine_module, "keyed_lookup_grad", spy)
@@ -189,6 +189,14 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
             J_f, g_f = fast.value_and_grad(x.numpy())
             J_f2, g_f2 = fast.value_and_grad(x.numpy())  # D complete: one pass from view 0
             assert J_f2 == J_f and np.array_equal(g_f2, g_f)
+            # a tiny step keeps most points in their cells: the kept corner products give what
+            # a pass without them (a cleared cache) gives, bit for bit
+            step = x.numpy() + 1e-4
+            kept = fast.value_and_grad(step)
+            hits = (fast.corners_np[..., 0] >= 0).mean()
+            fast.corners_np[:] = -1.0
+            cleared = fast.value_and_grad(step)
+            assert hits > 0.3 and kept[0] == cleared[0] and np.array_equal(kept[1], cleared[1])
             xr = x.clone().requires_grad_(True)
             J = slow.value(xr)
             (g_s,) = torch.autograd.grad(J, xr)
@@ -209,7 +217,7 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     assert J_r == J_w and np.array_equal(g_r, g_w) and np.isfinite(g_r).all()
 
     # a point at the camera centre projects to 0 / 0: a finite value, no gradient, no crash
-    from core.refine_kernel import BUF_COLUMNS, keyed_lookup_grad
+    from core.refine_kernel import BUF_COLUMNS, CORNER_COLUMNS, keyed_lookup_grad
 
     img = fast.img_np
     pts = np.zeros((1, 1, 3))
@@ -218,10 +226,11 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     keys = fast.keys_np[:1, :1].copy()
     args = (pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys)
     scratch = np.empty((1, BUF_COLUMNS))
-    total = keyed_lookup_grad(*args, False, 0.0, gA, gb, scratch, np.zeros(2))
+    corners = np.full((1, 1, CORNER_COLUMNS), -1.0)
+    total = keyed_lookup_grad(*args, False, 0.0, gA, gb, scratch, np.zeros(2), corners)
     assert np.isfinite(total) and not gA.any() and not gb.any()
     # with the outside penalty it scores the penalty, no gradient either
-    total = keyed_lookup_grad(*args, True, -7.0, gA, gb, scratch, np.zeros(2))
+    total = keyed_lookup_grad(*args, True, -7.0, gA, gb, scratch, np.zeros(2), corners)
     assert total == -7.0 and not gA.any() and not gb.any()
 
 
