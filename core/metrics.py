@@ -179,10 +179,15 @@ def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_i
 
 def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Convert a depth image (H, W) (z, mm) to distances along the pixel rays (mm)."""
-    h, w = depth.shape
+    return depth * _ray_lengths(depth.shape, K)
+
+
+def _ray_lengths(shape: tuple[int, ...], K: np.ndarray) -> np.ndarray:
+    """(H, W) length of each pixel's ray per unit of depth, ``|K^-1 (x, y, 1)|``."""
+    h, w = shape
     xs = (np.arange(w) - K[0, 2]) / K[0, 0]
     ys = (np.arange(h) - K[1, 2]) / K[1, 1]
-    return depth * np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2 + 1.0)
+    return np.sqrt(xs[None, :] ** 2 + ys[:, None] ** 2 + 1.0)
 
 
 def _visible(dist_test: np.ndarray, dist_model: np.ndarray, delta: float) -> np.ndarray:
@@ -213,9 +218,8 @@ def vsd(
     Returns:
         (T,) errors in [0, 1].
     """
-    d_test = depth_to_distance(depth_test, K)
-    d_gt = depth_to_distance(depth_gt, K)
-    d_est = depth_to_distance(depth_est, K)
+    rays = _ray_lengths(depth_test.shape, K)  # depth_to_distance of the three, once
+    d_test, d_gt, d_est = depth_test * rays, depth_gt * rays, depth_est * rays
     visib_gt = _visible(d_test, d_gt, delta)
     visib_est = _visible(d_test, d_est, delta) | (visib_gt & (d_est > 0))
     inter = visib_gt & visib_est
