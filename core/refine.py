@@ -228,7 +228,7 @@ class RefineObjective:
             self.img_np = self.img.permute(0, 2, 3, 1).numpy()  # (V, r, r, E + 1)
             C = p.cam_T_world.cpu().numpy()
             self.C_np, self.c_np = C[:, :3, :3].copy(), C[:, :3, 3].copy()
-            self.buf_np = np.empty((self.pts_np.shape[1], BUF_COLUMNS))  # the kernel's scratch
+            self.buf_np = np.empty((BUF_COLUMNS, self.pts_np.shape[1]))  # the kernel's scratch
             # each point's last cell and its corners' products, kept between evaluations
             self.corners_np = np.full((V, self.pts_np.shape[1], CORNER_COLUMNS), -1.0)
 

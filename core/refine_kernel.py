@@ -89,7 +89,8 @@ def keyed_lookup_grad(
             at the camera centre, whose projection is 0 / 0, reads column or row 0 with no
             gradient: torch's ``grid_sample`` backward crashes on such a NaN position.)
         gA, gb: (V, 3, 3), (V, 3) float64 outputs: ``d sum / d A``, ``d sum / d b``.
-        buf: (>= n, :data:`BUF_COLUMNS`) float64 scratch.
+        buf: (:data:`BUF_COLUMNS`, >= n) float64 scratch (one row per quantity: contiguous
+            per point, so that the passes vectorise their loads and stores).
         resume: (2,) float64 in and out: the view to start at and the sum of the views
             before it (``[0, 0]`` for a whole evaluation). When view ``v``'s lookups read a
             NaN, it is set to ``[v, sum of views < v]``: called again with it (after ``D``
@@ -129,24 +130,24 @@ def keyed_lookup_grad(
             iy = (((w + 0.5) * scale - 1.0 + 1.0) * r - 1.0) / 2.0
             in_x = (ix > 0.0) & (ix < lim)
             in_y = (iy > 0.0) & (iy < lim)
-            buf[i, 0] = ix if in_x else (lim if ix >= lim else 0.0)
-            buf[i, 1] = iy if in_y else (lim if iy >= lim else 0.0)
-            buf[i, 2] = 1.0 if in_x else 0.0
-            buf[i, 3] = 1.0 if in_y else 0.0
-            buf[i, 4] = u
-            buf[i, 5] = w
-            buf[i, 6] = a2
+            buf[0, i] = ix if in_x else (lim if ix >= lim else 0.0)
+            buf[1, i] = iy if in_y else (lim if iy >= lim else 0.0)
+            buf[2, i] = 1.0 if in_x else 0.0
+            buf[3, i] = 1.0 if in_y else 0.0
+            buf[4, i] = u
+            buf[5, i] = w
+            buf[6, i] = a2
             seen = (Z > 0.0) & (u >= -0.5) & (u <= hi) & (w >= -0.5) & (w <= hi)
-            buf[i, 9] = 1.0 if seen else 0.0
+            buf[9, i] = 1.0 if seen else 0.0
         # pass 2: the corners' q · k - D; a corner past the last row or column weighs nothing
         for i in range(n):
-            if outside and buf[i, 9] == 0.0:
+            if outside and buf[9, i] == 0.0:
                 total += outside_value
-                buf[i, 7] = 0.0
-                buf[i, 8] = 0.0
+                buf[7, i] = 0.0
+                buf[8, i] = 0.0
                 continue
-            ix = buf[i, 0]
-            iy = buf[i, 1]
+            ix = buf[0, i]
+            iy = buf[1, i]
             x0 = int(ix)  # ix >= 0: the floor
             y0 = int(iy)
             tx = ix - x0
@@ -184,8 +185,8 @@ def keyed_lookup_grad(
                     corners[v, i, 4] = s11
             total += (1.0 - ty) * ((1.0 - tx) * s00 + tx * s01) + ty * ((1.0 - tx) * s10 + tx * s11)
             # d term / d (u, w); the position is u itself up to rounding
-            buf[i, 7] = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * buf[i, 2]
-            buf[i, 8] = ((1.0 - tx) * (s10 - s00) + tx * (s11 - s01)) * buf[i, 3]
+            buf[7, i] = ((1.0 - ty) * (s01 - s00) + ty * (s11 - s10)) * buf[2, i]
+            buf[8, i] = ((1.0 - tx) * (s10 - s00) + tx * (s11 - s01)) * buf[3, i]
         if total != total:  # a D not computed yet: the caller fills it and calls again
             gA[v:] = np.nan
             gb[v:] = np.nan
@@ -197,13 +198,13 @@ def keyed_lookup_grad(
         g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = 0.0
         h0 = h1 = h2 = 0.0
         for i in range(n):
-            du = buf[i, 7]
-            dw = buf[i, 8]
+            du = buf[7, i]
+            dw = buf[8, i]
             moves = (du != 0.0) | (dw != 0.0)
-            inv = 1.0 / buf[i, 6] if moves else 0.0
+            inv = 1.0 / buf[6, i] if moves else 0.0
             da0 = du * inv
             da1 = dw * inv
-            da2 = -(du * buf[i, 4] + dw * buf[i, 5]) * inv if moves else 0.0  # u may be NaN
+            da2 = -(du * buf[4, i] + dw * buf[5, i]) * inv if moves else 0.0  # u may be NaN
             gX = fx * da0 + k10 * da1 + k20 * da2
             gY = sk * da0 + fy * da1 + k21 * da2
             gZ = cx * da0 + cy * da1 + k22 * da2

@@ -225,7 +225,7 @@ def test_compiled_refinement_pass_equals_the_torch_path(monkeypatch):
     gA, gb = np.empty((1, 3, 3)), np.empty((1, 3))
     keys = fast.keys_np[:1, :1].copy()
     args = (pts, np.ones(1, np.int64), A, b, fast.K_np[:1], img[:1], keys)
-    scratch = np.empty((1, BUF_COLUMNS))
+    scratch = np.empty((BUF_COLUMNS, 1))
     corners = np.full((1, 1, CORNER_COLUMNS), -1.0)
     total = keyed_lookup_grad(*args, False, 0.0, gA, gb, scratch, np.zeros(2), corners)
     assert np.isfinite(total) and not gA.any() and not gb.any()
