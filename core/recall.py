@@ -53,6 +53,20 @@ def match_count(scores: np.ndarray, err: np.ndarray, is_target: np.ndarray, th: 
     return int((matched & is_target).sum())
 
 
+def match_counts(
+    scores: np.ndarray, err: np.ndarray, is_target: np.ndarray, thresholds: np.ndarray
+) -> np.ndarray:
+    """:func:`match_count` at each of ``thresholds`` (T,): (T,) int. One estimate (the usual
+    case: one pose per image and object) matches the first GT of its smallest error, where
+    that error is below the threshold, so all thresholds take one comparison."""
+    thresholds = np.asarray(thresholds, dtype=np.float64)
+    if err.shape[0] != 1 or err.shape[1] == 0:
+        return np.array([match_count(scores, err, is_target, th) for th in thresholds], int)
+    row = np.where(np.isnan(err[0]), np.inf, err[0])  # NaN is never below a threshold
+    g = int(np.argmin(row))
+    return ((row[g] < thresholds) & bool(is_target[g])).astype(int)
+
+
 def recalls(items: list[ImageObjectErrors], n_targets: int | None = None) -> dict[str, float]:
     """Per-metric average recalls and AR over a set of images and objects.
 
@@ -67,21 +81,17 @@ def recalls(items: list[ImageObjectErrors], n_targets: int | None = None) -> dic
     n = int(n_targets if n_targets is not None else sum(int(i.is_target.sum()) for i in items))
     if n == 0:
         return {"AR": 0.0, "AR_VSD": 0.0, "AR_MSSD": 0.0, "AR_MSPD": 0.0, "n": 0}
-    r_mssd = [
-        sum(match_count(i.scores, i.mssd, i.is_target, th) for i in items) / n
-        for th in MSSD_THRESHOLDS
-    ]
-    r_mspd = [
-        sum(match_count(i.scores, i.mspd, i.is_target, th) for i in items) / n
-        for th in MSPD_THRESHOLDS
-    ]
-    r_vsd = [
-        [
-            sum(match_count(i.scores, i.vsd[:, :, t], i.is_target, th) for i in items) / n
-            for th in VSD_THRESHOLDS
-        ]
-        for t in range(len(VSD_TAUS))
-    ]
+
+    def recall(errors: list[np.ndarray], thresholds: np.ndarray) -> list[float]:
+        """Recall at each threshold, from each item's errors (E, G)."""
+        counts = np.zeros(len(thresholds), dtype=np.int64)
+        for i, e in zip(items, errors, strict=True):
+            counts += match_counts(i.scores, e, i.is_target, thresholds)
+        return [int(c) / n for c in counts]
+
+    r_mssd = recall([i.mssd for i in items], MSSD_THRESHOLDS)
+    r_mspd = recall([i.mspd for i in items], MSPD_THRESHOLDS)
+    r_vsd = [recall([i.vsd[:, :, t] for i in items], VSD_THRESHOLDS) for t in range(len(VSD_TAUS))]
     ar = {
         "AR_VSD": float(np.mean(r_vsd)),
         "AR_MSSD": float(np.mean(r_mssd)),

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from core.errors import DataError
 from core.metrics import min_max_distance, mspd, mssd, vsd
-from core.recall import ImageObjectErrors, match_count, recalls
+from core.recall import ImageObjectErrors, match_count, match_counts, recalls
 from core.results_csv import HEADER, ResultRow, bop_file_name, read_results, write_results
 from core.symmetry import (
     continuous_structure,
@@ -193,6 +193,21 @@ def test_greedy_matching_and_average_recall():
     assert r["AR_MSPD"] == pytest.approx(0.4)
     assert r["AR_VSD"] == pytest.approx(0.3)
     assert r["AR"] == pytest.approx((0.4 + 0.4 + 0.3) / 3)
+
+
+def test_match_counts_at_all_thresholds_equal_the_greedy_matching():
+    """The one-estimate shortcut and the loop give the greedy matching's count at every
+    threshold: ties (the first GT), NaN errors (never matched), non-targets, no GT."""
+    rng = np.random.default_rng(3)
+    th = np.round(np.arange(0.05, 0.51, 0.05), 2)
+    cases = [rng.random((E, G)) * 0.6 for E, G in [(1, 1), (1, 3), (1, 5), (2, 3), (3, 2)] * 20]
+    cases += [np.array([[0.2, 0.2, 0.4]]), np.array([[np.nan, 0.1]]), np.array([[np.nan]])]
+    cases += [np.zeros((1, 0)), np.array([[0.3, 0.1]])]
+    for err in cases:
+        for target in (np.ones(err.shape[1], bool), rng.random(err.shape[1]) < 0.5):
+            scores = rng.random(err.shape[0])
+            want = [match_count(scores, err, target, t) for t in th]
+            assert match_counts(scores, err, target, th).tolist() == want
 
 
 def test_results_csv_round_trip(tmp_path):
