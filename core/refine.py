@@ -28,9 +28,10 @@ Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread
 CPU): on the CPU an evaluation is one compiled function over the points
 (:mod:`core.refine_kernel`, numba, three passes per view: the positions, the lookups and key
 products, the gradient in the camera poses in closed form; the images and keys stored in
-float32, which they are, and read into float64 arithmetic), then the chain to the 6
-parameters in numpy (the Rodrigues derivative in closed form,
-:func:`core.geometry.axis_angle_to_matrix_jacobian`): ~2.5 ms per objective + gradient
+float32, which they are, and read into float64 arithmetic; each point's corner products kept
+while it stays in its pixel cell), then the chain to the 6 parameters in numpy (the
+Rodrigues derivative in closed form, :func:`core.geometry.axis_angle_to_matrix_jacobian`):
+~1.5 ms per objective + gradient (~2.5 ms without the kept products)
 against ~25 ms for the torch path (autograd through ``grid_sample`` and the projection,
 which CUDA and float32 still use). The two agree to float64 rounding
 (relative 1e-13, tested); BFGS amplifies that difference along the way (iterates differ by
