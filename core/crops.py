@@ -112,6 +112,12 @@ def crop_box(points_2d: np.ndarray, pad: float = 1.2) -> tuple[float, float, flo
     return float(centre[0] - side / 2), float(centre[1] - side / 2), side
 
 
+def outline_points(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(M, 3) points whose projections bound the mesh's: its convex hull's vertices (for
+    meshes of over 2,000 vertices; the mesh's own vertices otherwise), mm."""
+    return np.asarray(mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices)
+
+
 def project_points(
     pts_obj: np.ndarray, cam_T_obj: np.ndarray, K: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -176,14 +182,11 @@ def _hull_box(
     mesh: trimesh.Trimesh, cam_T_obj: np.ndarray, K: np.ndarray, width: int, height: int
 ) -> tuple[int, int, int, int]:
     """Pixel range ``x0 <= x < x1``, ``y0 <= y < y1`` whose centres can see the mesh: the
-    bounding box of its convex hull's projection, a pixel of margin for rounding, clipped to
-    the image; the whole image when a hull vertex is not in front of the camera."""
-    hull = mesh.convex_hull.vertices if len(mesh.vertices) > 64 else mesh.vertices
-    x_cam = np.asarray(hull) @ cam_T_obj[:3, :3].T + cam_T_obj[:3, 3]
-    if len(x_cam) == 0 or not np.all(x_cam[:, 2] > 1e-6):
+    bounding box of the projected :func:`outline_points`, a pixel of margin for rounding,
+    clipped to the image; the whole image when one of them is not in front of the camera."""
+    uv, depth = project_points(outline_points(mesh), cam_T_obj, K)
+    if len(depth) == 0 or not np.all(depth > 1e-6):
         return 0, 0, width, height
-    uvw = x_cam @ K.T
-    uv = uvw[:, :2] / uvw[:, 2:]
     lo = np.floor(uv.min(0)).astype(np.int64) - 1
     hi = np.ceil(uv.max(0)).astype(np.int64) + 2
     x0, y0 = (int(v) for v in np.clip(lo, 0, [width, height]))
@@ -229,8 +232,7 @@ def make_crop_view(
     inst = gts[gt_id]
     mesh = scene.dataset.mesh(inst.obj_id)
     if box is None:
-        hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
-        uv, depth = project_points(np.asarray(hull), inst.cam_T_obj, cam.K)
+        uv, depth = project_points(outline_points(mesh), inst.cam_T_obj, cam.K)
         if np.any(depth <= 1e-6):
             raise DataError(
                 f"{scene.path / 'scene_gt.json'}: image {im_id} instance {gt_id} field "

@@ -77,6 +77,20 @@ def _exp32(x):
 __all__ = ["line_draws", "two_level_draws"]
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _count_at_most(cdf, target):
+    """The number of entries of the ascending ``cdf`` (n,) that are <= ``target`` (numpy's
+    ``searchsorted(side="right")``), by bisection."""
+    lo, hi = 0, cdf.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if cdf[mid] <= target:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def two_level_draws(
     q: np.ndarray,
@@ -111,14 +125,7 @@ def two_level_draws(
     for d in range(row.shape[0]):
         r = row[d]
         target = u[d] * block_cdf[r, nb - 1]
-        lo, hi = 0, nb  # the number of block sums <= target (searchsorted, right)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if block_cdf[r, mid] <= target:
-                lo = mid + 1
-            else:
-                hi = mid
-        j = min(lo, nb - 1)
+        j = min(_count_at_most(block_cdf[r], target), nb - 1)
         before = block_cdf[r, j - 1] if j > 0 else 0.0
         width = max(block_cdf[r, j] - before, 1e-300)
         frac = min(max((target - before) / width, 0.0), 1.0)
@@ -233,14 +240,7 @@ def _draw_row(row, shift, u, block, lo_clamp, cb, out):
         cb[k] = np.float32(acc)
     for t in range(u.shape[0]):
         target = np.float32(u[t] * np.float64(cb[nb - 1]))
-        lo, hi = 0, nb  # blocks whose cumulative sum <= target
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if cb[mid] <= target:
-                lo = mid + 1
-            else:
-                hi = mid
-        jb = min(lo, nb - 1)
+        jb = min(_count_at_most(cb[:nb], target), nb - 1)
         rest = target - (cb[jb - 1] if jb > 0 else np.float32(0.0))
         inner = 0.0
         k_in = block - 1

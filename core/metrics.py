@@ -177,11 +177,6 @@ def rt_errors(T_est: torch.Tensor, T_gt: torch.Tensor, syms: torch.Tensor, sym_i
 # --------------------------------------------------------------------------- VSD
 
 
-def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Convert a depth image (H, W) (z, mm) to distances along the pixel rays (mm)."""
-    return depth * _ray_lengths(depth.shape, K)
-
-
 def _ray_lengths(shape: tuple[int, ...], K: np.ndarray) -> np.ndarray:
     """(H, W) length of each pixel's ray per unit of depth, ``|K^-1 (x, y, 1)|``."""
     h, w = shape
@@ -218,7 +213,7 @@ def vsd(
     Returns:
         (T,) errors in [0, 1].
     """
-    rays = _ray_lengths(depth_test.shape, K)  # depth_to_distance of the three, once
+    rays = _ray_lengths(depth_test.shape, K)  # depth -> distance along the ray, the 3 images
     d_test, d_gt, d_est = depth_test * rays, depth_gt * rays, depth_est * rays
     visib_gt = _visible(d_test, d_gt, delta)
     visib_est = _visible(d_test, d_est, delta) | (visib_gt & (d_est > 0))

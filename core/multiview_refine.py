@@ -23,7 +23,7 @@ import torch
 
 from core.bop import BopDataset
 from core.config import EstimatorConfig
-from core.crops import CropSet, crop_box, make_crop_view, project_points
+from core.crops import CropSet, crop_box, make_crop_view, outline_points, project_points
 from core.models.base import CorrespondenceModel
 from core.problem import prepare_problem
 from core.refine import refine_pose
@@ -54,10 +54,10 @@ def crops_at_pose(
     """
     scene = dataset.scene(crops.scene_id)
     mesh = dataset.mesh(crops.obj_id)
-    hull = mesh.convex_hull.vertices if len(mesh.vertices) > 2000 else mesh.vertices
+    outline = outline_points(mesh)
     views = []
     for v in crops.views:
-        uv, depth = project_points(np.asarray(hull), v.cam_T_world @ world_T_obj, v.K)
+        uv, depth = project_points(outline, v.cam_T_world @ world_T_obj, v.K)
         if np.any(depth <= 1e-6):
             continue
         box = crop_box(uv, pad)
