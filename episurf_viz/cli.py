@@ -62,8 +62,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help=f"scene seed, 0 to {checks.SEED_MAX} (objects never depend on it)",
     )
-    p.add_argument("--scenes", type=checks.count, default=4, help="number of scenes (>= 1)")
-    p.add_argument("--views", type=checks.count, default=12, help="views per scene (>= 1)")
+    scenes, images = checks.count_to(checks.SCENES_MAX), checks.count_to(checks.IMAGES_MAX)
+    p.add_argument(
+        "--scenes",
+        type=scenes,
+        default=4,
+        help=f"number of scenes, {checks.range_text(scenes)} (%(default)s)",
+    )
+    p.add_argument(
+        "--views",
+        type=images,
+        default=12,
+        help=f"images per scene, {checks.range_text(images)} (%(default)s)",
+    )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
     p.set_defaults(func=cmd_make_scenes)
 
@@ -72,7 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
     )
-    p.add_argument("--views", type=checks.count, default=4, help="views per group (>= 1)")
+    views = checks.count_to(checks.VIEWS_MAX)
+    p.add_argument(
+        "--views", type=views, default=4, help=f"views per group, {checks.range_text(views)} (4)"
+    )
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("scene", help="estimate one instance's pose and show every stage")
@@ -98,8 +112,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch device this machine has (cpu, cuda, cuda:1, ...)",
     )
     threads_arg(p)
+    draws = checks.count0_to(checks.DRAWS_MAX)
     p.add_argument(
-        "--draws", type=checks.count0, default=8, help="sample draws recorded in full (>= 0)"
+        "--draws",
+        type=draws,
+        default=8,
+        help=f"sample draws recorded in full, {checks.range_text(draws)} (%(default)s; ~0.25 s "
+        "and ~0.3 MB each; the debugger recomputes any other of the run's draws on demand)",
     )
     p.add_argument("--save", type=Path, default=None, help="write the recording to FILE.rrd")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
@@ -118,16 +137,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
     dataset_arg(p)
     preset_arg(p)
+    repeats, load = checks.count_to(checks.REPEATS_MAX), checks.count0_to(checks.LOAD_MAX)
     p.add_argument(
-        "--repeats", type=checks.count, default=3, help="runs per setting, >= 1 (median)"
+        "--repeats",
+        type=repeats,
+        default=3,
+        help=f"runs per setting, {checks.range_text(repeats)} (median of %(default)s)",
     )
     p.add_argument("--device", type=checks.device, default="cpu", help="torch device")
     threads_arg(p, " (again under --load)")
     p.add_argument(
         "--load",
-        type=checks.count0,
+        type=load,
         default=0,
-        help="also time the estimate beside N busy processes of its own (load_ratio)",
+        help="also time the estimate beside N busy processes of its own (load_ratio), "
+        f"{checks.range_text(load)}",
     )
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
     p.add_argument("--no-viewer", action="store_true", help="skip the viewer latency runs")

@@ -24,7 +24,8 @@ def threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
         "--threads",
         type=checks.threads,
         default="auto",
-        help="torch CPU threads, >= 1, or auto (default): the cores idle at the start" + what,
+        help=f"torch CPU threads, 1 to {checks.THREADS_MAX}, or auto (default): the cores idle "
+        "at the start" + what,
     )
 
 

@@ -8,18 +8,21 @@ gives one BOP result row per view (``cam_T_obj = cam_T_world @ world_T_obj``).
 Variants: ``single_view``, ``multi_view`` (best hypothesis before refinement),
 ``multi_view_refined``.
 
-Finished sets are appended to ``<out>.partial.jsonl`` (keyed by the run's
-settings), so an interrupted run resumes where it stopped; sets run in
-parallel worker processes.
+Finished sets are appended to ``<out>.partial.jsonl`` (keyed by the run's settings and
+code: :func:`code_fingerprint`), so an interrupted or failed run resumes where it stopped; a
+run that completes removes it. Without ``--out`` nothing is kept. Sets run in parallel
+worker processes or as Ray tasks.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import multiprocessing as mp
 import os
 import shlex
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
@@ -89,14 +92,70 @@ def parse_variants(text: str | None) -> tuple[str, ...]:
     return tuple(v for v in VARIANTS if v in names)
 
 
+#: The packages whose versions change eval's numbers (part of :func:`code_fingerprint`).
+NUMERIC_PACKAGES = (
+    "torch",
+    "numpy",
+    "scipy",
+    "numba",
+    "llvmlite",
+    "trimesh",
+    "pyrender-maintained",
+)
+
+#: The source files of this package that shape eval's numbers besides ``core/``: this module
+#: (rows, metrics' inputs, the summary) and the model loader.
+EVAL_SOURCES = ("evaluate.py", "scene_run.py")
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> tuple[str, dict[str, Any]]:
+    """What code computes an evaluation: ``(digest, about)``.
+
+    ``about``: ``version`` (the package's), ``files`` (``{path: SHA-256, first 12 hex
+    digits}`` of every ``.py`` file of ``core/``, sorted by relative path, ``__pycache__``
+    left out, and of :data:`EVAL_SOURCES` in ``episurf_viz/``) and ``packages``
+    (:data:`NUMERIC_PACKAGES`' installed versions). ``digest``: 16 hex digits of SHA-256 over
+    all of it (the full file digests). Reading ~70 small files: a few milliseconds, once per
+    process (the code a process runs is what it imported at its start)."""
+    from importlib import metadata
+
+    import core
+
+    core_dir = Path(core.__file__).resolve().parent
+    here = Path(__file__).resolve().parent
+    paths = {
+        f"core/{p.relative_to(core_dir).as_posix()}": p
+        for p in core_dir.rglob("*.py")
+        if "__pycache__" not in p.relative_to(core_dir).parts
+    }
+    paths.update({f"episurf_viz/{name}": here / name for name in EVAL_SOURCES})
+    full = {rel: hashlib.sha256(paths[rel].read_bytes()).hexdigest() for rel in sorted(paths)}
+    packages = {}
+    for name in NUMERIC_PACKAGES:
+        try:
+            packages[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            packages[name] = "not installed"
+    about = {
+        "version": core.__version__,
+        "files": {rel: d[:12] for rel, d in full.items()},
+        "packages": packages,
+    }
+    blob = json.dumps({**about, "files": full}, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16], about
+
+
 @dataclass(frozen=True)
 class EvalSettings:
     """What determines an evaluation's results (the resume key).
 
-    ``config`` (the estimator's parameters as JSON) and ``model_digest`` (SHA-256 of the model
-    file, ``oracle`` for the oracle) are filled in from the other fields when left empty, so a
-    resume notices a changed estimator default or a model file replaced at the same path.
-    ``variants``: the rows computed (:data:`VARIANTS`, the table's order).
+    ``config`` (the estimator's parameters as JSON), ``model_digest`` (SHA-256 of the model
+    file, ``oracle`` for the oracle) and ``code`` (:func:`code_fingerprint`: the package
+    version, the source of ``core/`` and of eval, the numeric packages' versions) are filled in
+    when left empty, so a resume notices a changed estimator default, a model file replaced at
+    the same path or a change of the code. ``variants``: the rows computed (:data:`VARIANTS`,
+    the table's order).
     """
 
     dataset: str
@@ -109,6 +168,7 @@ class EvalSettings:
     config: str = ""
     model_digest: str = ""
     variants: tuple[str, ...] = VARIANTS
+    code: str = ""
 
     def __post_init__(self) -> None:
         if not self.config:
@@ -116,6 +176,8 @@ class EvalSettings:
             object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
         if not self.model_digest:
             object.__setattr__(self, "model_digest", _model_digest(self.model))
+        if not self.code:
+            object.__setattr__(self, "code", code_fingerprint()[0])
         object.__setattr__(self, "variants", tuple(v for v in VARIANTS if v in self.variants))
 
     def key(self) -> str:
@@ -418,6 +480,13 @@ def _init_worker(settings: EvalSettings, threads: int = 1) -> None:
     _WORKER = SetEvaluator(settings)
 
 
+def _init_pool_worker(settings: EvalSettings, threads: int = 1) -> None:
+    """A pool worker: Ctrl+C is the parent's to handle (it stops the pool); then
+    :func:`_init_worker`."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init_worker(settings, threads)
+
+
 def _one_line(e: BaseException) -> str:
     text = " ".join(str(e).split()) or "(no message)"
     return f"{type(e).__name__}: {text}"[:300]
@@ -436,7 +505,18 @@ def _work(inst: LinkedInstance) -> dict:
 
 
 def _ray_work(settings: EvalSettings, threads: int, inst: LinkedInstance) -> dict:
-    """A Ray task: one set, in a worker process that keeps its evaluator between tasks."""
+    """A Ray task: one set, in a worker process that keeps its evaluator between tasks. A
+    worker that runs other code than the driver (another checkout on a cluster machine) fails
+    the set with that reason instead of computing other code's numbers."""
+    mine = code_fingerprint()[0]
+    if mine != settings.code:
+        import socket
+
+        return {
+            "set": set_id(inst),
+            "failed": f"the Ray worker on {socket.gethostname()} runs other code (fingerprint "
+            f"{mine}, the driver's {settings.code}): install the same checkout everywhere",
+        }
     if _WORKER is None or _WORKER.s != settings:
         _init_worker(settings, threads)
     return _work(inst)
@@ -455,6 +535,7 @@ _SHOWN_SETTINGS = {
     "seed": "seed",
     "diagnostics": "diagnostics",
     "config": "estimator parameters",
+    "variants": "rows",
 }
 
 
@@ -473,10 +554,40 @@ def variant_paths(out_csv: Path) -> dict[str, Path]:
     }
 
 
-def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
+def _about(settings: EvalSettings) -> dict[str, Any]:
+    """The settings as a partial file's lines describe them: every field, and what the code
+    fingerprint is made of (to name what differs when a resume is refused)."""
+    return {**asdict(settings), "code_about": code_fingerprint()[1]}
+
+
+def _code_differences(old: Any, new: dict[str, Any]) -> str:
+    """What differs between two :func:`code_fingerprint` descriptions, in a few words."""
+    if not isinstance(old, dict):
+        return "not recorded: written by an older episurf-viz"
+    parts = []
+    if old.get("version") != new["version"]:
+        parts.append(f"version {old.get('version')}, now {new['version']}")
+    of, nf = old.get("files") or {}, new["files"]
+    changed = sorted(f for f in set(of) | set(nf) if of.get(f) != nf.get(f))
+    if changed:
+        how = {
+            f: "added" if f not in of else "removed" if f not in nf else "changed" for f in changed
+        }
+        shown = ", ".join(f"{f} {how[f]}" for f in changed[:3])
+        parts.append(shown + (f" and {len(changed) - 3} more files" if len(changed) > 3 else ""))
+    op, npk = old.get("packages") or {}, new["packages"]
+    for name in sorted(set(op) | set(npk)):
+        if op.get(name) != npk.get(name):
+            parts.append(f"{name} {op.get(name)}, now {npk.get(name)}")
+    return "; ".join(parts) or "another code fingerprint"
+
+
+def _differences(old: dict[str, Any], new: dict[str, Any]) -> tuple[str, str]:
+    """``(kind, what)``: ``kind`` is ``code``, ``settings`` or ``settings and code``; ``what``
+    names each difference."""
     diffs = []
     for k, name in _SHOWN_SETTINGS.items():
-        if old.get(k) != new.get(k):
+        if old.get(k) != new.get(k) and not (k == "variants" and k not in old):
             if k == "config":
                 try:
                     a, b = json.loads(old.get(k) or "{}"), json.loads(new[k])
@@ -484,21 +595,30 @@ def _differences(old: dict[str, Any], new: dict[str, Any]) -> str:
                     diffs.append(f"{name} ({', '.join(changed[:4])})")
                 except (TypeError, ValueError):
                     diffs.append(name)
+            elif k == "variants":
+                diffs.append(f"{name} {','.join(old[k] or [])}, now {','.join(new[k])}")
             else:
                 diffs.append(f"{name} {old.get(k)!r}, now {new.get(k)!r}")
-    return "; ".join(diffs) or "unknown settings"
+    code = old.get("code") != new.get("code")
+    if code:
+        diffs.append("code: " + _code_differences(old.get("code_about"), new["code_about"]))
+    if not diffs:
+        return "settings", "unknown settings"
+    kind = "settings and code" if code and len(diffs) > 1 else "code" if code else "settings"
+    return kind, "; ".join(diffs)
 
 
 def _load_partial(
-    path: Path, settings: EvalSettings, sets: list[LinkedInstance]
+    path: Path, settings: EvalSettings, sets: list[LinkedInstance], advice: str
 ) -> tuple[dict[str, dict], bool]:
-    """The finished sets of ``path`` (by set id) if it was written with ``settings``, and
-    whether it holds any result of these settings. Every line is one finished set with the
-    settings' key (and, to name what differs, the settings themselves).
+    """The finished sets of ``path`` (by set id) if it was written with ``settings`` and the
+    same code, and whether it holds any result. Every line is one finished set with the
+    settings' key (and, to name what differs, the settings and the code's description).
 
-    DataError (one line) if it holds results of other settings, of another layout of the
-    sets (same set id, other object or views: the dataset changed) or is not a partial-results
-    file at all. Lines cut by an interruption are skipped.
+    DataError (one line, ending with ``advice``) if it holds results of other settings or
+    other code, of another layout of the sets (same set id, other object or views: the
+    dataset changed) or is not a partial-results file at all. Lines cut by an interruption
+    are skipped.
     """
     done: dict[str, dict] = {}
     same_run = False
@@ -506,9 +626,8 @@ def _load_partial(
         return done, same_run
     if not path.is_file():
         raise DataError(f"{path} is not a file (it keeps the finished sets of an eval run)")
-    key, mine = settings.key(), asdict(settings)
+    key, mine = settings.key(), json.loads(json.dumps(_about(settings)))  # as read back
     by_id = {set_id(s): s for s in sets}
-    advice = "pass --force to discard them and start over, or choose another --out"
     try:
         lines = path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as e:
@@ -522,8 +641,11 @@ def _load_partial(
             raise DataError(f"{path} line {n}: not an eval partial-results line; {advice}")
         if rec.get("settings") != key or not isinstance(rec.get("result"), dict):
             about = rec.get("about") if rec.get("format") == PARTIAL_FORMAT else None
-            what = _differences(about, mine) if isinstance(about, dict) else "or an older version"
-            raise DataError(f"{path} holds results of a run with other settings ({what}); {advice}")
+            if isinstance(about, dict):
+                kind, what = _differences(about, mine)
+            else:
+                kind, what = "settings", "or an older version"
+            raise DataError(f"{path} holds results of a run with other {kind} ({what}); {advice}")
         result = rec["result"]
         inst = by_id.get(result.get("set"))
         if inst is not None and (
@@ -542,30 +664,59 @@ def _load_partial(
 @dataclass
 class EvalPlan:
     """What a run will do, checked before any estimate: the sets, those already finished
-    (resumed from the partial file) and the files it writes."""
+    (resumed from the partial file) and the files it writes.
+
+    ``out_csv`` None: no results files and no partial file (the table is only printed).
+    ``fresh``: the partial file is discarded when the run starts (``--fresh`` / ``--force``).
+    ``resumes``: the partial file holds sets of these settings and this code (it is this
+    run's own, so its results files may be replaced); ``resumed``: how many of ``sets``.
+    """
 
     sets: list[LinkedInstance]
     done: dict[str, dict]
-    out_csv: Path
-    partial: Path
+    out_csv: Path | None
+    partial: Path | None
     resumes: bool
-
     variants: tuple[str, ...] = VARIANTS
+    fresh: bool = False
+
+    @property
+    def resumed(self) -> int:
+        return sum(set_id(s) in self.done for s in self.sets)
 
     def outputs(self) -> list[tuple[Path, str]]:
         """(path, option) of every results file the run writes."""
-        return [(p, "--out") for v, p in variant_paths(self.out_csv).items() if v in self.variants]
+        if self.out_csv is None:
+            return []
+        paths = variant_paths(self.out_csv)
+        return [(paths[v], "--out") for v in VARIANTS if v in self.variants]
+
+    def start_line(self) -> str | None:
+        """The line that says, before any work, where the run's sets come from: resumed from
+        the partial file, or the partial file discarded; None when neither."""
+        if self.partial is None:
+            return None
+        if self.resumes:
+            return (
+                f"resuming: {self.resumed} of {len(self.sets)} sets from {self.partial} (the "
+                f"same settings and code), {len(self.sets) - self.resumed} to compute; --fresh "
+                "starts over"
+            )
+        if self.fresh and self.partial.exists():
+            return f"starting over: {self.partial} (an earlier run's finished sets) is discarded"
+        return None
 
 
 def plan_eval(
     settings: EvalSettings,
     scenes: list[int] | None,
-    out_csv: Path,
+    out_csv: Path | None,
     limit: int | None = None,
-    force: bool = False,
+    fresh: bool = False,
 ) -> EvalPlan:
-    """List the sets and check the partial file (see :func:`_load_partial`); ``force`` starts
-    over (the partial file's results are ignored and the file is replaced)."""
+    """List the sets and check the partial file (see :func:`_load_partial`); ``fresh`` starts
+    over (the partial file's results are ignored and the file removed when the run starts).
+    ``out_csv`` None: nothing is written and nothing resumed."""
     if limit is not None and limit < 1:
         raise DataError(f"--limit {limit}: expected at least 1 instance set")
     ds = BopDataset(settings.dataset, split=settings.split)
@@ -574,39 +725,52 @@ def plan_eval(
         sets = sets[:limit]
     if not sets:
         raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
+    if out_csv is None:
+        return EvalPlan(sets, {}, None, None, resumes=False, variants=settings.variants)
     partial = partial_path(out_csv)
-    done, same_run = ({}, False) if force else _load_partial(partial, settings, sets)
-    return EvalPlan(sets, done, out_csv, partial, resumes=same_run, variants=settings.variants)
+    plan = EvalPlan(sets, {}, out_csv, partial, False, variants=settings.variants, fresh=fresh)
+    if not fresh:
+        existing = [p for p, _ in plan.outputs() if p.exists()]
+        advice = (
+            f"pass --force to discard them and replace {existing[0]}, or choose another --out"
+            if existing
+            else "pass --fresh to discard them and start over, or choose another --out"
+        )
+        plan.done, plan.resumes = _load_partial(partial, settings, sets, advice)
+    return plan
 
 
 def run_eval(
     settings: EvalSettings,
-    scenes: list[int] | None,
-    out_csv: Path,
+    plan: EvalPlan,
     workers: int = 1,
-    limit: int | None = None,
     progress=None,
-    force: bool = False,
     threads: int = 1,
     ray: str | None = None,
-) -> dict[str, Any]:
-    """Evaluate; returns the summary (also what ``--json`` writes). ``threads``: torch CPU
-    threads per worker (the caller keeps workers x threads within the cores).
+) -> tuple[dict[str, Any], list[dict]]:
+    """Evaluate the sets of ``plan`` (:func:`plan_eval`); returns the summary (also what
+    ``--json`` writes) and every finished set's record (what ``--records`` writes, one per
+    set in the plan's order, failed ones left out). ``threads``: torch CPU threads per worker
+    (the caller keeps workers x threads within the cores).
 
-    Backends: one process (``workers`` 1), a local process pool (``workers`` > 1), or Ray
-    tasks (``ray``: ``"local"`` starts a local Ray instance with ``workers x threads`` CPUs,
-    any other value is the address of a running cluster, e.g. ``"auto"`` or
-    ``"10.0.0.1:6379"``). A set that raises is tried twice, a set whose worker dies is retried
-    once; after that it is recorded in ``summary["failed"]`` (set, reason, the command that
-    reproduces it) and the run goes on. ``progress(done, total, failed)`` after every set.
+    Backends: one process (``workers`` 1), a local process pool (``workers`` > 1, at most one
+    per set to compute), or Ray tasks (``ray``: ``"local"`` starts a local Ray instance with
+    ``workers x threads`` CPUs, any other value is the address of a running cluster, e.g.
+    ``"auto"`` or ``"10.0.0.1:6379"``). A set that raises is tried twice, a set whose worker
+    dies is retried once; after that it is recorded in ``summary["failed"]`` (set, reason,
+    the command that reproduces it) and the run goes on. ``progress(done, total, failed)``
+    after every set.
 
-    Resumes from ``<out>.partial.jsonl`` if it was written with the same settings (DataError
-    if with others, unless ``force``, which starts over); failed sets are not kept there, so
-    a resumed run tries them again."""
-    plan = plan_eval(settings, scenes, out_csv, limit=limit, force=force)
-    sets, done, partial = plan.sets, plan.done, plan.partial
+    Sets of ``plan.done`` are not computed again (``summary["sets_resumed"]`` counts them).
+    Every finished set is appended to ``plan.partial`` (created at the first one; removed
+    first when ``plan.fresh``); failed sets are not kept there, so a resumed run tries them
+    again. The results files are written at the end (``summary["results_files"]``); the
+    partial file stays: :func:`finish_partial` removes it once the caller has written
+    everything else."""
+    sets, done, partial = plan.sets, dict(plan.done), plan.partial
     key = settings.key()
     todo = [s for s in sets if set_id(s) not in done]
+    resumed = len(sets) - len(todo)
     by_id = {set_id(s): s for s in sets}
     failed: dict[str, dict] = {}
 
@@ -615,27 +779,33 @@ def run_eval(
             progress(len([s for s in sets if set_id(s) in done]), len(sets), len(failed))
 
     report()
-    about = asdict(settings)
-    with open(partial, "w" if force else "a") as f:
+    about = _about(settings)
+    if partial is not None and plan.fresh:
+        partial.unlink(missing_ok=True)
+    handle: list = []  # the partial file, opened at the first finished set
 
-        def fail(sid: str, reason: str) -> None:
-            failed[sid] = {
-                "set": sid,
-                "reason": reason,
-                "command": scene_command(by_id[sid], settings),
-            }
-            report()
+    def fail(sid: str, reason: str) -> None:
+        failed[sid] = {
+            "set": sid,
+            "reason": reason,
+            "command": scene_command(by_id[sid], settings),
+        }
+        report()
 
-        def keep(result: dict) -> None:
-            if "failed" in result:
-                fail(result["set"], result["failed"])
-                return
-            done[result["set"]] = result
+    def keep(result: dict) -> None:
+        if "failed" in result:
+            fail(result["set"], result["failed"])
+            return
+        done[result["set"]] = result
+        if partial is not None:
+            if not handle:
+                handle.append(open(partial, "a"))  # noqa: SIM115 (closed below)
             line = {"format": PARTIAL_FORMAT, "settings": key, "about": about, "result": result}
-            f.write(json.dumps(line) + "\n")
-            f.flush()
-            report()
+            handle[0].write(json.dumps(line) + "\n")
+            handle[0].flush()
+        report()
 
+    try:
         if ray is not None:
             _run_ray(todo, settings, workers, threads, ray, keep, fail)
         elif workers <= 1 or len(todo) <= 1:
@@ -643,7 +813,10 @@ def run_eval(
             for s in todo:
                 keep(_work(s))
         else:
-            _run_pool(todo, settings, workers, threads, keep, fail)
+            _run_pool(todo, settings, min(workers, len(todo)), threads, keep, fail)
+    finally:
+        if handle:
+            handle[0].close()
     results = [done[set_id(s)] for s in sets if set_id(s) in done]
     failures = [failed[set_id(s)] for s in sets if set_id(s) in failed]
     if not results:
@@ -654,8 +827,35 @@ def run_eval(
         )
     summary = summarize(results, settings)
     summary["failed"] = failures
-    write_variant_csvs(results, out_csv, settings.variants)
-    return summary
+    summary["sets_resumed"] = resumed
+    paths = []
+    if plan.out_csv is not None:
+        paths = write_variant_csvs(results, plan.out_csv, settings.variants)
+    summary["results_files"] = [str(p) for p in paths]
+    return summary, results
+
+
+def finish_partial(plan: EvalPlan, summary: dict[str, Any]) -> str | None:
+    """After a run and every file it writes: remove the partial file if every set finished
+    (the run is complete), keep it if some failed. Returns the line that says it is kept
+    (None otherwise)."""
+    if plan.partial is None or not plan.partial.exists():
+        return None
+    if summary["failed"]:
+        return (
+            f"kept {plan.partial}: {len(summary['failed'])} set(s) failed; the same command "
+            "resumes and tries them again (--fresh starts over)"
+        )
+    plan.partial.unlink()
+    return None
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Ctrl+C or SIGTERM during a pool run: end the workers now (not after their sets) and
+    drop the queued sets. ``_processes`` is the executor's own table of its workers."""
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _run_pool(todo, settings, workers, threads, keep, fail) -> None:
@@ -668,23 +868,30 @@ def _run_pool(todo, settings, workers, threads, keep, fail) -> None:
 
     def pool_of(n: int) -> ProcessPoolExecutor:
         return ProcessPoolExecutor(
-            n, mp_context=ctx, initializer=_init_worker, initargs=(settings, threads)
+            n, mp_context=ctx, initializer=_init_pool_worker, initargs=(settings, threads)
         )
 
     broken = []
     with pool_of(workers) as pool:
-        futures = {pool.submit(_work, s): s for s in todo}
-        for fut in as_completed(futures):
-            try:
-                keep(fut.result())
-            except BrokenProcessPool:
-                broken.append(futures[fut])
-    for s in broken:
         try:
-            with pool_of(1) as pool:
+            futures = {pool.submit(_work, s): s for s in todo}
+            for fut in as_completed(futures):
+                try:
+                    keep(fut.result())
+                except BrokenProcessPool:
+                    broken.append(futures[fut])
+        except BaseException:
+            _stop_pool(pool)
+            raise
+    for s in broken:
+        with pool_of(1) as pool:
+            try:
                 keep(pool.submit(_work, s).result())
-        except BrokenProcessPool:
-            fail(set_id(s), "its worker process died twice (killed, or out of memory)")
+            except BrokenProcessPool:
+                fail(set_id(s), "its worker process died twice (killed, or out of memory)")
+            except BaseException:
+                _stop_pool(pool)
+                raise
 
 
 def _run_ray(todo, settings, workers, threads, address, keep, fail) -> None:

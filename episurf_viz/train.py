@@ -86,9 +86,20 @@ def _object_weights(text: str) -> tuple[tuple[int, float], ...]:
     return _id_pairs(text, float, lambda w: 0 < w < float("inf"), "WEIGHT (> 0)")
 
 
+#: Upper bounds of the size options (each far above its default). Beyond them, and for the
+#: products the bounds alone allow (a batch of 256 crops of 1,024 px), memory runs out:
+#: :func:`check_train_config` also bounds the estimate of :func:`estimated_memory_bytes`.
+STEPS_MAX = 1_000_000
+BATCH_MAX = 256
+VAL_SIZE_MAX = 1000
+POOL_MAX = 10_000
+RENDER_PER_STEP_MAX = 256
+RING_MAX = 32
+
+
 def _ring_negatives(text: str) -> tuple[tuple[int, int], ...]:
     """``7=8`` -> ((7, 8),)."""
-    return _id_pairs(text, int, lambda n: n >= 0, "COUNT (>= 0)")
+    return _id_pairs(text, int, lambda n: 0 <= n <= RING_MAX, f"COUNT (0 to {RING_MAX})")
 
 
 def _widths(text: str) -> tuple[int, ...]:
@@ -121,9 +132,18 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resume", action="store_true", help="continue from <out>.ckpt")
     p.add_argument("--force", action="store_true", help="replace an existing <out> and <out>.ckpt")
-    p.add_argument("--steps", type=checks.count, default=None, help=f"training steps ({d.steps})")
+    steps, batch = checks.count_to(STEPS_MAX), checks.count_to(BATCH_MAX)
+    val_size, pool = checks.count_to(VAL_SIZE_MAX), checks.count0_to(POOL_MAX)
+    renders, threads = checks.count0_to(RENDER_PER_STEP_MAX), checks.count_to(checks.THREADS_MAX)
+    rng = checks.range_text
     p.add_argument(
-        "--batch-size", type=checks.count, default=None, help=f"crops per step ({d.batch_size})"
+        "--steps", type=steps, default=None, help=f"training steps, {rng(steps)} ({d.steps})"
+    )
+    p.add_argument(
+        "--batch-size",
+        type=batch,
+        default=None,
+        help=f"crops per step, {rng(batch)} ({d.batch_size})",
     )
     p.add_argument(
         "--lr", type=checks.positive_float, default=None, help=f"peak learning rate ({d.lr})"
@@ -145,30 +165,33 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--save-every",
-        type=checks.count,
+        type=steps,
         default=None,
-        help=f"checkpoint interval, >= 1 ({d.save_every})",
+        help=f"checkpoint interval in steps, {rng(steps)} ({d.save_every})",
     )
     p.add_argument(
         "--val-every",
-        type=checks.count,
+        type=steps,
         default=None,
-        help=f"validation interval, >= 1 ({d.val_every})",
+        help=f"validation interval in steps, {rng(steps)} ({d.val_every})",
     )
     p.add_argument(
-        "--val-size", type=checks.count, default=None, help=f"held-out crops ({d.val_size})"
+        "--val-size",
+        type=val_size,
+        default=None,
+        help=f"held-out crops, {rng(val_size)} ({d.val_size})",
     )
     p.add_argument(
         "--pool-size",
-        type=checks.count0,
+        type=pool,
         default=None,
-        help=f"rendered samples reused, 0 or >= --batch-size ({d.pool_size})",
+        help=f"rendered samples reused, 0 or --batch-size to {POOL_MAX} ({d.pool_size})",
     )
     p.add_argument(
         "--render-per-step",
-        type=checks.count0,
+        type=renders,
         default=None,
-        help=f"new renders per step ({d.render_per_step})",
+        help=f"new renders per step, {rng(renders)} ({d.render_per_step})",
     )
     p.add_argument(
         "--object-weights",
@@ -185,7 +208,8 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         type=_ring_negatives,
         default=None,
         help="extra negatives per pixel for nearly rotationally symmetric parts: the pixel's "
-        "surface point turned about the part's axis of inertia, e.g. 7=8 (default: "
+        f"surface point turned about the part's axis of inertia, 0 to {RING_MAX} per object, "
+        "e.g. 7=8 (default: "
         + ",".join(f"{o}={n}" for o, n in SAMPLE_RING_NEGATIVES)
         + " on the sample scenes, none on any other dataset, as SurfEmb)",
     )
@@ -205,7 +229,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         + ",".join(map(str, _model_default("dec_widths")))
         + ")",
     )
-    p.add_argument("--threads", type=checks.count, default=1, help="torch CPU threads (1)")
+    p.add_argument(
+        "--threads", type=threads, default=1, help=f"torch CPU threads, {rng(threads)} (1)"
+    )
     p.add_argument(
         "--max-minutes",
         type=checks.positive_float,
@@ -257,6 +283,51 @@ def check_train_config(cfg) -> None:
         raise DataError(
             f"--pool-size {cfg.pool_size} is smaller than --batch-size {cfg.batch_size}: each "
             "step draws its batch from the pool (use 0 for fresh renders every step)"
+        )
+
+
+def estimated_memory_bytes(cfg, model_cfg) -> int:
+    """A training run's peak memory, estimated from measurements on this project's CPU runs
+    (2 steps each, peak RSS): batch 16 at 96 px 1.1 GB without ring negatives; 32 at 192 px
+    with the sample recipe 2.9 GB (~1,400 bytes per crop pixel at the default widths); 16
+    crops of object 7 with 32 ring negatives 4.4 GB (~6.4 MB per crop and ring negative at
+    1,024 pixels per crop). Pooled and held-out renders: 16 bytes per pixel. It errs high
+    (ring negatives are counted as if every crop showed their object): 2.2 and 4.4 GB for the
+    first two runs with the sample recipe, which peaked at 1.55 and 2.9 GB.
+
+    Args:
+        cfg: a :class:`core.train_config.TrainConfig`; ``model_cfg``: its
+            :class:`core.train_config.CompactConfig` (widths, resolution).
+    """
+
+    def per_pixel(widths, dec_widths) -> float:  # activations per input pixel, all stages
+        enc = sum(w / 4**i for i, w in enumerate(widths))
+        dec = sum(w / 4 ** (len(dec_widths) - i) for i, w in enumerate(dec_widths))
+        return enc + dec
+
+    default = per_pixel(_model_default("widths"), _model_default("dec_widths"))
+    width_factor = per_pixel(model_cfg.widths, model_cfg.dec_widths) / default
+    px = cfg.res**2
+    ring = max((n for _, n in cfg.ring_negatives), default=0)
+    step = cfg.batch_size * (px * 1400 * width_factor + ring * 6.4e6 * cfg.n_pixels / 1024)
+    renders = (cfg.pool_size + cfg.val_size + cfg.render_per_step) * px * 16
+    return int(1.1e9 + step + renders)
+
+
+def check_train_memory(cfg, model_cfg, total: int | None = None) -> None:
+    """DataError (one line) if :func:`estimated_memory_bytes` exceeds 80 % of the machine's
+    memory (``total`` bytes; default: this machine's), before any render."""
+    from core.errors import DataError
+
+    if total is None:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    need = estimated_memory_bytes(cfg, model_cfg)
+    if need > 0.8 * total:
+        raise DataError(
+            f"--batch-size {cfg.batch_size}, --res {cfg.res}, --pool-size {cfg.pool_size}, "
+            f"--widths and --ring-negatives as given would need ~{need / 1e9:.0f} GB of memory "
+            f"(estimate), this machine has {total / 1e9:.0f} GB; choose a smaller batch, "
+            "resolution, pool or model"
         )
 
 
@@ -325,6 +396,7 @@ def train_command(args: argparse.Namespace) -> int:
         model_cfg.check()  # the stage counts and --res, before any render
     except DataError as e:
         raise DataError(f"--widths / --dec-widths / --res: {e}") from None
+    check_train_memory(cfg, model_cfg)
     log_path = getattr(args, "log", None)
     bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)
 

@@ -332,6 +332,37 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "eval limit 0": (["eval", "--limit", "0"], ("--limit",)),
     "eval workers 0": (["eval", "--workers", "0"], ("--workers",)),
     "draws as text": (["scene", "1", "--draws", "many"], ("--draws", "many")),
+    # every count that sizes work or memory has a range (issue 33: --draws 1000000000 hung)
+    "draws 10**9": (
+        ["scene", "1", "--draws", "1000000000", "--no-serve", "--save", "{u}/o.rrd"],
+        ("--draws", "0 to 500", "1000000000"),
+    ),
+    "eval views 17": (["eval", "--views", "17"], ("--views", "1 to 16")),
+    "info views 10**9": (["info", "--views", "1000000000"], ("--views", "1 to 16")),
+    "eval workers 10**9": (["eval", "--workers", "1000000000"], ("--workers", "1 to 256")),
+    "eval threads 10**9": (["eval", "--threads", "1000000000"], ("--threads", "1 to 256")),
+    "bench load 1000": (["bench", "--load", "1000"], ("--load", "0 to 64")),
+    "bench repeats 10**6": (["bench", "--repeats", "1000000"], ("--repeats", "1 to 100")),
+    "make-scenes views 10**6": (
+        ["make-scenes", "--out", "{u}/new", "--views", "1000000"],
+        ("--views", "1 to 500"),
+    ),
+    "train batch 10**6": (
+        ["train", "--out", "{u}/m.pt", "--batch-size", "1000000"],
+        ("--batch-size", "1 to 256"),
+    ),
+    "train pool 10**9": (
+        ["train", "--out", "{u}/m.pt", "--pool-size", "1000000000"],
+        ("--pool-size", "0 to 10000"),
+    ),
+    "train ring negatives 10**9": (
+        ["train", "--out", "{u}/m.pt", "--ring-negatives", "7=1000000000"],
+        ("--ring-negatives", "0 to 32"),
+    ),
+    "train beyond this machine's memory": (
+        ["train", "--out", "{u}/m.pt", "--dataset", "{d}", "--batch-size", "256", "--res", "1024"],
+        ("--batch-size 256", "--res 1024", "GB of memory"),
+    ),
     "make-scenes 0 scenes": (["make-scenes", "--out", "{u}/new", "--scenes", "0"], ("--scenes",)),
     "train val-every 0": (["train", "--out", "{u}/m.pt", "--val-every", "0"], ("--val-every",)),
     "train res 100": (["train", "--out", "{u}/m.pt", "--res", "100"], ("--res", "16")),
@@ -386,6 +417,14 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "eval json in a missing folder": (
         ["eval", "--dataset", "{d}", "--out", "{u}/r.csv", "--json", "{u}/no/s.json"],
         ("--json", "does not exist"),
+    ),
+    "eval json is a results file of --out": (
+        ["eval", "--dataset", "{d}", "--out", "{u}/r.csv", "--json", "{u}/r.multi-view.csv"],
+        ("--json", "r.multi-view.csv", "the same file as --out"),
+    ),
+    "eval records exists": (
+        ["eval", "--dataset", "{d}", "--model", "oracle", "--records", "{u}/file.txt"],
+        ("--records", "file.txt", "exists", "--force"),
     ),
     "make-scenes out is a file": (
         ["make-scenes", "--out", "{u}/file.txt"],
@@ -501,6 +540,15 @@ def test_help_states_the_ranges(tmp_path):
     assert rc == 0
     text = " ".join(out.split())
     assert "0 to 65535" in text and "0 to 4294967295" in text and "cuda:1" in text
+    assert "--draws DRAWS sample draws recorded in full, 0 to 500" in text
+    assert "--threads THREADS torch CPU threads, 1 to 256" in text
+    rc, out, _ = run_cli(["eval", "--help"], tmp_path, cwd=tmp_path)
+    text = " ".join(out.split())
+    assert rc == 0 and "views per group, 1 to 16" in text and "processes, 1 to 256" in text
+    assert "default: none, the table is only printed and nothing is written" in text
+    rc, out, _ = run_cli(["train", "--help"], tmp_path, cwd=tmp_path)
+    text = " ".join(out.split())
+    assert rc == 0 and "crops per step, 1 to 256" in text and "steps, 1 to 1000000" in text
 
 
 def test_a_malicious_pickle_is_refused_in_our_words_and_never_runs(tmp_path, user, user_files):
@@ -685,6 +733,28 @@ def _interrupted_run(tmp_path: Path, user: Path, sig: int, wait: tuple[str, str]
 def test_an_interrupted_estimate_leaves_no_file(sig, tmp_path, user):
     rc, _, err, out = _interrupted_run(tmp_path, user, sig, ("estimating: sample", "err"))
     assert rc == 130 and "episurf-viz: interrupted" in err
+    assert list(user.iterdir()) == [] and _our_temporaries(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_sigterm_ends_scene_promptly_while_it_records_the_most_draws(tmp_path, user):
+    """The largest --draws (500, ~2 min of draws at the paper's parameters) ends within
+    seconds of SIGTERM, in the middle of the draws, and leaves no file."""
+    args = ["scene", "1", "--model", "oracle", "--no-serve", "--draws", "500"]
+    cli = _Cli([*args, "--save", str(user / "o.rrd")], tmp_path, cwd=user)
+    try:
+        cli.wait_for("estimating: sample correspondences", "err")
+        time.sleep(4)  # stage 3 takes ~1 s; then 500 draws of ~0.25 s each
+        assert b"estimating: triplets" not in cli.err
+        t0 = time.monotonic()
+        cli.proc.send_signal(signal.SIGTERM)
+        rc, _, err = cli.finish(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if cli.proc.poll() is None:
+            cli.proc.kill()
+    assert rc == 130 and "episurf-viz: interrupted" in err and "Traceback" not in err
+    assert took < 10, took
     assert list(user.iterdir()) == [] and _our_temporaries(tmp_path) == []
 
 

@@ -3,13 +3,18 @@ resume, the process pool and Ray backends, and a failing set."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +23,12 @@ from PIL import Image
 
 from core.results_csv import read_results
 from episurf_viz.cli import main
-from episurf_viz.evaluate import VARIANTS, variant_paths
+from episurf_viz.evaluate import VARIANTS, EvalSettings, variant_paths
 from episurf_viz.paths import sample_scenes_path
+from episurf_viz.threads import cpu_cores
 
 BASIC = "single-view,multi-view,multi-view-refined"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 class KillOnce(threading.Thread):
@@ -67,35 +74,48 @@ def _parent(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
 
 
-def _rows(partial: Path) -> dict[str, dict]:
-    """The finished sets of a partial-results file, by set id."""
+def _rows(records: Path) -> dict[str, dict]:
+    """The finished sets of a ``--records`` file (or a partial-results file), by set id."""
     out = {}
-    for line in partial.read_text().splitlines():
-        r = json.loads(line)["result"]
+    for line in records.read_text().splitlines():
+        r = json.loads(line)
+        r = r.get("result", r)
         out[r["set"]] = r
     return out
 
 
+def _run(args: list[str]) -> tuple[int, str]:
+    """``main(args)`` in this process: (exit code, what it printed)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(args)
+    return rc, buf.getvalue()
+
+
+needs_two_cores = pytest.mark.skipif(
+    cpu_cores() < 2, reason="a process pool needs 2 cores (eval runs at most a worker per core)"
+)
+
+FAST = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast", "--threads", "1"]
+
+
 @pytest.fixture(scope="module")
-def resumed_eval(tmp_path_factory):
-    """One set serially, then two with 2 workers (the first resumed): the summary, the
-    partial file and the printed text."""
+def pool_eval(tmp_path_factory):
+    """Two sets on a pool of 2 workers, 1 thread each, in a folder of its own: the folder,
+    the summary, the records and the printed text."""
     tmp = tmp_path_factory.mktemp("eval")
-    out, summary = tmp / "res.csv", tmp / "summary.json"
-    args = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast"]
-    args += ["--variants", BASIC, "--out", str(out), "--json", str(summary)]
-    assert main([*args, "--limit", "1"]) == 0
-    partial = out.with_name(out.name + ".partial.jsonl")
-    assert len(partial.read_text().splitlines()) == 1
-    # a second run with more sets reuses the finished one (resumes) and adds one
-    assert main([*args, "--limit", "2", "--workers", "2"]) == 0
-    return out, json.loads(summary.read_text()), partial
+    out, summary, records = tmp / "res.csv", tmp / "summary.json", tmp / "records.jsonl"
+    args = [*FAST, "--variants", BASIC, "--limit", "2", "--workers", "2"]
+    rc, text = _run([*args, "--out", str(out), "--json", str(summary), "--records", str(records)])
+    assert rc == 0
+    return tmp, json.loads(summary.read_text()), records, text
 
 
 @pytest.mark.slow
-def test_eval_reports_high_ar_and_resumes(resumed_eval, capsys):
-    out, s, partial = resumed_eval
-    assert len(partial.read_text().splitlines()) == 2
+@needs_two_cores
+def test_eval_reports_high_ar_and_leaves_only_the_files_named(pool_eval):
+    tmp, s, records, text = pool_eval
+    out = tmp / "res.csv"
     refined = s["variants"]["multi_view_refined"]
     # measured: AR 1.000 for both multi-view variants, 0.94 single-view on these sets
     assert refined["AR"] > 0.9 and s["variants"]["multi_view"]["AR"] > 0.9
@@ -108,53 +128,94 @@ def test_eval_reports_high_ar_and_resumes(resumed_eval, capsys):
     # both sets are 4-view ones; the oracle puts every estimate well within 10 %
     assert s["within_10pct_mssd"]["multi_view_refined"] == {"4": [1.0, 2], "all": [1.0, 2]}
     assert s["within_10pct_mssd"]["single_view"]["all"][1] == 8
-    assert s["failed"] == []
+    assert s["failed"] == [] and s["sets_resumed"] == 0
     # the rows not asked for are neither computed nor written
     assert not variant_paths(out)["single_view_depth"].exists()
-    assert "single_view_depth" not in _rows(partial)["000001-0-0"]
+    assert "single_view_depth" not in _rows(records)["000001-0-0"]
+    # the completed run removed its partial file; the folder holds what was named, and the
+    # "wrote" line names exactly those files
+    files = {"res.csv", "res.single-view.csv", "res.multi-view.csv"}
+    assert sorted(p.name for p in tmp.iterdir()) == sorted(
+        files | {"summary.json", "records.jsonl"}
+    )
+    (wrote,) = [ln for ln in text.splitlines() if ln.startswith("wrote ")]
+    assert sorted(Path(p).name for p in wrote[len("wrote ") :].split(", ")) == sorted(
+        files | {"summary.json", "records.jsonl"}
+    )
+    assert sorted(Path(p).name for p in s["results_files"]) == sorted(files)
 
 
 @pytest.mark.slow
-def test_eval_on_local_ray_equals_the_serial_run(resumed_eval, tmp_path):
-    """The same sets as Ray tasks on a local instance with 2 CPUs: the same rows, although
-    the worker running the first task is killed (Ray runs the task again)."""
-    _, serial, partial = resumed_eval
-    out, summary = tmp_path / "res.csv", tmp_path / "summary.json"
-    args = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast", "--limit", "2"]
-    args += ["--variants", "multi-view,multi-view-refined", "--out", str(out)]
+@needs_two_cores
+def test_a_second_run_in_the_same_folder_recomputes(pool_eval, monkeypatch):
+    """Without --out nothing is written into the working directory (or resumed from it); with
+    the first run's --out, its files are not replaced without --force."""
+    tmp, _, _, _ = pool_eval
+    before = {p.name: p.read_bytes() for p in tmp.iterdir()}
+    monkeypatch.chdir(tmp)
+    args = [*FAST, "--variants", "multi-view", "--no-diagnostics", "--limit", "1"]
+    rc, text = _run([*args, "--json", "again.json"])
+    assert rc == 0 and "resuming" not in text and "no --out" in text
+    assert json.loads((tmp / "again.json").read_text())["sets_resumed"] == 0
+    assert "wrote again.json" in text.splitlines()
+    assert sorted(p.name for p in tmp.iterdir()) == sorted([*before, "again.json"])
+    (tmp / "again.json").unlink()
+    assert main([*args, "--variants", BASIC, "--out", "res.csv"]) == 2  # exists; --force
+    assert {p.name: p.read_bytes() for p in tmp.iterdir()} == before
+
+
+@pytest.mark.slow
+@needs_two_cores
+def test_eval_on_local_ray_equals_the_process_pool(pool_eval, tmp_path):
+    """The same sets as Ray tasks on a local instance with 2 CPUs, 1 thread each as the pool
+    run: the same rows, although the worker running the first task is killed (Ray runs the
+    task again). Each run has its own outputs."""
+    ptmp, pool, pool_records, _ = pool_eval
+    out, summary, records = tmp_path / "res.csv", tmp_path / "summary.json", tmp_path / "r.jsonl"
+    args = [*FAST, "--limit", "2", "--variants", "multi-view,multi-view-refined"]
+    args += ["--out", str(out), "--json", str(summary), "--records", str(records)]
     # a Ray worker's process title is ray::<function> while it runs a task
     killer = KillOnce(lambda pid, cmd: cmd.startswith("ray::_ray_work"), after_s=1.0)
     killer.start()
-    args += ["--json", str(summary), "--ray", "--workers", "2", "--threads", "1"]
     try:
-        assert main(args) == 0
+        assert main([*args, "--ray", "--workers", "2"]) == 0
     finally:
         killer.stop.set()
     assert killer.killed is not None
-    ray_sets, serial_sets = _rows(out.with_name(out.name + ".partial.jsonl")), _rows(partial)
-    assert set(ray_sets) == set(serial_sets) == {"000001-0-0", "000001-0-1"}
+    assert not out.with_name(out.name + ".partial.jsonl").exists()
+    ray_sets, pool_sets = _rows(records), _rows(pool_records)
+    assert set(ray_sets) == set(pool_sets) == {"000001-0-0", "000001-0-1"}
     for sid, r in ray_sets.items():
         for v in ("multi_view", "multi_view_refined"):
             a = np.array([row["cam_T_obj"] for row in r[v]])
-            b = np.array([row["cam_T_obj"] for row in serial_sets[sid][v]])
+            b = np.array([row["cam_T_obj"] for row in pool_sets[sid][v]])
             np.testing.assert_allclose(a, b, atol=1e-6)
             for key in ("mssd", "mspd", "vsd"):
                 np.testing.assert_allclose(
                     np.array([row[key] for row in r[v]]),
-                    np.array([row[key] for row in serial_sets[sid][v]]),
+                    np.array([row[key] for row in pool_sets[sid][v]]),
                     atol=1e-6,
                 )
+    # the BOP results files: the same rows (poses), but for the times
+    for v in ("multi_view", "multi_view_refined"):
+        a, b = read_results(variant_paths(out)[v]), read_results(variant_paths(ptmp / "res.csv")[v])
+        assert [(x.scene_id, x.im_id, x.obj_id) for x in a] == [
+            (x.scene_id, x.im_id, x.obj_id) for x in b
+        ]
+        for x, y in zip(a, b, strict=True):
+            np.testing.assert_allclose(x.cam_T_obj, y.cam_T_obj, atol=1e-5)  # 6-8 decimals
     s = json.loads(summary.read_text())
     for v, row in s["variants"].items():
-        assert row["AR"] == pytest.approx(serial["variants"][v]["AR"], abs=1e-6)
+        assert row["AR"] == pytest.approx(pool["variants"][v]["AR"], abs=1e-6)
 
 
 @pytest.mark.slow
 def test_eval_all_rows_of_the_table(tmp_path, capsys):
     """Every row of the paper's Table 1 that this data allows, on one 4-view set."""
-    out, summary = tmp_path / "res.csv", tmp_path / "summary.json"
+    out, summary, records = tmp_path / "res.csv", tmp_path / "summary.json", tmp_path / "r.jsonl"
     args = ["eval", "--scenes", "1", "--model", "oracle", "--preset", "fast", "--limit", "1"]
-    assert main([*args, "--out", str(out), "--json", str(summary), "--profile"]) == 0
+    args += ["--out", str(out), "--json", str(summary), "--records", str(records), "--profile"]
+    assert main(args) == 0
     text = capsys.readouterr().out
     s = json.loads(summary.read_text())
     assert list(s["variants"]) == list(VARIANTS)
@@ -163,7 +224,7 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
         assert s["variants"][v]["n"] == 4 and s["variants"][v]["AR"] > 0.8, v
     assert s["variants"]["single_view_depth"]["views"] == 1
     assert s["variants"]["single_view_mv_refined"]["views"] == 4
-    r = _rows(out.with_name(out.name + ".partial.jsonl"))["000001-0-0"]
+    r = _rows(records)["000001-0-0"]
     poses = {v: np.array([row["cam_T_obj"] for row in r[v]]) for v in VARIANTS}
     # depth refinement moves only the translation; the refinements move the poses
     np.testing.assert_allclose(
@@ -192,6 +253,7 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@needs_two_cores
 def test_a_failing_set_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     """One instance's mask file is corrupt: its set fails (reason, reproduce command), the
     other sets are evaluated, the exit code says so, and a resume tries it again. A worker
@@ -227,11 +289,94 @@ def test_a_failing_set_is_recorded_and_the_run_goes_on(tmp_path, capsys):
     assert "--group 0 --instance 1" in failure["command"]
     assert s["sets"] == 2 and s["variants"]["multi_view"]["n"] == 8
     assert "FAILED sets (1" in text and "exit code 1" in text
+    # a run with a failed set keeps its partial file (and says so), for the resume
     partial = out.with_name(out.name + ".partial.jsonl")
     assert set(_rows(partial)) == {"000001-0-0", "000001-0-2"}
-    # repaired, a resume evaluates only the failed set
+    assert f"kept {partial}: 1 set(s) failed" in text
+    # repaired, a resume evaluates only the failed set, says so first, and completes
     shutil.copy2(src / "test/000001/mask_visib" / bad.name, bad)
     Image.open(bad).verify()
-    assert main(args) == 0
-    assert set(_rows(partial)) == {"000001-0-0", "000001-0-1", "000001-0-2"}
-    assert json.loads(summary.read_text())["failed"] == []
+    assert main([*args, "--records", str(tmp_path / "r.jsonl")]) == 0
+    text = capsys.readouterr().out
+    assert f"resuming: 2 of 3 sets from {partial}" in text
+    assert text.index("resuming:") < text.index("AR per object")
+    assert set(_rows(tmp_path / "r.jsonl")) == {"000001-0-0", "000001-0-1", "000001-0-2"}
+    s = json.loads(summary.read_text())
+    assert s["failed"] == [] and s["sets_resumed"] == 2
+    assert not partial.exists()
+
+
+def _other_code(partial_text: str) -> str:
+    """The same partial file as other code would have written it: another digest of
+    ``core/refine.py`` in its description, hence another code fingerprint and resume key."""
+    lines = []
+    for line in partial_text.splitlines():
+        rec = json.loads(line)
+        about = rec["about"]
+        about["code_about"]["files"]["core/refine.py"] = "0" * 12
+        about["code"] = "0123456789abcdef"
+        names = {f.name for f in fields(EvalSettings)}
+        rec["settings"] = EvalSettings(**{k: v for k, v in about.items() if k in names}).key()
+        lines.append(json.dumps(rec) + "\n")
+    return "".join(lines)
+
+
+@pytest.mark.slow
+def test_an_interrupted_run_resumes_saying_so_and_other_code_is_refused(tmp_path, capsys):
+    """Ctrl+C keeps the finished sets (and says where); a partial file of other code is
+    refused naming what differs; the same command resumes, says so before any work, and
+    removes the partial file when it completes; --force starts over, saying so."""
+    out = tmp_path / "r.csv"
+    partial = out.with_name("r.csv.partial.jsonl")
+    args = [*FAST, "--limit", "3", "--variants", "multi-view", "--no-diagnostics"]
+    args += ["--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "episurf_viz", *args],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        end = time.monotonic() + 300
+        while not (partial.exists() and partial.read_text().endswith("\n")):
+            assert cli.poll() is None, cli.communicate()
+            assert time.monotonic() < end, "no set finished in 300 s"
+            time.sleep(0.05)
+        cli.send_signal(signal.SIGINT)
+        _, err = cli.communicate(timeout=60)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+    assert cli.returncode == 130 and "Traceback" not in err, err
+    assert f"the finished sets are kept in {partial}" in err
+    kept = partial.read_text()
+    n = len(kept.splitlines())
+    assert 1 <= n < 3 and sorted(p.name for p in tmp_path.iterdir()) == [partial.name]
+
+    # written by other code: refused in one line that names the file that differs
+    partial.write_text(_other_code(kept))
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    (line,) = [ln for ln in err.splitlines() if ln.strip()]
+    assert line.startswith(f"episurf-viz: error: {partial} holds results of a run with other code")
+    assert "core/refine.py changed" in line and "--fresh" in line
+
+    # this code's partial: resumed, announced before any work; completed, removed
+    partial.write_text(kept)
+    rc, text = _run(args)
+    assert rc == 0
+    assert f"resuming: {n} of 3 sets from {partial} (the same settings and code)" in text
+    assert "--fresh starts over" in text and text.index("resuming:") < text.index("AR per object")
+    written = variant_paths(out)["multi_view"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [written.name]
+    assert f"wrote {written}" in text.splitlines()
+
+    # --force (or --fresh) starts over, and says so
+    partial.write_text(_other_code(kept))
+    rc, text = _run([*args, "--force", "--limit", "1"])
+    assert rc == 0 and f"starting over: {partial}" in text and "resuming" not in text
+    assert not partial.exists() and len(read_results(written)) == 4
