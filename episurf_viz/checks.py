@@ -27,11 +27,13 @@ PORT_MAX = 65535
 
 # Upper bounds of the count options (each far above the defaults; see --help).
 #: ``scene --draws``: sample draws kept in full in the trace and the recording. Each costs
-#: ~0.25 s and ~0.3 MB in the trace at the paper's parameters (measured: 500 draws, 124 s,
-#: 1.7 GB peak while writing a 13 MB recording); the debugger recomputes any other of the
-#: run's 5,000 draws on demand.
+#: ~20 ms, ~0.3 MB in the trace and ~1.7 MB of peak memory while the recording is written, at
+#: the paper's parameters (measured on scene 000001: 500 draws against 0, 22.5 against 13.8
+#: s, 1.64 against 0.78 GB peak, a 13.2 against a 2.6 MB recording; all 5,000 would need
+#: ~9 GB). The debugger recomputes any other of the run's 5,000 draws on demand.
 DRAWS_MAX = 500
-#: ``eval --views``, ``info --views``: views per group (the paper: 4).
+#: ``eval --views``, ``info --views``: views per group (the paper: 4; measured, one 12-view
+#: sample set at the paper's parameters: 17.5 s per estimate, 0.84 GB peak, as 4 views).
 VIEWS_MAX = 16
 #: ``eval --workers``: worker processes (each holds a model and its caches, ~1 GB; a local
 #: run uses at most one per core).

@@ -117,8 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--draws",
         type=draws,
         default=8,
-        help=f"sample draws recorded in full, {checks.range_text(draws)} (%(default)s; ~0.25 s "
-        "and ~0.3 MB each; the debugger recomputes any other of the run's draws on demand)",
+        help=f"sample draws recorded in full, {checks.range_text(draws)} (%(default)s; ~20 ms "
+        "and ~2 MB of memory each; the debugger recomputes any other of the run's draws on "
+        "demand)",
     )
     p.add_argument("--save", type=Path, default=None, help="write the recording to FILE.rrd")
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")

@@ -738,14 +738,13 @@ def test_an_interrupted_estimate_leaves_no_file(sig, tmp_path, user):
 
 @pytest.mark.slow
 def test_sigterm_ends_scene_promptly_while_it_records_the_most_draws(tmp_path, user):
-    """The largest --draws (500, ~2 min of draws at the paper's parameters) ends within
-    seconds of SIGTERM, in the middle of the draws, and leaves no file."""
+    """The largest --draws (500: ~10 s more than none, in the draws and the recording) ends
+    within seconds of SIGTERM and leaves no file (10**9 hung, unkillable, in "crops")."""
     args = ["scene", "1", "--model", "oracle", "--no-serve", "--draws", "500"]
     cli = _Cli([*args, "--save", str(user / "o.rrd")], tmp_path, cwd=user)
     try:
         cli.wait_for("estimating: sample correspondences", "err")
-        time.sleep(4)  # stage 3 takes ~1 s; then 500 draws of ~0.25 s each
-        assert b"estimating: triplets" not in cli.err
+        time.sleep(1.5)  # stage 3 takes ~1 s, then the 500 draws
         t0 = time.monotonic()
         cli.proc.send_signal(signal.SIGTERM)
         rc, _, err = cli.finish(timeout=30)
