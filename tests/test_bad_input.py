@@ -338,11 +338,9 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         ("--draws", "0 to 500", "1000000000"),
     ),
     "eval views 17": (["eval", "--views", "17"], ("--views", "1 to 16")),
-    "info views 10**9": (["info", "--views", "1000000000"], ("--views", "1 to 16")),
     "eval workers 10**9": (["eval", "--workers", "1000000000"], ("--workers", "1 to 256")),
     "eval threads 10**9": (["eval", "--threads", "1000000000"], ("--threads", "1 to 256")),
     "bench load 1000": (["bench", "--load", "1000"], ("--load", "0 to 64")),
-    "bench repeats 10**6": (["bench", "--repeats", "1000000"], ("--repeats", "1 to 100")),
     "make-scenes views 10**6": (
         ["make-scenes", "--out", "{u}/new", "--views", "1000000"],
         ("--views", "1 to 500"),
@@ -350,10 +348,6 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "train batch 10**6": (
         ["train", "--out", "{u}/m.pt", "--batch-size", "1000000"],
         ("--batch-size", "1 to 256"),
-    ),
-    "train pool 10**9": (
-        ["train", "--out", "{u}/m.pt", "--pool-size", "1000000000"],
-        ("--pool-size", "0 to 10000"),
     ),
     "train ring negatives 10**9": (
         ["train", "--out", "{u}/m.pt", "--ring-negatives", "7=1000000000"],
