@@ -12,6 +12,7 @@ A process setting, so it lives here and not in ``core`` (the library never sets 
 
 from __future__ import annotations
 
+import glob
 import os
 import time
 
@@ -26,20 +27,43 @@ def cpu_cores() -> int:
         return os.cpu_count() or 1
 
 
-def busy_cores(samples: int = 5, interval_s: float = 0.02) -> int:
-    """Runnable tasks of other processes right now (Linux ``/proc/loadavg``'s 4th field, this
-    process excluded), the most seen over a few samples; 0 where it cannot be read."""
-    most = 0
+def _running_tasks() -> int:
+    """Runnable tasks on the machine right now (``/proc/loadavg``'s 4th field)."""
+    with open("/proc/loadavg") as f:
+        return int(f.read().split()[3].split("/")[0])
+
+
+def _own_running_threads() -> int:
+    """This process's threads that are runnable right now (state ``R`` in
+    ``/proc/self/task/*/stat``), the reader itself included. After any torch op its OpenMP
+    workers spin for a while and are runnable: they are not other people's load."""
+    n = 0
+    for stat in glob.glob("/proc/self/task/*/stat"):
+        try:
+            with open(stat) as f:
+                text = f.read()
+        except OSError:  # the thread ended between the listing and the read
+            continue
+        n += text[text.rindex(")") + 2 : text.rindex(")") + 3] == "R"
+    return n
+
+
+def busy_cores(samples: int = 9, interval_s: float = 0.02) -> int:
+    """Runnable tasks of *other* processes: the machine's runnable tasks less this process's
+    own runnable threads, the median of ``samples`` readings ``interval_s`` apart (one
+    reading sees a transient; the median of a short window sees what stays). 0 where
+    ``/proc`` cannot be read."""
+    seen: list[int] = []
     for i in range(samples):
         try:
-            with open("/proc/loadavg") as f:
-                running = int(f.read().split()[3].split("/")[0])
+            total = _running_tasks()
+            own = _own_running_threads()
         except (OSError, ValueError, IndexError):
             return 0
-        most = max(most, running - 1)  # the reader itself is running
+        seen.append(max(0, total - own))
         if i + 1 < samples:
             time.sleep(interval_s)
-    return most
+    return sorted(seen)[len(seen) // 2]
 
 
 def choose_threads(requested: int | str, workers: int = 1) -> tuple[int, str]:

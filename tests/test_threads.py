@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -17,22 +18,85 @@ def test_explicit_counts_are_kept():
     assert "as asked" in choose_threads(1)[1]
 
 
+def _spinners(n: int) -> list[subprocess.Popen]:
+    """``n`` real busy processes (one runnable thread each)."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.kill()
+        p.wait()
+
+
+_CHOOSE_AFTER_TORCH = """
+import json, torch
+from episurf_viz.threads import busy_cores, choose_threads
+a = torch.randn(1500, 1500)
+for _ in range(3):
+    a @ a  # leaves this process's OpenMP workers spinning: not other processes' load
+print(json.dumps([busy_cores(), choose_threads("auto")[0]]))
+"""
+
+
+def test_own_threads_are_not_counted_as_load():
+    """A torch op just before the count (its OpenMP workers still spinning) on an otherwise
+    quiet machine: every core is chosen."""
+    torch_threads = max(2, cpu_cores())
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch_threads)}
+    base = busy_cores()  # what else runs on this machine now (0 on a quiet one)
+    out = subprocess.run(
+        [sys.executable, "-c", _CHOOSE_AFTER_TORCH], capture_output=True, text=True, env=env
+    )
+    busy, chosen = json.loads(out.stdout.strip().splitlines()[-1])
+    assert busy <= base
+    assert chosen >= cpu_cores() - base
+
+
 def test_auto_leaves_the_busy_cores_alone():
+    """1 and 2 real busy processes: ``cores - 1`` and ``cores - 2`` threads (at least 1)."""
     cores = cpu_cores()
-    quiet, _ = choose_threads("auto")
-    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores)]
+    base = busy_cores()  # what else runs on this machine now (0 on a quiet one)
+    for k in (1, 2):
+        busy = _spinners(k)
+        try:
+            time.sleep(0.3)
+            seen = busy_cores()
+            n, line = choose_threads("auto")
+        finally:
+            _stop(busy)
+        assert k <= seen <= k + base
+        assert max(1, cores - k - base) <= n <= max(1, cores - k)
+        assert "busy" in line
+    loaded = _spinners(cores)
     try:
-        time.sleep(0.5)
-        assert busy_cores() >= cores
-        loaded, line = choose_threads("auto")
+        time.sleep(0.3)
+        assert choose_threads("auto")[0] == 1
+        for workers in range(1, cores + 1):  # eval: workers x threads within the cores
+            n, _ = choose_threads("auto", workers)
+            assert n * workers <= cores or n == 1
     finally:
-        for b in busy:
-            b.kill()
-            b.wait()
-    assert loaded == 1 <= quiet and f"{cores} busy" in line
-    for workers in range(1, cores + 1):  # eval: workers x threads within the cores
-        n, _ = choose_threads("auto", workers)
-        assert n * workers <= cores or n == 1
+        _stop(loaded)
+
+
+_RERUN = """
+import json
+from core.config import fast_config
+from episurf_viz.scene_run import run_scene
+from episurf_viz.threads import apply_threads, reapply
+first = apply_threads("auto")
+run_scene("000001", model="oracle", config=fast_config(n_hypotheses=100), draws=1)
+print(json.dumps([first, reapply()]))
+"""
+
+
+@pytest.mark.slow
+def test_the_choice_is_the_same_after_an_estimate():
+    """The debugger's Re-run chooses again after the estimate's torch work: the same count."""
+    out = subprocess.run([sys.executable, "-c", _RERUN], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    first, again = json.loads(out.stdout.strip().splitlines()[-1])
+    assert first == again, (first, again)
 
 
 @pytest.mark.slow
