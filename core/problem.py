@@ -10,6 +10,7 @@ import numpy as np
 import torch
 import trimesh
 
+from core.blas import matmul
 from core.config import EstimatorConfig
 from core.crops import CropSet
 from core.geometry import fundamental_from_cameras, invert_pose
@@ -168,7 +169,9 @@ def logsumexp_subset(
         if tiled:
             out[~direct] = _logsumexp_tiled(rest, keys, rows)
         else:
-            out[~direct] = torch.cat([logsumexp_(c @ keys.T, dim=-1) for c in rest.split(rows)])
+            out[~direct] = torch.cat(
+                [logsumexp_(matmul(c, keys.T), dim=-1) for c in rest.split(rows)]
+            )
     return out.reshape(q.shape[:-1]) + offset
 
 
@@ -205,7 +208,7 @@ def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> 
     for c in flat.split(rows):
         s = None
         for kt in keys.split(KEY_TILE) if tiled else (keys,):
-            e = (c @ kt.T).exp_().sum(-1)
+            e = matmul(c, kt.T).exp_().sum(-1)
             s = e if s is None else s.add_(e)
         out.append(s)
     return torch.cat(out) if out else flat.new_empty(0)
@@ -226,7 +229,7 @@ def _logsumexp_tiled(flat: torch.Tensor, keys: torch.Tensor, rows: int) -> torch
     for c in flat.split(rows):
         m = s = None
         for kt in keys.split(KEY_TILE):
-            x = c @ kt.T  # (r, tile)
+            x = matmul(c, kt.T)  # (r, tile)
             mt = x.amax(-1)
             m_new = mt if m is None else torch.maximum(m, mt)
             e = x.sub_(m_new[:, None]).clamp_min_(EXP_FLOOR).exp_().sum(-1)

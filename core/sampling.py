@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from core.blas import einsum, matmul
 from core.draw_kernel import line_draws
 from core.geometry import (
     LineRaster,
@@ -124,7 +125,7 @@ def u1_queries(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch
 
 def c_logits(problem: Problem, view: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     """log p(c | u1) up to a constant for every surface sample: (B, N) = q_u1 · k."""
-    return u1_queries(problem, view, pix) @ problem.keys.T
+    return matmul(u1_queries(problem, view, pix), problem.keys.T)
 
 
 C_ROWS_CPU = 16
@@ -151,7 +152,7 @@ def sample_c(
     kmax = max_norm(problem.keys)
     for s in range(0, len(view), rows):
         q = u1_queries(problem, view[s : s + rows], pix[s : s + rows])
-        lg = q @ problem.keys.T  # c_logits
+        lg = matmul(q, problem.keys.T)  # c_logits
         bounded = bounded_rows(q, problem.keys, kmax=kmax)
         idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0])
         if keep:
@@ -186,7 +187,7 @@ def u2_logits(problem: Problem, raster: LineRaster, c_idx: torch.Tensor) -> torc
     q = problem.queries.view(V * r2, -1).index_select(0, at).view(B, V, L, -1)  # (B, V, L, E)
     base = problem.u2_base.view(-1).index_select(0, at).view(B, V, L)
     kc = problem.keys[c_idx]  # (B, C, E)
-    logits = base[:, None] + torch.einsum("bvle,bce->bcvl", q, kc)
+    logits = base[:, None] + einsum("bvle,bce->bcvl", q, kc)
     return logits.masked_fill(~raster.valid[:, None], float("-inf"))
 
 

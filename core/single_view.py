@@ -50,6 +50,7 @@ import numpy as np
 import torch
 import torch.nn.functional as Fnn
 
+from core.blas import matmul
 from core.config import EstimatorConfig
 from core.crops import CropSet
 from core.draw_kernel import two_level_draws
@@ -162,7 +163,7 @@ def pixel_log_weights(low: LowRes, keys: torch.Tensor, alpha: float) -> torch.Te
     if alpha != 1.0:
         rows = max(1, (1 << 22) // keys.shape[0])
         for sl in torch.arange(low.queries.shape[0], device=keys.device).split(rows):
-            dots = low.queries[sl] @ keys.T
+            dots = matmul(low.queries[sl], keys.T)
             w[sl] += (logsumexp(alpha * dots) - alpha * logsumexp(dots)).double()
     return w
 
@@ -220,7 +221,7 @@ def sample_rows_two_level(
     for sl in torch.arange(U, device=dev).split(rows):
         qs, mx = q[sl], None if shift is None else shift[sl, None].to(torch.float32)
         for kt in keys.split(tile) if shift is None else ():
-            lg = qs @ kt.T  # (b, tile)
+            lg = matmul(qs, kt.T)  # (b, tile)
             if scale != 1.0:
                 lg.mul_(scale)
             t = lg.amax(-1, keepdim=True)
@@ -232,7 +233,7 @@ def sample_rows_two_level(
             unshifted = bool(bounded.all())  # then two passes fewer, the same numbers
         sums = []
         for kt in keys.split(tile):
-            lg = qs @ kt.T
+            lg = matmul(qs, kt.T)
             if scale != 1.0:
                 lg.mul_(scale)
             p = lg.exp_() if unshifted else lg.sub_(mx).clamp_min_(EXP_FLOOR).exp_()

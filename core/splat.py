@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import torch
 
+from core.blas import matmul
 from core.errors import DataError
 
 __all__ = ["SplatResult", "splat_visible"]
@@ -166,7 +167,7 @@ def splat_visible(
     for s in range(0, B, chunk_size):
         T = cam_T_obj[s : s + chunk_size]
         b = T.shape[0]
-        uvw = torch.matmul(K_pad[s : s + b] @ T[:, :3, :], pts_h)  # (b, 3, N); [:, 2] = cam z
+        uvw = matmul(K_pad[s : s + b] @ T[:, :3, :], pts_h)  # (b, 3, N); [:, 2] = cam z
         z = uvw[:, 2]
         p = uvw[:, :2] / z.clamp_min(near)[:, None]  # finite everywhere; junk where z <= near
         # clamp, then truncate: trunc(clamp(u, lo, hi)) = clamp(floor(u), lo, hi) for integer

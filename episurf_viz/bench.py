@@ -3,8 +3,8 @@
 Runs the estimator on sample scene 000001 (first 4-view group, first instance
 seen in >= 2 views) with the paper's defaults and the null trace, several
 times, and reports the median time of every stage, the peak resident memory,
-the overhead of a full in-memory trace, and how the time grows with the number
-of mask samples, views and surface samples.
+the overhead of a full in-memory trace, whether the pose is the same on 1 thread,
+and how the time grows with the number of mask samples, views and surface samples.
 """
 
 from __future__ import annotations
@@ -76,6 +76,25 @@ def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, 
         dbg.stop()
 
 
+def thread_independence(
+    crops: CropSet, model, ds: BopDataset, cfg: EstimatorConfig, device: str
+) -> dict[str, Any]:
+    """One estimate on 1 thread and one on the current count (2 if that is 1): whether the
+    pose and the score are the same bit for bit, and the largest pose entry difference."""
+    n = torch.get_num_threads()
+    counts = (1, n if n > 1 else 2)
+    results = []
+    for t in counts:
+        torch.set_num_threads(t)
+        try:
+            results.append(estimate_pose(crops, model, ds, config=cfg, device=device).result)
+        finally:
+            torch.set_num_threads(n)
+    a, b = results
+    diff = float(abs(a.world_T_obj - b.world_T_obj).max())
+    return {"threads": list(counts), "same": diff == 0 and a.score == b.score, "max_diff": diff}
+
+
 def _busy_processes(n: int) -> list:
     """n processes that keep one core each busy (a pure-Python spin loop) until killed."""
     import subprocess
@@ -142,6 +161,9 @@ def run_bench(
             "threads": torch.get_num_threads(),
         },
     }
+    if device == "cpu":
+        say("the same pose on 1 thread?")
+        report["thread_independence"] = thread_independence(crops, model, ds, cfg, device)
     if load:
         say(f"under load: {load} busy processes")
         busy = _busy_processes(load)
@@ -202,6 +224,10 @@ def format_report(report: dict[str, Any]) -> str:
         f"   ({100 * over:+.1f} %)"
     )
     lines.append(f"peak RSS {report['peak_rss_mb']:.0f} MB")
+    if "thread_independence" in report:
+        ti = report["thread_independence"]
+        same = "bit for bit" if ti["same"] else f"differs by up to {ti['max_diff']:.2g}"
+        lines.append(f"pose on {ti['threads'][0]} and {ti['threads'][1]} threads: {same}")
     if "viewer_ms" in report:
         v = report["viewer_ms"]
         lines.append(

@@ -167,9 +167,10 @@ def test_a_second_run_in_the_same_folder_recomputes(pool_eval, monkeypatch):
 @pytest.mark.slow
 @needs_two_cores
 def test_eval_on_local_ray_equals_the_process_pool(pool_eval, tmp_path):
-    """The same sets as Ray tasks on a local instance with 2 CPUs, 1 thread each as the pool
-    run: the same rows, although the worker running the first task is killed (Ray runs the
-    task again). Each run has its own outputs."""
+    """The same sets as Ray tasks on a local instance with 2 CPUs, one task at a time on 2
+    threads (the pool: 2 workers on 1 thread each): the same rows bit for bit, although the
+    worker running the first task is killed (Ray runs the task again). Each run has its own
+    outputs."""
     ptmp, pool, pool_records, _ = pool_eval
     out, summary, records = tmp_path / "res.csv", tmp_path / "summary.json", tmp_path / "r.jsonl"
     args = [*FAST, "--limit", "2", "--variants", "multi-view,multi-view-refined"]
@@ -178,7 +179,8 @@ def test_eval_on_local_ray_equals_the_process_pool(pool_eval, tmp_path):
     killer = KillOnce(lambda pid, cmd: cmd.startswith("ray::_ray_work"), after_s=1.0)
     killer.start()
     try:
-        assert main([*args, "--ray", "--workers", "2"]) == 0
+        # one task at a time on 2 threads, against the pool's 1 thread per set: the same bits
+        assert main([*args, "--ray", "--workers", "1", "--threads", "2"]) == 0
     finally:
         killer.stop.set()
     assert killer.killed is not None
@@ -189,12 +191,11 @@ def test_eval_on_local_ray_equals_the_process_pool(pool_eval, tmp_path):
         for v in ("multi_view", "multi_view_refined"):
             a = np.array([row["cam_T_obj"] for row in r[v]])
             b = np.array([row["cam_T_obj"] for row in pool_sets[sid][v]])
-            np.testing.assert_allclose(a, b, atol=1e-6)
+            np.testing.assert_array_equal(a, b)  # bit for bit (core.blas)
             for key in ("mssd", "mspd", "vsd"):
-                np.testing.assert_allclose(
+                np.testing.assert_array_equal(
                     np.array([row[key] for row in r[v]]),
                     np.array([row[key] for row in pool_sets[sid][v]]),
-                    atol=1e-6,
                 )
     # the BOP results files: the same rows (poses), but for the times
     for v in ("multi_view", "multi_view_refined"):
@@ -203,10 +204,10 @@ def test_eval_on_local_ray_equals_the_process_pool(pool_eval, tmp_path):
             (x.scene_id, x.im_id, x.obj_id) for x in b
         ]
         for x, y in zip(a, b, strict=True):
-            np.testing.assert_allclose(x.cam_T_obj, y.cam_T_obj, atol=1e-5)  # 6-8 decimals
+            np.testing.assert_array_equal(x.cam_T_obj, y.cam_T_obj)
     s = json.loads(summary.read_text())
     for v, row in s["variants"].items():
-        assert row["AR"] == pytest.approx(pool["variants"][v]["AR"], abs=1e-6)
+        assert row["AR"] == pool["variants"][v]["AR"]
 
 
 @pytest.mark.slow

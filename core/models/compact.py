@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from core.blas import einsum
 from core.crops import CropView
 from core.errors import DataError
 from core.models.base import ModelOutput
@@ -158,7 +159,7 @@ class CompactQueryNet(nn.Module):
             skip = skips[-2 - i]
             x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             x = film(conv(torch.cat([x, skip], dim=1)), obj)
-        out = torch.einsum("bchw,boc->bohw", x, self.head_weight[obj])
+        out = einsum("bchw,boc->bohw", x, self.head_weight[obj])
         out = out + self.head_bias[obj][:, :, None, None]
         return F.interpolate(out, size=(size, size), mode="bilinear", align_corners=False)
 

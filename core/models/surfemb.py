@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from core.blas import serial_blas
 from core.crops import CropView
 from core.errors import DataError
 from core.models.base import ModelOutput
@@ -102,11 +103,12 @@ class Siren(nn.Module):
         if len(starts) > 1 and len(x) - starts[-1] < 64:
             starts.pop()
         out = []
-        for a, b in zip(starts, starts[1:] + [len(x)], strict=True):
-            h = x[a:b]
-            for layer in layers:
-                h = layer.linear(h).mul_(layer.omega).sin_()
-            out.append(last(h))
+        with serial_blas(x.device):  # the same keys on any thread count (core.blas)
+            for a, b in zip(starts, starts[1:] + [len(x)], strict=True):
+                h = x[a:b]
+                for layer in layers:
+                    h = layer.linear(h).mul_(layer.omega).sin_()
+                out.append(last(h))
         return torch.cat(out) if len(out) != 1 else out[0]
 
 

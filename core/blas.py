@@ -1,0 +1,63 @@
+"""Matrix products that round the same on any CPU thread count.
+
+MKL's ``sgemm`` (torch's CPU matrix product) splits the output among its threads and computes
+the edges of each thread's share with other micro-kernels, so one product of float32 matrices
+can round differently on 1, 2 and 4 threads: of 2,688 products of the estimator's shapes
+(queries x keys, E = 12 or 128), 84 differed between 1 and 2-4 threads, e.g. every ``(5..11,
+E) @ (E, N)``; MKL's reproducibility modes (``MKL_CBWR``, ``STRICT`` included) made it worse
+here (738). An estimate built on them then differed by up to 2e-3 in its final pose between 1
+and 2 threads. Every other torch op the estimator runs gives the same bits on any thread count
+(elementwise ops; reductions with more than one output; scatter-min of integer keys), and
+reductions to one number over >= 32,768 elements, which do not (torch splits them by thread),
+are not used on its paths.
+
+So the estimator's float matrix products run on one BLAS thread: :func:`serial_blas` sets
+torch's thread count to 1 for the enclosed products only (the ops around them keep every
+thread) and restores it. The cost, measured on 2 cores (scene 000001, paper settings): ~5-10
+% of an estimate on 2 threads, which was 1.15-1.25x faster than on 1 thread. On other devices
+the products are left as they are.
+
+The thread count is a process setting, so concurrent callers are serialised by a lock; any
+other torch op that runs in another Python thread meanwhile runs on one thread too, which
+changes its speed, never its result.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+
+_LOCK = threading.RLock()
+
+
+@contextmanager
+def serial_blas(device: torch.device | str | None = "cpu") -> Iterator[None]:
+    """Run the enclosed matrix products of ``device`` (CPU by default) on one thread."""
+    if device is not None and torch.device(device).type != "cpu":
+        yield
+        return
+    with _LOCK:
+        n = torch.get_num_threads()
+        if n == 1:
+            yield
+            return
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(n)
+
+
+def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` (any shapes :func:`torch.matmul` takes), the same bits on any thread count."""
+    with serial_blas(a.device):
+        return a @ b
+
+
+def einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
+    """:func:`torch.einsum`, the same bits on any thread count."""
+    with serial_blas(operands[0].device):
+        return torch.einsum(equation, *operands)
