@@ -8,18 +8,16 @@ the inputs' device and in their dtype. Everything works in float32 and float64.
 
 What comes from libraries and what is written here:
 
-- ``roma`` supplies the rotation-matrix to rotation-vector map (Markley's quaternion extraction,
-  robust near pi, see :func:`matrix_to_axis_angle`) and Shoemake's uniform unit quaternions
-  (:func:`random_rotations`), both small, well-tested and vectorised.
-- Written by hand: everything else, a few lines each, so that the conventions above hold
+- Written by hand, a few lines each, so that the conventions above hold
   exactly (kornia's epipolar and camera helpers use other argument orders, pixel conventions
   and shape rules; its fundamental matrix serves as a test reference):
   Rodrigues' formula (:func:`axis_angle_to_matrix`) with a Taylor branch in theta^2, smooth
-  and exactly differentiable at zero (roma switches to a first-order approximation there);
+  and exactly differentiable at zero; its inverse (:func:`matrix_to_axis_angle`) through
+  Markley's quaternion extraction, robust near pi; Shoemake's uniform rotations
+  (:func:`random_rotations`), all tested against scipy;
   Kabsch (:func:`kabsch`) with one batched 3x3 SVD in float64 and the determinant fix, finite
-  for degenerate inputs (roma's Procrustes would also do; this keeps those cases explicit
-  and tested); line clipping / rasterisation and ray triangulation, which have no library
-  equivalent with these semantics.
+  for degenerate inputs (explicit and tested); line clipping / rasterisation and ray
+  triangulation, which have no library equivalent with these semantics.
 """
 
 from __future__ import annotations
@@ -28,7 +26,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import roma
 import torch
 
 from core.raster_kernel import line_samples
@@ -648,10 +645,45 @@ def axis_angle_to_matrix_jacobian(rotvec: np.ndarray) -> tuple[np.ndarray, np.nd
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     """Rotation matrix ``(..., 3, 3) -> `` rotation vector ``(..., 3)`` with angle in [0, pi].
 
-    Via roma (Markley's robust quaternion extraction, then atan2), accurate near 0 and pi.
+    Markley's quaternion extraction: of the four ways to read a unit quaternion off ``R``, the
+    one whose divisor (``1 + tr R``, or ``1 + 2 R_ii - tr R``) is largest, so no division by
+    a small number anywhere (accurate near 0 and pi); then ``angle = 2 atan2(|v|, w)`` with
+    ``w >= 0`` and ``rotvec = v * angle / |v|`` (``2 v / w`` to first order at ``|v| = 0``).
     At exactly pi the sign of the axis is arbitrary.
     """
-    return roma.rotmat_to_rotvec(R)
+    m = R
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    diag = torch.stack([m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], tr], -1)  # (..., 4)
+    pick = diag.argmax(-1)  # 0-2: a diagonal entry largest, 3: the trace
+    d01, d02, d12 = (
+        m[..., 0, 1] + m[..., 1, 0],
+        m[..., 0, 2] + m[..., 2, 0],
+        m[..., 1, 2] + m[..., 2, 1],
+    )
+    s21, s02, s10 = (
+        m[..., 2, 1] - m[..., 1, 2],
+        m[..., 0, 2] - m[..., 2, 0],
+        m[..., 1, 0] - m[..., 0, 1],
+    )
+    one = torch.ones_like(tr)
+    # candidate quaternions (x, y, z, w), each 4 |q_k|^2 times its own largest component
+    cands = torch.stack(
+        [
+            torch.stack([1 + 2 * m[..., 0, 0] - tr, d01, d02, s21], -1),
+            torch.stack([d01, 1 + 2 * m[..., 1, 1] - tr, d12, s02], -1),
+            torch.stack([d02, d12, 1 + 2 * m[..., 2, 2] - tr, s10], -1),
+            torch.stack([s21, s02, s10, one + tr], -1),
+        ],
+        -2,
+    )  # (..., 4 candidates, 4)
+    q = torch.take_along_dim(cands, pick[..., None, None].expand(*pick.shape, 1, 4), -2)[..., 0, :]
+    q = q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+    q = torch.where(q[..., 3:] < 0, -q, q)  # w >= 0: angle in [0, pi]
+    v, w = q[..., :3], q[..., 3]
+    n = torch.linalg.vector_norm(v, dim=-1)
+    small = n < 1e-6 if R.dtype == torch.float32 else n < 1e-12
+    scale = torch.where(small, 2.0 / w, 2.0 * torch.atan2(n, w) / torch.where(small, one, n))
+    return v * scale[..., None]
 
 
 def rotation_angle_between(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
@@ -683,10 +715,22 @@ def random_rotations(
 ) -> torch.Tensor:
     """``n`` rotations uniform on SO(3): ``(n, 3, 3)``.
 
-    Shoemake's uniform unit quaternions (roma) converted to matrices; ``device`` defaults to the
-    generator's device.
+    Shoemake's uniform unit quaternions from three uniforms per rotation (``u``, then the
+    angles ``a``, ``b``: ``q = (sqrt(1 - u) sin a, sqrt(1 - u) cos a, sqrt(u) sin b, sqrt(u)
+    cos b)``), converted to matrices; ``device`` defaults to the generator's device.
     """
     if device is None:
         device = generator.device
-    q = roma.random_unitquat(n, dtype=dtype, device=device, generator=generator)
-    return roma.unitquat_to_rotmat(q)
+    u = torch.rand(n, dtype=dtype, device=device, generator=generator)
+    a = (2.0 * math.pi) * torch.rand(n, dtype=dtype, device=device, generator=generator)
+    b = (2.0 * math.pi) * torch.rand(n, dtype=dtype, device=device, generator=generator)
+    r1, r2 = torch.sqrt(1.0 - u), torch.sqrt(u)
+    x, y, z, w = r1 * torch.sin(a), r1 * torch.cos(a), r2 * torch.sin(b), r2 * torch.cos(b)
+    return torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
