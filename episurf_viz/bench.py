@@ -4,6 +4,7 @@ Runs the estimator on sample scene 000001 (first 4-view group, first instance
 seen in >= 2 views) with the paper's defaults and the null trace, several
 times, and reports the median time of every stage, the peak resident memory,
 the overhead of a full in-memory trace, whether the pose is the same on 1 thread,
+the wall time of ``scene 000001 --no-serve --save`` and its parts (:mod:`episurf_viz.scene_bench`),
 and how the time grows with the number of mask samples, views and surface samples.
 """
 
@@ -112,6 +113,7 @@ def run_bench(
     device: str = "cpu",
     scaling: bool = True,
     viewer: bool = True,
+    scene: bool = True,
     say: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Benchmark the estimator at a preset's parameters; returns the JSON-able report.
@@ -183,6 +185,11 @@ def run_bench(
         }
         report["loaded_total_s"] = loaded["total_s"]
         report["load_ratio"] = loaded["total_s"] / total
+    if scene:
+        from episurf_viz.scene_bench import scene_split
+
+        say("scene 000001 end to end")
+        report.update(scene_split(dataset, preset, torch.get_num_threads()))
     if viewer:
         say("viewer latency")
         report["viewer_ms"] = viewer_latency(dataset, device)
@@ -224,6 +231,10 @@ def format_report(report: dict[str, Any]) -> str:
         f"   ({100 * over:+.1f} %)"
     )
     lines.append(f"peak RSS {report['peak_rss_mb']:.0f} MB")
+    if "scene_wall_s" in report:
+        from episurf_viz.scene_bench import format_split
+
+        lines.append(format_split(report))
     if "thread_independence" in report:
         ti = report["thread_independence"]
         same = "bit for bit" if ti["same"] else f"differs by up to {ti['max_diff']:.2g}"

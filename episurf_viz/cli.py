@@ -125,6 +125,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     p.add_argument("--no-serve", action="store_true", help="write the recording and exit")
     p.add_argument(
+        "--profile",
+        action="store_true",
+        help="print where the wall time went (start-up and imports, checks, each stage, the "
+        "recording) as one line 'profile: {JSON of seconds}'",
+    )
+    p.add_argument(
         "--port", type=checks.port, default=8080, help=f"viser debugger port ({port_range})"
     )
     p.add_argument(
@@ -156,6 +162,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling runs")
     p.add_argument("--no-viewer", action="store_true", help="skip the viewer latency runs")
+    p.add_argument(
+        "--no-scene",
+        action="store_true",
+        help="skip the end-to-end 'scene 000001 --no-serve --save' run (scene_wall_s)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
     p.set_defaults(func=cmd_bench)

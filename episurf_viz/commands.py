@@ -4,7 +4,10 @@ here; ``eval`` and ``train`` live in ``eval_command.py`` and ``train.py``)."""
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shutil
+import time
 from pathlib import Path
 
 from core.errors import DataError
@@ -140,10 +143,43 @@ def _check_ports_free(*ports_options: tuple[int, str]) -> None:
             raise DataError(f"{option} {port}: port in use on 127.0.0.1; pick another")
 
 
+class _Profile:
+    """Seconds of each part of a command, from the process's start (``scene --profile``)."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, float] = {"start-up and imports": _seconds_since_process_start()}
+        self._last = time.perf_counter()
+
+    def mark(self, part: str) -> None:
+        """The time since the previous mark goes to ``part``."""
+        now = time.perf_counter()
+        self.parts[part] = self.parts.get(part, 0.0) + now - self._last
+        self._last = now
+
+    def line(self) -> str:
+        wall = sum(self.parts.values())
+        return "profile: " + json.dumps(
+            {**{k: round(v, 3) for k, v in self.parts.items()}, "wall": round(wall, 3)}
+        )
+
+
+def _seconds_since_process_start() -> float:
+    """Wall seconds since this process started (Linux ``/proc``; 0 elsewhere)."""
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/stat") as f:
+            btime = next(int(ln.split()[1]) for ln in f if ln.startswith("btime"))
+        return max(0.0, time.time() - (btime + ticks / os.sysconf("SC_CLK_TCK")))
+    except (OSError, ValueError, IndexError, StopIteration):
+        return 0.0
+
+
 def cmd_scene(args: argparse.Namespace) -> int:
     """Run the estimator on one instance and record / serve every stage."""
     import tempfile
 
+    prof = _Profile() if args.profile else None
     if args.save is not None:
         if args.save.suffix != ".rrd":
             raise DataError(f"--save {args.save}: the recording file must end in .rrd")
@@ -158,6 +194,16 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
     print(apply_threads(args.threads))
     bar, say = _stage_bar("estimating")
+    if prof is not None:
+        prof.mark("input checks")
+        show = say
+
+        def say(stage: str) -> None:  # the time up to a stage's start goes to the one before
+            prof.mark(prof_stage[0])
+            prof_stage[0] = stage
+            show(stage)
+
+        prof_stage = ["run set-up"]
     try:
         sr = run_scene(
             args.scene_id,
@@ -175,6 +221,8 @@ def cmd_scene(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
+    if prof is not None:
+        prof.mark(prof_stage[0])  # the last stage, with the result and its GT diagnostics
     for line in summary_lines(sr):
         print(line)
 
@@ -186,8 +234,13 @@ def cmd_scene(args: argparse.Namespace) -> int:
         temp_dir = Path(tempfile.mkdtemp(prefix="episurf-viz-"))
         rrd = temp_dir / f"scene_{sr.scene_id:06d}.rrd"
     try:
+        if prof is not None:
+            prof.mark("summary")
         write_recording(sr, rrd, force=args.force)
         print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+        if prof is not None:
+            prof.mark("recording (view model, rerun log, file)")
+            print(prof.line())
         if args.no_serve:
             temp_dir = None  # the printed recording is this command's result: kept
             return 0
@@ -247,6 +300,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         device=args.device,
         scaling=not args.no_scaling,
         viewer=not args.no_viewer,
+        scene=not args.no_scene,
     )
     print(format_report(report))
     if args.json is not None:
