@@ -110,3 +110,10 @@ def test_bench_reports_the_loaded_ratio(tmp_path):
     assert report["load"]["processes"] == 2 and "busy" in report["load"]["threads"]
     ratio = report["loaded_total_s"] / report["total_s"]
     assert report["load_ratio"] == pytest.approx(ratio) and ratio > 0.5
+    # the same pose on 1 and 2 threads; the real scene command's wall time and its parts
+    assert report["thread_independence"]["same"] is True
+    parts = report["scene_parts_s"]
+    assert {"start-up and imports", "input checks", "score hypotheses", "refine"} <= set(parts)
+    assert "recording (view model, rerun log, file)" in parts
+    assert sum(parts.values()) == pytest.approx(report["scene_wall_s"], abs=0.01)
+    assert all(v >= 0 for v in parts.values()) and report["scene_wall_s"] > parts["refine"]
