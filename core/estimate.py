@@ -269,9 +269,8 @@ def estimate_pose(
         uniforms=uni,
     )
     if trace.active:
-        for i in trace.draw_indices:
-            if 0 <= i < cfg.n_mask_samples:
-                trace.emit(run.draw(index=i))
+        for i in trace.draws_among(cfg.n_mask_samples):
+            trace.emit(run.draw(index=i))
         x_err = None
         if gt is not None:
             x_obj = transform_points(torch.linalg.inv(gt.world_T_obj), x_all)

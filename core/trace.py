@@ -247,7 +247,16 @@ class Trace:
     active: bool = True
 
     def __init__(self, draws: list[int] | int = 4):
-        self.draw_indices = list(range(draws)) if isinstance(draws, int) else list(draws)
+        # a count stays a range (constant memory for any count); a list of indices is kept
+        self.draw_indices: range | list[int] = (
+            range(max(0, draws)) if isinstance(draws, int) else list(draws)
+        )
+
+    def draws_among(self, n: int) -> list[int]:
+        """The draw indices to emit of a run with ``n`` draws (those in ``[0, n)``)."""
+        if isinstance(self.draw_indices, range):
+            return list(self.draw_indices[: max(0, n)])
+        return [i for i in self.draw_indices if 0 <= i < n]
 
     def emit(self, artifact: Any) -> None:
         raise NotImplementedError

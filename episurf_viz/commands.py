@@ -13,7 +13,6 @@ from pathlib import Path
 from core.errors import DataError
 from episurf_viz import checks
 from episurf_viz.paths import sample_scenes_path
-from episurf_viz.view.summary import summary_lines
 
 
 def _open_dataset(args: argparse.Namespace):
@@ -223,6 +222,8 @@ def cmd_scene(args: argparse.Namespace) -> int:
         bar.close()
     if prof is not None:
         prof.mark(prof_stage[0])  # the last stage, with the result and its GT diagnostics
+    from episurf_viz.view.summary import summary_lines
+
     for line in summary_lines(sr):
         print(line)
 

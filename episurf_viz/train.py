@@ -453,7 +453,9 @@ def train_command(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     size = Path(out).stat().st_size / 1e6
-    log(f"wrote {out} ({size:.1f} MB) after {state['step']} steps")
+    ckpt = Path(out).with_name(Path(out).name + ".ckpt")
+    also = f" and {ckpt} (to resume)" if ckpt.is_file() else ""
+    log(f"wrote {out} ({size:.1f} MB){also} after {state['step']} steps")
     return 0
 
 
