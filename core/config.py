@@ -1,4 +1,13 @@
-"""All estimator parameters in one typed config; defaults compute what the reference computes."""
+"""All estimator parameters in one typed config; defaults compute what the reference computes.
+
+Presets (``--preset`` on every command; :data:`PRESETS`, :func:`preset_config`):
+
+- ``reference`` (the default, ``EstimatorConfig()``; ``paper`` is accepted as its old name):
+  every stage as the authors' public code computes it, except where that code has a plain
+  bug (its no-op ``-inf`` write for out-of-crop line samples: fixed here, with no option).
+- ``best``: the reference with every deviation that measurably helps (:data:`BEST_OVERRIDES`).
+- ``fast``: ``best`` with the speed trade-offs of :data:`FAST_OVERRIDES`.
+"""
 
 from __future__ import annotations
 
@@ -12,17 +21,33 @@ from core.surface import DEFAULT_N_SURFACE
 class EstimatorConfig(PlainConfig):
     """EpiSurfEmb parameters. Defaults compute what the paper and the authors' public code
     (episurfemb ``pose_est.py``, ``pose_est_multiview.py``, ``pose_refine.py``,
-    ``scripts/infer_multiview.py``) compute; every field that departs from it says so, and
-    :func:`fast_config` collects the speed trade-offs.
+    ``scripts/infer_multiview.py``, ``scripts/infer_refine_multiview_csv.py``,
+    ``data/multi_view_crops.py``) compute: ``EstimatorConfig()`` is the ``reference`` preset.
+    Every field that departs from it says what the reference does; :func:`best_config`
+    collects the improvements, :func:`fast_config` adds the speed trade-offs.
+
+    Differences without a field (always on; README, "Fidelity to the reference"): out-of-crop
+    line samples are excluded from p(u2 | u1, c) (the reference's ``line_data[~mask][..., -1]
+    = -inf`` writes to a copy, so they are drawn with pixel (0, 0)'s values: a bug, fixed
+    here); exact epipolar lines through u1 with u2 on the line (the reference indexes a line
+    through a boundary pixel and casts u2's ray through the rounded pixel centre); the
+    single-view sampler's inverse CDF is exact (two levels, float64; the reference: one
+    float32 ``cumsum`` over the 5,476 x N table).
 
     Sampling (stages 1-3):
         n_mask_samples: u1 draws across all views (5,000).
         n_c_per_u1: object points c drawn from p(c | u1) per u1 (5).
         n_u2_per_c: u2 drawn along the epipolar lines per (u1, c) (5).
         lse_keys: random keys for the softmax denominator at u2 (2,048, as the reference).
-        mask_floor: pixels whose mask probability is below this are never drawn as u2
-            (their probability is below 1 % of a certain mask pixel's; the reference draws
-            them with their tiny probability).
+        mask_floor: pixels whose mask probability is below this are never drawn as u2 (and
+            their normaliser is not computed). 0 = no floor, as the reference, which draws
+            every pixel of a line with its (tiny) probability; ``best``: 0.01 (1 % of a
+            certain mask pixel's probability).
+        raster_extent: which samples of an epipolar line's raster count. ``rounded`` (the
+            reference's ``epipolar.lines_raster``): every integer major coordinate whose
+            *rounded* minor coordinate is a pixel of the crop (exact minor values in
+            [-0.5, r - 0.5)); ``centres``: only samples inside the pixel-centre box
+            [0, r - 1]^2 (drops the half-pixel strips along the crop's edges).
     Triplets and Kabsch (stage 4):
         n_triplets: triplets drawn uniformly (125,000).
         n_hypotheses: best triplets by signal-to-noise ratio solved with Kabsch (1,000).
@@ -45,9 +70,11 @@ class EstimatorConfig(PlainConfig):
             The reference always keeps it (False).
         refine_max_points: 0 = the surface point of every pixel the object covers at the start
             pose (the reference); > 0: a random subset of at most this many per view (faster).
-        refine_float64: evaluate the objective in float64. The reference uses float32, whose
-            rounding noise often ends scipy's BFGS line search at the first step ("precision
-            loss": no refinement at all) with sharp distributions.
+        refine_float64: evaluate the objective in float64 (``best``). The reference uses
+            float32 (False), whose rounding noise often ends scipy's BFGS line search at the
+            first step ("precision loss": no refinement at all) with sharp distributions; on
+            the CPU float32 takes the torch path (~25 ms per evaluation, the compiled float64
+            pass ~1.5 ms).
         refine_outside_penalty: points projecting off the crop or behind the camera score
             ``OUTSIDE_LOG_P`` instead of the border value. The reference samples with border
             padding (False).
@@ -65,9 +92,24 @@ class EstimatorConfig(PlainConfig):
         sv_root_choice: ``random``: one P3P root uniformly at random (the reference);
             ``fourth_point``: the root that best reprojects the 4th correspondence.
     Multi-view refinement of a given pose (eval's rows "single-view + multi-view refinement",
-    :mod:`core.multiview_refine`):
-        given_refine_mask_term: False as the reference (``infer_refine_multiview.py`` passes
-            no mask logits); True adds stage 6's mask term (not the reference).
+    :mod:`core.multiview_refine`; the reference is ``infer_refine_multiview_csv.py``, the
+    script that runs: its sibling ``infer_refine_multiview.py`` crashes as committed, since
+    ``for group in ...iterrows()`` yields tuples, and uses an undefined ``pose_scores``):
+        given_refine_mask_term: True as the reference (``infer_refine_multiview_csv.py``
+            passes the mask logits of the new crops); False leaves the mask term out (what
+            the crashing ``infer_refine_multiview.py`` would have done).
+        given_refine_views: ``group`` (the reference): crop and refine over every view of
+            the set's view group; ``linked``: only the views where the instance is visible
+            (linked by its GT, ``visib_fract`` >= 0.1).
+    Crops (:mod:`core.crops`; the reference is ``MultiViewCropper``, i.e.
+    ``RandomRotatedMaskCrop(max_angle=0, offset_scale=0, bbox_from_hull=True)``):
+        crop_interpolation: RGB resampling. ``nearest``: the reference's (it passes
+            ``rgb_interpolation=cv2.INTER_LINEAR``, the integer 1, and its apply step calls
+            ``np.random.choice(1)``, always 0 = ``cv2.INTER_NEAREST``); ``bilinear``.
+        crop_geometry: ``reference``: the side is ``crop_scale`` x the projected hull's
+            extent (max - min of the projected vertices) and the extent's centre maps to
+            ``r / 2``; ``edges``: the extent of the projected pixels' edges (1 px more) and
+            the box centre to the crop centre (a 0.5 px shift; ~0.7 % in scale at 224 px).
     Other:
         n_surface: evenly spaced surface samples (the paper's |S| ~ 70,000; the authors'
             script asks Poisson-disk sampling for at least 50,000 per object).
@@ -80,7 +122,8 @@ class EstimatorConfig(PlainConfig):
     n_c_per_u1: int = 5
     n_u2_per_c: int = 5
     lse_keys: int = 2048
-    mask_floor: float = 0.01
+    mask_floor: float = 0.0
+    raster_extent: str = "rounded"
     n_triplets: int = 125_000
     n_hypotheses: int = 1000
     score_downsample: int = 3
@@ -92,7 +135,7 @@ class EstimatorConfig(PlainConfig):
     refine_denominator_keys: int = 4096
     refine_mask_term: bool = True
     refine_keep_if_better: bool = False
-    refine_float64: bool = True
+    refine_float64: bool = False
     refine_max_points: int = 0
     refine_outside_penalty: bool = False
     sv_n_hypotheses: int = 20_000
@@ -104,11 +147,42 @@ class EstimatorConfig(PlainConfig):
     sv_depth_far: float = 0.5
     sv_prune: bool = True
     sv_root_choice: str = "random"
-    given_refine_mask_term: bool = False
+    given_refine_mask_term: bool = True
+    given_refine_views: str = "group"
+    crop_interpolation: str = "nearest"
+    crop_geometry: str = "reference"
     n_surface: int = DEFAULT_N_SURFACE
     batch_u1: int = 500
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        choices = {
+            "raster_extent": ("rounded", "centres"),
+            "given_refine_views": ("group", "linked"),
+            "crop_interpolation": ("nearest", "bilinear"),
+            "crop_geometry": ("reference", "edges"),
+            "sv_root_choice": ("random", "fourth_point"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
+        if not self.mask_floor >= 0:
+            raise ValueError(f"mask_floor must be at least 0, got {self.mask_floor}")
+
+    def crop_options(self) -> dict[str, str]:
+        """The keyword arguments of :func:`core.crops.make_crop_set` this config asks for."""
+        return {"interpolation": self.crop_interpolation, "geometry": self.crop_geometry}
+
+
+#: The deviations of ``--preset best`` from the reference, each measured to help (README,
+#: "Fidelity to the reference").
+BEST_OVERRIDES: dict[str, object] = {
+    "mask_floor": 0.01,
+    "refine_float64": True,
+    "crop_interpolation": "bilinear",
+}
 
 #: The speed trade-offs of :func:`fast_config` (``--preset fast``): each is a named deviation.
 FAST_OVERRIDES: dict[str, object] = {
@@ -120,19 +194,43 @@ FAST_OVERRIDES: dict[str, object] = {
 }
 
 
+def best_config(**overrides) -> EstimatorConfig:
+    """The reference with the improvements of :data:`BEST_OVERRIDES` (then ``overrides``)."""
+    return EstimatorConfig(**{**BEST_OVERRIDES, **overrides})
+
+
 def fast_config(**overrides) -> EstimatorConfig:
-    """The paper's defaults with the speed trade-offs of :data:`FAST_OVERRIDES` (then
-    ``overrides``): fewer surface samples, an estimated score normaliser, back-face culling,
-    at most 40 BFGS iterations on at most 2,000 points per view."""
-    return EstimatorConfig(**{**FAST_OVERRIDES, **overrides})
+    """``best`` with the speed trade-offs of :data:`FAST_OVERRIDES` (then ``overrides``):
+    fewer surface samples, an estimated score normaliser, back-face culling, at most 40 BFGS
+    iterations on at most 2,000 points per view."""
+    return EstimatorConfig(**{**BEST_OVERRIDES, **FAST_OVERRIDES, **overrides})
 
 
-#: ``--preset`` choices: ``paper`` (the reference's computation) and ``fast``.
-PRESETS = {"paper": EstimatorConfig, "fast": fast_config}
+#: ``--preset`` choices, in the order ``--help`` lists them.
+PRESETS = {"reference": EstimatorConfig, "best": best_config, "fast": fast_config}
+
+#: Old preset names still accepted (recordings' command lines say ``--preset paper``).
+PRESET_ALIASES = {"paper": "reference"}
+
+
+def canonical_preset(name: str) -> str:
+    """The preset's name as shown everywhere (``paper`` -> ``reference``)."""
+    name = PRESET_ALIASES.get(name, name)
+    if name not in PRESETS:
+        known = ", ".join([*PRESETS, *PRESET_ALIASES])
+        raise ValueError(f"unknown preset {name!r}; expected one of {known}")
+    return name
 
 
 def preset_config(name: str, **overrides) -> EstimatorConfig:
-    """The config of a preset (``paper`` or ``fast``) with ``overrides`` (e.g. ``seed``)."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; expected one of {', '.join(PRESETS)}")
-    return PRESETS[name](**overrides)
+    """The config of a preset (``reference``, ``best``, ``fast``; ``paper`` = ``reference``)
+    with ``overrides`` (e.g. ``seed``)."""
+    return PRESETS[canonical_preset(name)](**overrides)
+
+
+def preset_name(config: EstimatorConfig) -> str:
+    """The preset whose parameters ``config`` has (the seed aside), else ``custom``."""
+    for name in PRESETS:
+        if preset_config(name, seed=config.seed) == config:
+            return name
+    return "custom"

@@ -1,11 +1,23 @@
 """Square image crops of one object instance in several linked views, with GT in crop coordinates.
 
-A crop is a square region of the full image around the projected object
-(side = ``pad`` x the longer side of the projected model's bounding box,
-like SurfEmb), resampled to ``res x res``. Pixel centres are at integer
-coordinates in both images, so a full-image pixel ``u`` maps to
-``u_crop = s * (u + 0.5 - x0) - 0.5`` with ``s = res / side`` and the crop's
-top-left edge at ``x0``; ``K_crop = A @ K`` with that affine map ``A``.
+A crop is a square region of the full image around the projected object, resampled to
+``res x res``. Pixel centres are at integer coordinates in both images, so a full-image pixel
+``u`` maps to ``u_crop = s * (u + 0.5 - x0) - 0.5`` with ``s = res / side`` and the crop's
+top-left edge at ``x0``; ``K_crop = A @ K`` with that affine map ``A``. Two rules place the
+square (``geometry``):
+
+- ``reference`` (the default; EpiSurfEmb's ``MultiViewCropper``, ``RandomRotatedMaskCrop``
+  without rotation or offset, box from the hull): with ``lo, hi`` the extremes of the
+  projected convex hull's vertices (pixel-centre coordinates), ``side = pad * max(hi - lo)``
+  and ``u_crop = s * (u - (lo + hi) / 2) + res / 2`` (:func:`reference_crop_box`);
+- ``edges`` (this project's rule before, and what training's renders use): the extent of the
+  projected pixels' edges, ``side = pad * max(hi - lo + 1)``, centred on the crop centre
+  (:func:`crop_box`): 1 px more extent (~0.7 % in scale at 224 px) and a shift of
+  ``s/2 - 1/2`` crop px (< 0.5 px).
+
+The RGB image is resampled with ``interpolation``: ``nearest`` (the default, the reference's:
+it passes ``rgb_interpolation=cv2.INTER_LINEAR``, the integer 1, and its apply step draws
+``np.random.choice(1)``, always 0 = ``cv2.INTER_NEAREST``) or ``bilinear``.
 
 The GT object-coordinate image and the full (amodal) mask come from exact ray
 casting of the mesh through every crop pixel centre (no 8-bit colour coding);
@@ -105,11 +117,42 @@ class CropSet:
 
 
 def crop_box(points_2d: np.ndarray, pad: float = 1.2) -> tuple[float, float, float]:
-    """Square crop ``(x0, y0, side)`` in edge coordinates around 2D points (N, 2), pixels."""
+    """Square crop ``(x0, y0, side)`` in edge coordinates around 2D points (N, 2), pixels, by
+    the ``edges`` rule (the pixels' edges' extent x ``pad``, centred; training's renders)."""
     lo, hi = points_2d.min(axis=0) - 0.5, points_2d.max(axis=0) + 0.5
     centre = (lo + hi) / 2
     side = float(max(hi - lo) * pad)
     return float(centre[0] - side / 2), float(centre[1] - side / 2), side
+
+
+def reference_crop_box(
+    points_2d: np.ndarray, pad: float = 1.2, res: int = 224
+) -> tuple[float, float, float]:
+    """The reference's crop square ``(x0, y0, side)`` (edge coordinates, pixels) around 2D
+    points (N, 2): ``side = pad * max(hi - lo)`` of the points' extremes ``lo, hi``, their
+    midpoint mapped to ``res / 2`` (``surfemb/data/std_auxs.py``,
+    ``RandomRotatedMaskCropDefinition``); with :func:`crop_affine` at the same ``res``."""
+    lo, hi = points_2d.min(axis=0), points_2d.max(axis=0)
+    centre = (lo + hi) / 2
+    side = float(max(hi - lo) * pad)
+    # u_crop = s (u + 0.5 - x0) - 0.5 = s (u - centre) + res / 2 with s = res / side
+    x0, y0 = centre + 0.5 - (res / 2 + 0.5) * side / res
+    return float(x0), float(y0), side
+
+
+CROP_GEOMETRIES = ("reference", "edges")
+CROP_INTERPOLATIONS = ("nearest", "bilinear")
+
+
+def square_around(
+    points_2d: np.ndarray, pad: float, res: int, geometry: str = "reference"
+) -> tuple[float, float, float]:
+    """The crop square around 2D points (N, 2) by ``geometry`` (see the module doc)."""
+    if geometry == "reference":
+        return reference_crop_box(points_2d, pad, res)
+    if geometry == "edges":
+        return crop_box(points_2d, pad)
+    raise ValueError(f"crop geometry must be one of {', '.join(CROP_GEOMETRIES)}, got {geometry!r}")
 
 
 def outline_points(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -202,6 +245,8 @@ def make_crop_view(
     pad: float = 1.2,
     box: tuple[float, float, float] | None = None,
     with_gt: bool = True,
+    interpolation: str = "nearest",
+    geometry: str = "reference",
 ) -> CropView:
     """Crop one view around one GT instance (or around ``box`` if given).
 
@@ -212,7 +257,14 @@ def make_crop_view(
         pad: crop side / longer side of the projected model's bounding box.
         box: explicit crop square (x0, y0, side); default from the GT projection.
         with_gt: also compute GT masks and object coordinates in the crop.
+        interpolation: the RGB resampling, ``nearest`` (the reference) or ``bilinear``.
+        geometry: the crop rule, ``reference`` or ``edges`` (module doc; without ``box``).
     """
+    if interpolation not in CROP_INTERPOLATIONS:
+        raise ValueError(
+            f"crop interpolation must be one of {', '.join(CROP_INTERPOLATIONS)}, "
+            f"got {interpolation!r}"
+        )
     if not (isinstance(res, int) and res >= 8):
         raise DataError(f"crop resolution must be a whole number of at least 8 pixels, got {res}")
     if not (np.isfinite(pad) and pad > 0):
@@ -238,7 +290,7 @@ def make_crop_view(
                 f"{scene.path / 'scene_gt.json'}: image {im_id} instance {gt_id} field "
                 "'cam_t_m2c' puts the object (partly) behind the camera; expected it in front"
             )
-        box = crop_box(uv, pad)
+        box = square_around(uv, pad, res, geometry)
     A = crop_affine(box, res)
     K_crop = A @ cam.K
     rgb_full = scene.rgb(im_id)
@@ -247,7 +299,7 @@ def make_crop_view(
         im_id=im_id,
         gt_id=gt_id,
         obj_id=inst.obj_id,
-        rgb=_warp(rgb_full, A, res, nearest=False),
+        rgb=_warp(rgb_full, A, res, nearest=interpolation == "nearest"),
         K_crop=K_crop,
         cam_T_world=cam.cam_T_world,
         box=box,
@@ -283,13 +335,14 @@ def make_crop_set(
     res: int = 224,
     pad: float = 1.2,
     with_gt: bool = True,
+    interpolation: str = "nearest",
+    geometry: str = "reference",
 ) -> CropSet:
-    """Linked crops of one instance in every view of its group where it is visible."""
+    """Linked crops of one instance in every view of its group where it is visible
+    (``interpolation``, ``geometry``: see :func:`make_crop_view`)."""
     scene = dataset.scene(instance.scene_id)
-    views = [
-        make_crop_view(scene, im_id, instance.gt_id, res=res, pad=pad, with_gt=with_gt)
-        for im_id in instance.im_ids
-    ]
+    opts = dict(res=res, pad=pad, with_gt=with_gt, interpolation=interpolation, geometry=geometry)
+    views = [make_crop_view(scene, im_id, instance.gt_id, **opts) for im_id in instance.im_ids]
     world_T_obj = None
     if with_gt:
         world_T_obj = views[0].world_T_cam @ views[0].cam_T_obj
@@ -357,7 +410,10 @@ def gt_crop_set(
     instance: int | None = None,
     res: int = 224,
     n_views: int = 4,
+    interpolation: str = "nearest",
+    geometry: str = "reference",
 ) -> CropSet:
-    """The linked multi-view GT crop set for one instance of a scene (see ``select_instance``)."""
+    """The linked multi-view GT crop set for one instance of a scene (see ``select_instance``;
+    ``interpolation``, ``geometry``: see :func:`make_crop_view`)."""
     _, inst = select_instance(dataset, scene_id, group, obj_id, instance, n_views)
-    return make_crop_set(dataset, inst, res=res)
+    return make_crop_set(dataset, inst, res=res, interpolation=interpolation, geometry=geometry)

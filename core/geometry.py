@@ -270,13 +270,15 @@ def epipolar_lines(F: torch.Tensor, uv1: torch.Tensor) -> torch.Tensor:
 
 
 def clip_lines_to_image(
-    lines: torch.Tensor, width: int, height: int
+    lines: torch.Tensor, width: int, height: int, margin: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Segment of each line inside the pixel-centre box ``[0, W-1] x [0, H-1]``.
+    """Segment of each line inside the pixel-centre box ``[0, W-1] x [0, H-1]`` (grown by
+    ``margin`` px on every side: 0.5 gives the pixels' edges' box).
 
     Args:
         lines: (..., N, 3) lines ``a x + b y + c = 0`` (pixels; any scale, normalised here).
         width, height: image size W, H in pixels.
+        margin: how far the box reaches beyond the outer pixel centres, px.
 
     Returns:
         p0, p1: (..., N, 2) segment end points (x, y), ordered along the direction (-b, a);
@@ -290,8 +292,10 @@ def clip_lines_to_image(
     s = a * cx + b * cy + c  # signed distance of the box centre to the line
     foot = torch.stack([cx - s * a, cy - s * b], dim=-1)
     d = torch.stack([-b, a], dim=-1)  # unit direction
-    lo = torch.zeros(2, dtype=lines.dtype, device=lines.device)
-    hi = torch.tensor([width - 1, height - 1], dtype=lines.dtype, device=lines.device)
+    lo = torch.full((2,), -margin if margin else 0.0, dtype=lines.dtype, device=lines.device)
+    hi = torch.tensor(
+        [width - 1 + margin, height - 1 + margin], dtype=lines.dtype, device=lines.device
+    )
     # Slab intersection (Liang-Barsky) in the parameter t of foot + t d.
     eps = 1e-12
     par = d.abs() <= eps
@@ -331,20 +335,33 @@ class LineRaster(NamedTuple):
     valid: torch.Tensor
 
 
+RASTER_EXTENTS = ("rounded", "centres")
+
+
 def rasterize_lines(
     lines: torch.Tensor,
     width: int,
     height: int,
     num_samples: int | None = None,
     compiled: bool | None = None,
+    extent: str = "rounded",
 ) -> LineRaster:
     """Rasterise lines into the pixels of a W x H image (digital differential analyser).
 
-    Each line is clipped to the pixel-centre box (:func:`clip_lines_to_image`) and sampled at
-    every integer coordinate of its major axis (x for |slope| <= 1, else y) inside the segment;
-    the minor coordinate is the exact line value, rounded for ``pix``. So each line gives an
-    8-connected chain of distinct pixels, one per column (or row), spaced 1 px along the major
-    axis (1 to sqrt(2) px along the line), every rounded pixel within 0.5 px of the line.
+    Each line is sampled at every integer coordinate of its major axis (x for |slope| <= 1,
+    else y) inside the image; the minor coordinate is the exact line value, rounded for
+    ``pix``. So each line gives an 8-connected chain of distinct pixels, one per column (or
+    row), spaced 1 px along the major axis (1 to sqrt(2) px along the line), every rounded
+    pixel within 0.5 px of the line. Which samples count (``extent``):
+
+    - ``rounded`` (the reference's ``epipolar.lines_raster``): every sample whose *rounded*
+      minor coordinate is a pixel of the image, i.e. exact minor values in [-0.5, size - 0.5)
+      (round half to even, as torch and numpy round); ``uv`` stays on the line, up to 0.5 px
+      outside the pixel-centre box;
+    - ``centres``: only samples inside the pixel-centre box [0, W - 1] x [0, H - 1]
+      (:func:`clip_lines_to_image`; a line grazing the image's edge loses its half-pixel
+      strip), the minor coordinate clamped into it against rounding.
+
     Samples past the segment, and every sample of a line that misses the image, are padding
     flagged ``valid = False`` (out-of-image raster points never count as valid).
 
@@ -355,12 +372,17 @@ def rasterize_lines(
             (with a smaller L, the pixels past the first L of a line are dropped).
         compiled: the per-sample pass in one compiled loop
             (:func:`core.raster_kernel.line_samples`, the same numbers); None: on the CPU.
+        extent: ``rounded`` or ``centres`` (above).
 
     Returns:
         :class:`LineRaster` with shapes (..., N, L, 2) / (..., N, L).
     """
+    if extent not in RASTER_EXTENTS:
+        raise ValueError(f"extent must be one of {', '.join(RASTER_EXTENTS)}, got {extent!r}")
     L = max(width, height) if num_samples is None else num_samples
-    p0, p1, ok = clip_lines_to_image(lines, width, height)
+    rounded = extent == "rounded"
+    p0, p1, ok = clip_lines_to_image(lines, width, height, margin=0.5 if rounded else 0.0)
+    margin = math.inf if rounded else 0.0  # the minor coordinate's clamp beyond the centres
     ln = _normalise_lines(lines)
     a, b, c = ln.unbind(-1)
     x_major = b.abs() >= a.abs()  # direction (-b, a) mostly along x
@@ -390,14 +412,18 @@ def rasterize_lines(
         flat = torch.empty(*shape, L, dtype=torch.int64)
         valid = torch.empty(*shape, L, dtype=torch.bool)
         out = (t.view(-1, *t.shape[len(shape) :]).numpy() for t in (uv, pix, flat, valid))
-        line_samples(*(t.reshape(-1).contiguous().numpy() for t in per_line), width, *out)
+        line_samples(*(t.reshape(-1).contiguous().numpy() for t in per_line), width, margin, *out)
         return LineRaster(uv=uv, pix=pix, flat=flat, valid=valid)
     k = torch.arange(L, dtype=lines.dtype, device=lines.device)
     major = start[..., None] + k  # (..., N, L)
     valid = ok[..., None] & (major <= stop[..., None])
     # minor coordinate on the line: x-major: y = -(a x + c) / b ; y-major: x = -(b y + c) / a
     minor = -(num_coef[..., None] * major + c[..., None]) / den[..., None]
-    minor = torch.minimum(minor.clamp_min(0), size_minor[..., None])
+    minor = torch.minimum(
+        minor.clamp_min(-margin if rounded else 0.0), size_minor[..., None] + margin
+    )
+    rmin = torch.round(minor)  # what the reference keeps: the rounded pixel inside
+    valid = valid & (rmin >= 0) & (rmin <= size_minor[..., None])
     major = torch.where(valid, major, torch.zeros_like(major))
     minor = torch.where(valid, minor, torch.zeros_like(minor))
     xm = x_major[..., None]

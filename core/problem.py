@@ -88,7 +88,8 @@ class Problem:
         keys: (N, E) float32; ``points``, ``normals``: (N, 3) float32 object frame, mm.
         lse: (V, r*r) float32 ``logsumexp_j(q·k_j)`` per pixel (estimated from
             ``config.lse_keys`` keys) where the mask probability is at least
-            ``config.mask_floor``; elsewhere ``log N``, the value for a zero query.
+            ``config.mask_floor`` (everywhere with no floor); elsewhere ``log N``, the value
+            for a zero query.
         u2_base: (V, r*r) float32 ``log sigmoid(mask) - lse``, the c-independent part of
             log p(u2 | u1, c); -inf below the mask floor (never drawn as u2).
         diameter: object diameter, mm (for scale-aware steps).
@@ -98,6 +99,8 @@ class Problem:
         normalisers: the full-key normalisers of low-resolution query images (stage 5's
             score, the single-view sampling), shared with other estimates of the same crops
             when the caller passes one store (:class:`Normalisers`).
+        raster_extent: which epipolar raster samples stage 3 reads
+            (``EstimatorConfig.raster_extent``, :func:`core.geometry.rasterize_lines`).
     """
 
     obj_id: int
@@ -121,6 +124,7 @@ class Problem:
     mesh: trimesh.Trimesh | None = None
     keys_at: Callable[[torch.Tensor], torch.Tensor] | None = None
     normalisers: Normalisers = field(default_factory=Normalisers)
+    raster_extent: str = "rounded"
 
     @property
     def device(self) -> torch.device:
@@ -273,7 +277,8 @@ def prepare_problem(
     keys = keys.to(dev, torch.float32)
     log_mask = torch.nn.functional.logsigmoid(logits).reshape(V, r * r)
     # pixels that may be drawn as u2 (stage 3); none without u2_tables (refinement only)
-    use = log_mask >= math.log(config.mask_floor)
+    floor = math.log(config.mask_floor) if config.mask_floor > 0 else -math.inf
+    use = log_mask >= floor  # no floor (0, the reference): every pixel
     if not u2_tables:
         use = torch.zeros_like(use)
     lse = torch.full((V, r * r), math.log(keys.shape[0]), device=dev)
@@ -301,4 +306,5 @@ def prepare_problem(
         mesh=mesh,
         keys_at=keys_at,
         normalisers=Normalisers() if normalisers is None else normalisers,
+        raster_extent=config.raster_extent,
     )

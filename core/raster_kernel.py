@@ -27,6 +27,7 @@ def line_samples(
     den: np.ndarray,
     size_minor: np.ndarray,
     width: int,
+    margin: float,
     uv: np.ndarray,
     pix: np.ndarray,
     flat: np.ndarray,
@@ -36,18 +37,23 @@ def line_samples(
 
     Args (per line, (M,)): ``x_major`` bool; ``start``, ``stop`` the first and last major
         coordinate inside the image; ``ok`` the line meets the image; the minor coordinate is
-        ``-(num_coef * major + c) / den`` clamped to ``[0, size_minor]`` (float64).
+        ``-(num_coef * major + c) / den`` clamped to ``[-margin, size_minor + margin]``
+        (float64); a sample counts only where it rounds to a pixel in ``[0, size_minor]``.
         width: image width W (for the flat index).
+        margin: 0 (extent ``centres``) or inf (``rounded``: no clamp).
         uv: (M, L, 2) float64, pix: (M, L, 2) int64, flat: (M, L) int64, valid: (M, L) bool
             outputs (see :class:`core.geometry.LineRaster`).
     """
     M, L = flat.shape
+    lo = -margin if margin > 0.0 else 0.0
     for m in range(M):
         for k in range(L):
             major = start[m] + np.float64(k)
             v = ok[m] and major <= stop[m]
             minor = -(num_coef[m] * major + c[m]) / den[m]
-            minor = min(max(minor, 0.0), size_minor[m])
+            minor = min(max(minor, lo), size_minor[m] + margin)
+            rmin = np.rint(minor)
+            v = v and rmin >= 0.0 and rmin <= size_minor[m]
             if not v:
                 major = 0.0
                 minor = 0.0

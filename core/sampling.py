@@ -166,11 +166,13 @@ def sample_c(
 def epipolar_raster(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> LineRaster:
     """The epipolar lines of pixels ``uv`` (B, 2) of views ``view`` (B,) in every view.
 
-    Returns a raster of shape (B, V, L); the own view is marked invalid.
+    Returns a raster of shape (B, V, L); the own view is marked invalid. Its samples are those
+    of ``problem.raster_extent`` (``rounded``: the reference's, whose rounded pixel is inside
+    the crop; ``centres``: inside the pixel-centre box).
     """
     F = problem.F[view].to(torch.float64)  # (B, V, 3, 3)
     lines = epipolar_lines(F, uv.to(torch.float64)[:, None, None, :].expand(-1, problem.V, 1, 2))
-    raster = rasterize_lines(lines[:, :, 0], problem.r, problem.r)
+    raster = rasterize_lines(lines[:, :, 0], problem.r, problem.r, extent=problem.raster_extent)
     own = torch.arange(problem.V, device=problem.device)[None] == view[:, None]  # (B, V)
     return raster._replace(valid=raster.valid & ~own[..., None])
 
@@ -178,8 +180,10 @@ def epipolar_raster(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> L
 def u2_logits(problem: Problem, raster: LineRaster, c_idx: torch.Tensor) -> torch.Tensor:
     """log p(u2 | u1, c) up to a constant along the lines: (B, C, V, L); -inf where excluded.
 
-    ``log sigmoid(mask(u2)) + q_u2 · k_c - logsumexp_j(q_u2 · k_j)``; raster pixels outside
-    the crop, on the own view, or below the mask floor get -inf.
+    ``log sigmoid(mask(u2)) + q_u2 · k_c - logsumexp_j(q_u2 · k_j)``; raster samples outside
+    the crop, on the own view, or below the mask floor get -inf. (The reference meant to
+    exclude the out-of-crop samples too, but its ``line_data[~mask][..., -1] = -inf`` writes
+    to a copy: there they are drawn with pixel (0, 0)'s values. A bug, fixed here.)
     """
     B, V, L = raster.valid.shape
     r2 = problem.r * problem.r
@@ -291,10 +295,13 @@ def draw_batch(
 
 
 def line_segments(problem: Problem, view: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """End points (B, V, 2, 2) of the epipolar lines of u1s inside every crop (NaN if none)."""
+    """End points (B, V, 2, 2) of the epipolar lines of u1s inside every crop (NaN if none):
+    in the box that stage 3's raster samples (``problem.raster_extent``: the pixels' edges'
+    box for ``rounded``, the pixel centres' for ``centres``)."""
     F = problem.F[view].to(torch.float64)
     lines = epipolar_lines(F, uv.to(torch.float64)[:, None, None, :].expand(-1, problem.V, 1, 2))
-    p0, p1, ok = clip_lines_to_image(lines[:, :, 0], problem.r, problem.r)
+    margin = 0.5 if problem.raster_extent == "rounded" else 0.0
+    p0, p1, ok = clip_lines_to_image(lines[:, :, 0], problem.r, problem.r, margin=margin)
     seg = torch.stack([p0, p1], dim=-2)
     own = torch.arange(problem.V, device=problem.device)[None] == view[:, None]
     return seg.masked_fill((~ok | own)[..., None, None], float("nan"))

@@ -22,7 +22,7 @@ from typing import Any
 import torch
 
 from core.bop import BopDataset
-from core.config import EstimatorConfig, preset_config
+from core.config import EstimatorConfig, canonical_preset, preset_config
 from core.crops import CropSet, gt_crop_set
 from core.errors import DataError
 from core.estimate import estimate_pose
@@ -106,7 +106,7 @@ def _busy_processes(n: int) -> list:
 
 def run_bench(
     dataset: Path | None = None,
-    preset: str = "paper",
+    preset: str = "reference",
     threads: int | str = "auto",
     load: int = 0,
     repeats: int = 3,
@@ -129,9 +129,10 @@ def run_bench(
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise DataError(f"repeats must be a whole number of at least 1, got {repeats!r}")
     ds = BopDataset(dataset or sample_scenes_path())
-    crops = gt_crop_set(ds, 1)
-    model = OracleModel(ds)
+    preset = canonical_preset(preset)
     cfg = preset_config(preset)
+    crops = gt_crop_set(ds, 1, **cfg.crop_options())
+    model = OracleModel(ds)
     say(
         f"scene 000001, object {crops.obj_id}, {len(crops)} views, crop {crops.res} px, "
         f"device {device}, {torch.get_num_threads()} threads, {repeats} runs per setting"

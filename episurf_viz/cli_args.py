@@ -29,14 +29,24 @@ def threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
     )
 
 
+def _preset(value: str) -> str:
+    """``--preset``'s value, old names mapped to the shown one (``paper`` -> ``reference``)."""
+    from core.config import PRESET_ALIASES
+
+    return PRESET_ALIASES.get(value, value)
+
+
 def preset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--preset",
-        choices=("paper", "fast"),
-        default="paper",
-        help="estimator parameters: paper (default: what the reference computes) or fast "
-        "(20,000 surface samples, an estimated score normaliser, back-face culling, at most "
-        "40 BFGS iterations on 2,000 points per view; see README)",
+        type=_preset,
+        choices=("reference", "best", "fast"),
+        default="reference",
+        help="estimator parameters: reference (default: what the authors' public code "
+        "computes; 'paper' is its old name), best (the reference with the deviations that "
+        "measurably help: a 1%% mask floor for u2, float64 refinement, bilinear crops) or "
+        "fast (best with 20,000 surface samples, an estimated score normaliser, back-face "
+        "culling, at most 40 BFGS iterations on 2,000 points per view); see README",
     )
 
 

@@ -182,6 +182,7 @@ def eval_command(args: argparse.Namespace) -> int:
     for path, option in written:
         checks.check_output_file(path, option, force=args.force, exists_ok=plan.resumes)
     print(f"model: {model}")
+    print(f"preset: {settings.preset}")
     workers = _local_workers(args)
     from episurf_viz.threads import choose_threads
 

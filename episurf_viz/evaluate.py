@@ -34,12 +34,12 @@ import torch
 
 from core.allocator import keep_freed_memory
 from core.bop import BopDataset
-from core.config import EstimatorConfig, preset_config
+from core.config import EstimatorConfig, canonical_preset, preset_config
 from core.crops import CropSet, make_crop_set
 from core.depth_refine import depth_refine
 from core.errors import DataError
 from core.estimate import estimate_pose
-from core.groups import LinkedInstance, dataset_groups, linked_instances
+from core.groups import LinkedInstance, ViewGroup, dataset_groups, linked_instances
 from core.metrics import mspd, mssd, symmetric_pixels, symmetric_points, vsd
 from core.multiview_refine import refine_over_views
 from core.problem import Normalisers
@@ -164,13 +164,14 @@ class EvalSettings:
     views: int
     seed: int
     diagnostics: bool
-    preset: str = "paper"
+    preset: str = "reference"
     config: str = ""
     model_digest: str = ""
     variants: tuple[str, ...] = VARIANTS
     code: str = ""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "preset", canonical_preset(self.preset))
         if not self.config:
             cfg = preset_config(self.preset, seed=self.seed).to_dict()
             object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
@@ -260,6 +261,7 @@ class SetEvaluator:
         self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
         self._normalisers = Normalisers()  # the set's crops, estimated together and alone
         self._keys: KeysCache = {}  # the model's keys of each object's surface samples
+        self._groups: dict[tuple[int, int], ViewGroup] | None = None  # (scene, group) -> group
 
     def _renderer(self, w: int, h: int):
         from core.render_gl import GLRenderer
@@ -273,7 +275,7 @@ class SetEvaluator:
         want = set(self.s.variants)
         prof = Profile()
         with prof("crops"):
-            crops = make_crop_set(self.ds, inst)
+            crops = make_crop_set(self.ds, inst, **self.cfg.crop_options())
         out: dict[str, Any] = {
             "set": set_id(inst),
             "scene_id": inst.scene_id,
@@ -347,7 +349,13 @@ class SetEvaluator:
                     t0 = time.perf_counter()
                     with prof("multi-view refinement of single-view"):
                         world_r, _ = refine_over_views(
-                            self.ds, crops, self.model, world, self.cfg, keys_cache=self._keys
+                            self.ds,
+                            crops,
+                            self.model,
+                            world,
+                            self.cfg,
+                            keys_cache=self._keys,
+                            group_im_ids=self._group_im_ids(crops),
                         )
                     t_r = t + time.perf_counter() - t0
                     with prof("metrics"):
@@ -355,6 +363,13 @@ class SetEvaluator:
         for name, r in rows.items():
             if name in want:
                 out[name] = r
+
+    def _group_im_ids(self, crops: CropSet) -> tuple[int, ...]:
+        """Every image of the view group of ``crops`` (the reference refines over them all)."""
+        if self._groups is None:
+            groups = dataset_groups(self.ds, n_views=self.s.views)
+            self._groups = {(g.scene_id, g.group_id): g for g in groups}
+        return self._groups[(crops.scene_id, crops.group_id)].im_ids
 
     def _depth_refined(self, v, r1) -> np.ndarray:
         """``world_T_obj`` of a single-view estimate after SurfEmb's depth refinement."""
@@ -982,7 +997,7 @@ def scene_command(inst, settings: EvalSettings) -> str:
     return (
         f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --group {get('group_id')} "
         f"--instance {get('gt_id')} --seed {settings.seed} --model {settings.model}"
-        + (f" --preset {settings.preset}" if settings.preset != "paper" else "")
+        + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
     )
 
 
@@ -996,7 +1011,13 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
     row or when that row is perfect).
     """
     variants = [v for v in settings.variants if all(v in r for r in results)]
-    summary: dict[str, Any] = {"variants": {}, "per_object": {}, "settings": asdict(settings)}
+    summary: dict[str, Any] = {
+        "preset": settings.preset,
+        "config": json.loads(settings.config),
+        "variants": {},
+        "per_object": {},
+        "settings": asdict(settings),
+    }
     views = max(len(r["im_ids"]) for r in results)
     for variant in variants:
         rec = recalls(_items(results, variant))

@@ -17,7 +17,7 @@ import torch
 
 from core import __version__
 from core.bop import BopDataset
-from core.config import EstimatorConfig
+from core.config import EstimatorConfig, preset_name
 from core.crops import CropSet, make_crop_set, select_instance
 from core.errors import DataError
 from core.estimate import Run, estimate_pose
@@ -35,7 +35,8 @@ class SceneRun:
     Attributes:
         dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
         crops: its linked crops; ``model``: the correspondence model; ``model_spec``: the
-        resolved ``--model`` value it came from (``oracle`` or a file); ``config``.
+        resolved ``--model`` value it came from (``oracle`` or a file); ``config`` (its
+        preset's name: :attr:`preset`).
         run: the estimator run (result, problem for probes); ``trace``: every artifact.
         command: the command line that reproduces this run; ``version``: package version;
         ``versions``: the installed versions of the packages that shape a run
@@ -55,6 +56,12 @@ class SceneRun:
     command: str
     version: str = __version__
     versions: dict[str, str] = field(default_factory=dependency_versions)
+
+    @property
+    def preset(self) -> str:
+        """The preset whose parameters ``config`` has (``reference``, ``best``, ``fast``), or
+        ``custom`` (:func:`core.config.preset_name`)."""
+        return preset_name(self.config)
 
     @property
     def diameter(self) -> float:
@@ -123,10 +130,10 @@ def run_scene(
     say("select instance")
     grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
     say("crops")
-    crops = make_crop_set(ds, inst)
+    cfg = config or EstimatorConfig(seed=seed)
+    crops = make_crop_set(ds, inst, **cfg.crop_options())
     spec = resolve_model_spec(model, ds)
     mdl = load_model(spec, ds, seed=seed, device=device)
-    cfg = config or EstimatorConfig(seed=seed)
     trace = MemoryTrace(draws_wanted=draws)
     run = estimate_pose(crops, mdl, ds, config=cfg, trace=trace, device=device, progress=say)
     cmd = command or " ".join(shlex.quote(a) for a in ["episurf-viz", *sys.argv[1:]])

@@ -150,7 +150,9 @@ def test_trace_holds_every_stage_and_probes_match(sample_dataset, crops, oracle)
         assert d.p_c.shape == (FAST.n_surface,) and abs(d.p_c.sum() - 1) < 1e-3
         assert d.x.shape == (FAST.n_c_per_u1, FAST.n_u2_per_c, 3)
         for line in d.lines:
-            assert np.all((line.pix >= 0) & (line.pix <= crops.res - 1))  # out-of-crop excluded
+            # out-of-crop samples excluded: the reference's extent keeps a sample whose
+            # rounded pixel is in the crop (positions within the pixels' edges)
+            assert np.all((line.pix >= -0.5) & (line.pix <= crops.res - 0.5))
             assert line.log_p_u2.shape == (FAST.n_c_per_u1, len(line.pix))
         assert d.c_err is not None
     # a probe of a run's draw recomputes exactly the same samples

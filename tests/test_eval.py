@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from core.config import fast_config
 from core.results_csv import read_results
 from episurf_viz.cli import main
 from episurf_viz.evaluate import VARIANTS, EvalSettings, variant_paths
@@ -124,6 +125,9 @@ def test_eval_reports_high_ar_and_leaves_only_the_files_named(pool_eval):
     assert refined["n"] == sum(len(r) for r in [read_results(out)])
     assert set(s["per_object"]) and s["worst"][0]["command"].startswith("episurf-viz scene")
     assert s["worst"][0]["command"].endswith("--preset fast")
+    # the preset and the full config are stored (issue 29)
+    assert s["preset"] == "fast" and s["config"] == fast_config(seed=0).to_dict()
+    assert "preset: fast" in text
     assert s["diagnostics_mean"]["c_good"] > 0.5
     # both sets are 4-view ones; the oracle puts every estimate well within 10 %
     assert s["within_10pct_mssd"]["multi_view_refined"] == {"4": [1.0, 2], "all": [1.0, 2]}

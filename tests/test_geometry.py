@@ -227,10 +227,26 @@ def test_clip_lines_to_image_brute_force() -> None:
     assert valid[2] and valid[3]
 
 
-def test_rasterize_lines_on_line_and_inside() -> None:
+def _reference_raster_pixels(line: torch.Tensor, W: int, H: int) -> set[tuple[int, int]]:
+    """EpiSurfEmb's ``epipolar.lines_raster`` for one line, generalised to W x H: every
+    integer major coordinate (y where |a| > |b|, else x), the minor one rounded, kept where
+    the pixel is inside the image."""
+    a, b, c = line.tolist()
+    if abs(a) > abs(b):
+        ys = torch.arange(H, dtype=F64)
+        xs = torch.round(-(c + b * ys) / a)
+    else:
+        xs = torch.arange(W, dtype=F64)
+        ys = torch.round(-(c + a * xs) / b)
+    keep = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+    return set(zip(xs[keep].long().tolist(), ys[keep].long().tolist(), strict=True))
+
+
+@pytest.mark.parametrize("extent", ["centres", "rounded"])
+def test_rasterize_lines_on_line_and_inside(extent) -> None:
     W, H = 64, 48
     lines = _random_lines(400, W, H, 7)
-    ras = G.rasterize_lines(lines, W, H)
+    ras = G.rasterize_lines(lines, W, H, extent=extent)
     L = max(W, H)
     assert ras.uv.shape == (400, L, 2) and ras.pix.shape == (400, L, 2)
     assert ras.valid.shape == (400, L) and ras.flat.shape == (400, L)
@@ -247,19 +263,26 @@ def test_rasterize_lines_on_line_and_inside() -> None:
     dist_uv = (line_of[:, :2] * ras.uv[v]).sum(-1) + line_of[:, 2]
     assert dist_uv.abs().max() < 1e-6
     torch.testing.assert_close(ras.flat[v], pix[:, 1] * W + pix[:, 0])
-    # the clipped segments decide which lines have pixels
-    p0, p1, valid = G.clip_lines_to_image(lines, W, H)
+    # the clipped segments decide which lines have pixels (the pixel-centre box; for the
+    # reference's extent the pixels' edges' box)
+    p0, p1, valid = G.clip_lines_to_image(lines, W, H, margin=0.5 if extent == "rounded" else 0)
     assert not v[~valid].any()
     # per line: distinct, 8-connected pixels, one per integer major coordinate of the segment
+    # (centres) / those of the reference's raster (rounded)
     for i in range(400):
         pi = ras.pix[i, v[i]]
+        if extent == "rounded":
+            assert {tuple(p) for p in pi.tolist()} == _reference_raster_pixels(lines[i], W, H)
         if not valid[i]:
             continue
         x_major = abs(ln[i, 1]) >= abs(ln[i, 0])
         m = 0 if x_major else 1
         lo, hi = sorted([p0[i, m].item(), p1[i, m].item()])
         expected = max(0, math.floor(hi + 1e-6) - math.ceil(lo - 1e-6) + 1)
-        assert pi.shape[0] == expected
+        if extent == "centres":
+            assert pi.shape[0] == expected
+        else:  # the end samples within the half-pixel strip may round outside
+            assert expected - 2 <= pi.shape[0] <= expected
         if pi.shape[0] > 1:
             step = (pi[1:] - pi[:-1]).abs()
             assert (step.max(dim=1).values == 1).all()

@@ -209,6 +209,9 @@ def test_logged_values_match_the_trace(scene_run_fast, rrd):
     np.testing.assert_allclose(np.array(pts), corr.x[corr.valid], atol=1e-3)
     # reproducibility info
     assert _static(rrd, "/__properties/episurf", "command") == [sr.command]
+    assert _static(rrd, "/__properties/episurf", "preset") == [sr.preset]  # custom here
+    stored = json.loads(_static(rrd, "/__properties/episurf", "config")[0])
+    assert stored == sr.config.to_dict()  # the full config
     versions = json.loads(_static(rrd, "/__properties/episurf", "versions")[0])
     assert versions == dependency_versions()
     assert versions["manifold3d"] == importlib.metadata.version("manifold3d")

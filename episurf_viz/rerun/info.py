@@ -18,7 +18,7 @@ def summary_markdown(vm: RunView) -> str:
     out = [
         "# EpiSurfEmb run",
         f"**command:** `{sr.command}`  ",
-        f"**seed:** {sr.config.seed}  **version:** {sr.version}  ",
+        f"**preset:** {sr.preset}  **seed:** {sr.config.seed}  **version:** {sr.version}  ",
         "**packages:** " + ", ".join(f"{k} {v}" for k, v in sr.versions.items()) + "  ",
         "",
         *[f"- {line}" for line in summary_lines(sr)],
@@ -51,6 +51,7 @@ def log_info(rec: rr.RecordingStream, vm: RunView) -> None:
         "episurf",
         rr.AnyValues(
             command=sr.command,
+            preset=sr.preset,
             seed=int(sr.config.seed),
             version=str(sr.version),
             versions=json.dumps(sr.versions, sort_keys=True),
