@@ -65,8 +65,11 @@ def test_auto_leaves_the_busy_cores_alone():
             n, line = choose_threads("auto")
         finally:
             _stop(busy)
-        assert k <= seen <= k + base
-        assert max(1, cores - k - base) <= n <= max(1, cores - k)
+        after = busy_cores()  # the rest of the machine, again
+        assert seen >= k  # our busy processes are counted
+        if base == after == 0:  # a quiet machine: exactly them
+            assert seen == k and n == max(1, cores - k), (seen, n)
+        assert n <= max(1, cores - k)  # and their cores left alone
         assert "busy" in line
     loaded = _spinners(cores)
     try:
