@@ -19,10 +19,13 @@ convergence (its default limits), autograd gradients; every iterate is recorded.
 
 The reference omits the constant ``log(N / 4,096)`` (it moves neither the optimum nor the
 iterates; here ``J`` estimates a log-probability in nats). The objective is evaluated in
-float64 (the reference: float32, whose rounding noise often stops scipy's line search at the
-first step with sharp distributions). Options (named in :class:`core.config.EstimatorConfig`):
-an iteration limit, no mask term, float32, and ``outside_penalty`` (points off the crop or
-behind the camera score :data:`OUTSIDE_LOG_P` x log N nats instead of the border value).
+float32 as the reference does (the ``reference`` preset; on the CPU the torch path, on one
+thread so that its sums do not depend on the thread count) or in float64 (``refine_float64``,
+the ``best`` and ``fast`` presets: float32's rounding noise often stops scipy's line search at
+the first step with sharp distributions). Options (named in
+:class:`core.config.EstimatorConfig`): an iteration limit, no mask term, float64, and
+``outside_penalty`` (points off the crop or behind the camera score :data:`OUTSIDE_LOG_P` x
+log N nats instead of the border value).
 
 Performance (scene 000001, 4 views, ~20,000 points per view, float64, one thread of a shared
 CPU): on the CPU an evaluation is one compiled function over the points
@@ -56,6 +59,7 @@ import torch
 import torch.nn.functional as Fnn
 from torch.nn.utils.rnn import pad_sequence
 
+from core.blas import serial_blas
 from core.crops import ray_cast_coords
 from core.errors import DataError
 from core.geometry import (
@@ -287,9 +291,12 @@ class RefineObjective:
             return 0.0, np.zeros(6)
         if not self.compiled:
             dev = self.p.device
-            xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
-            J = self.value(xt)
-            (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
+            # one thread on the CPU: torch splits full reductions (the mean over the points,
+            # autograd's sums) by the thread count, so their bits would depend on it
+            with serial_blas(dev):
+                xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
+                J = self.value(xt)
+                (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
             g = np.zeros(6) if grad is None else grad.cpu().numpy()
             return J.item(), g
         R, dR = axis_angle_to_matrix_jacobian(x[:3])

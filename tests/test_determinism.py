@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from core.blas import einsum, matmul, serial_blas
-from core.config import EstimatorConfig, fast_config
+from core.config import fast_config, preset_config
 from core.crops import make_crop_set
 from core.estimate import estimate_pose
 from core.trace import MemoryTrace
@@ -111,12 +111,13 @@ def scene(sample_dataset):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ["paper", "fast"])
+@pytest.mark.parametrize("preset", ["reference", "fast"])
 def test_an_estimate_is_the_same_on_1_2_and_4_threads(scene, preset):
     """Scene 000001 with the shipped model: every trace array, the pose and the score bit for
-    bit (before core.blas, 1 and 2 threads differed by up to 2e-3 in the pose)."""
+    bit (before core.blas, 1 and 2 threads differed by up to 2e-3 in the pose). ``reference``
+    refines in float32 on the torch path, ``fast`` in float64 on the compiled one."""
     ds, crops, model = scene
-    cfg = EstimatorConfig() if preset == "paper" else fast_config()
+    cfg = preset_config(preset)
     _assert_same(_runs(crops, model, ds, cfg))
 
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 from scipy.stats import chi2
 
-from core.config import EstimatorConfig
+from core.config import EstimatorConfig, best_config
 from core.crops import CropSet, gt_crop_set, make_crop_set
 from core.estimate import estimate_pose
 from core.groups import dataset_groups, linked_instances
@@ -334,17 +334,21 @@ def test_config_from_estimator_config():
 
 
 def test_single_crops_recover_the_pose_with_the_oracle(sample_dataset, oracle):
-    """Reference defaults (20,000 draws, 5,000 scored), one crop of an instance of scenes 1, 3
-    and 4: the refined estimate is within 10 % of the diameter (MSSD). (Scene 2's first
-    instance, object 7, is nearly round with a small key: from one crop the scorer ranks a
-    12 % hypothesis first although 3.6 % of the scored ones are within 10 %.)"""
+    """The ``best`` preset (the reference's 20,000 draws, 5,000 scored, refined in float64),
+    one crop of an instance of scenes 1, 3 and 4: the refined estimate is within 10 % of the
+    diameter (MSSD). (Scene 2's first instance, object 7, is nearly round with a small key:
+    from one crop the scorer ranks a 12 % hypothesis first although 3.6 % of the scored ones
+    are within 10 %.) The reference's float32 refinement does not get there with the oracle's
+    sharp distributions: scene 1's crop ends 22 mm off (MSSD; 3.3 mm in float64)."""
     picked = []
     for g in dataset_groups(sample_dataset):
         if g.scene_id in (1, 3, 4) and all(p.scene_id != g.scene_id for p in picked):
             picked.append(linked_instances(sample_dataset, g)[0])
     assert len(picked) == 3
     for inst in picked:
-        run = estimate_pose(_one_view(make_crop_set(sample_dataset, inst)), oracle, sample_dataset)
+        cfg = best_config()
+        one = _one_view(make_crop_set(sample_dataset, inst, **cfg.crop_options()))
+        run = estimate_pose(one, oracle, sample_dataset, config=cfg)
         assert run.result.method == "single_view"
         d = sample_dataset.object(inst.obj_id).diameter
         assert run.result.errors["mssd_mm"] < 0.1 * d, (inst.scene_id, inst.obj_id)
