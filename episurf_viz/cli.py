@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_scene)
 
-    p = sub.add_parser("bench", help="time every estimator stage (paper defaults)")
+    p = sub.add_parser("bench", help="time every estimator stage (the reference preset by default)")
     dataset_arg(p)
     preset_arg(p)
     repeats, load = checks.count_to(checks.REPEATS_MAX), checks.count0_to(checks.LOAD_MAX)
