@@ -13,8 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from core.data.surface import DEFAULT_N_SURFACE
 from core.plain_config import PlainConfig
-from core.surface import DEFAULT_N_SURFACE
 
 
 @dataclass
@@ -51,7 +51,7 @@ class EstimatorConfig(PlainConfig):
     Triplets and Kabsch (stage 4):
         n_triplets: triplets drawn uniformly (125,000).
         n_hypotheses: best triplets by signal-to-noise ratio solved with Kabsch (1,000).
-    Scoring (stage 5, :mod:`core.scoring`):
+    Scoring (stage 5, :mod:`core.estimator.scoring`):
         score_downsample: render and score at 1/3 of the crop resolution (floor).
         score_lse_keys: 0 = the log-softmax normaliser over all keys, as the reference.
             > 0: estimated from that many random keys (faster, noisier; not the reference).
@@ -59,7 +59,7 @@ class EstimatorConfig(PlainConfig):
             every sample (a back-facing one wins a pixel where no front-facing sample lands,
             at silhouettes); culling is faster and changes those pixels.
         score_chunk: hypotheses rendered at once (bounds memory; no effect on results).
-    Refinement (stage 6, :mod:`core.refine`):
+    Refinement (stage 6, :mod:`core.estimator.refine`):
         refine: run multi-view refinement (the reference always does).
         refine_max_iter: BFGS iteration limit; 0 = scipy's default (200 per parameter), i.e.
             to convergence, as the reference.
@@ -78,7 +78,7 @@ class EstimatorConfig(PlainConfig):
         refine_outside_penalty: points projecting off the crop or behind the camera score
             ``OUTSIDE_LOG_P`` instead of the border value. The reference samples with border
             padding (False).
-    Single-view fallback (one crop, :mod:`core.single_view`; the reference's
+    Single-view fallback (one crop, :mod:`core.estimator.single_view`; the reference's
     ``pose_est.estimate_pose`` as EpiSurfEmb's script calls it):
         sv_n_hypotheses: draws of 4 correspondences, each solved by P3P (20,000).
         sv_n_scored: first pruned survivors scored (5,000).
@@ -92,7 +92,7 @@ class EstimatorConfig(PlainConfig):
         sv_root_choice: ``random``: one P3P root uniformly at random (the reference);
             ``fourth_point``: the root that best reprojects the 4th correspondence.
     Multi-view refinement of a given pose (eval's rows "single-view + multi-view refinement",
-    :mod:`core.multiview_refine`; the reference is ``infer_refine_multiview_csv.py``, the
+    :mod:`core.estimator.multiview_refine`; the reference is ``infer_refine_multiview_csv.py``, the
     script that runs: its sibling ``infer_refine_multiview.py`` crashes as committed, since
     ``for group in ...iterrows()`` yields tuples, and uses an undefined ``pose_scores``):
         given_refine_mask_term: True as the reference (``infer_refine_multiview_csv.py``
@@ -101,7 +101,7 @@ class EstimatorConfig(PlainConfig):
         given_refine_views: ``group`` (the reference): crop and refine over every view of
             the set's view group; ``linked``: only the views where the instance is visible
             (linked by its GT, ``visib_fract`` >= 0.1).
-    Crops (:mod:`core.crops`; the reference is ``MultiViewCropper``, i.e.
+    Crops (:mod:`core.data.crops`; the reference is ``MultiViewCropper``, i.e.
     ``RandomRotatedMaskCrop(max_angle=0, offset_scale=0, bbox_from_hull=True)``):
         crop_interpolation: RGB resampling. ``nearest``: the reference's (it passes
             ``rgb_interpolation=cv2.INTER_LINEAR``, the integer 1, and its apply step calls
@@ -172,7 +172,7 @@ class EstimatorConfig(PlainConfig):
             raise ValueError(f"mask_floor must be at least 0, got {self.mask_floor}")
 
     def crop_options(self) -> dict[str, str]:
-        """The keyword arguments of :func:`core.crops.make_crop_set` this config asks for."""
+        """The keyword arguments of :func:`core.data.crops.make_crop_set` this config asks for."""
         return {"interpolation": self.crop_interpolation, "geometry": self.crop_geometry}
 
 

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from core.raster_kernel import line_samples
+from core.kernels.raster import line_samples
 
 __all__ = [
     "LineRaster",
@@ -371,7 +371,7 @@ def rasterize_lines(
         num_samples: padded length L; default ``max(W, H)``, the most any line can need
             (with a smaller L, the pixels past the first L of a line are dropped).
         compiled: the per-sample pass in one compiled loop
-            (:func:`core.raster_kernel.line_samples`, the same numbers); None: on the CPU.
+            (:func:`core.kernels.raster.line_samples`, the same numbers); None: on the CPU.
         extent: ``rounded`` or ``centres`` (above).
 
     Returns:

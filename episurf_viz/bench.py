@@ -21,11 +21,11 @@ from typing import Any
 
 import torch
 
-from core.bop import BopDataset
 from core.config import EstimatorConfig, canonical_preset, preset_config
-from core.crops import CropSet, gt_crop_set
+from core.data.bop import BopDataset
+from core.data.crops import CropSet, gt_crop_set
 from core.errors import DataError
-from core.estimate import estimate_pose
+from core.estimator.estimate import estimate_pose
 from core.models.oracle import OracleModel
 from core.trace import MemoryTrace, NullTrace
 from episurf_viz.paths import sample_scenes_path

@@ -12,8 +12,8 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
-from core.allocator import keep_freed_memory
 from core.errors import DataError
+from core.kernels.allocator import keep_freed_memory
 from episurf_viz import checks
 from episurf_viz.cli_args import dataset_arg, model_arg, preset_arg, threads_arg
 from episurf_viz.commands import cmd_bench, cmd_info, cmd_make_scenes, cmd_open, cmd_scene

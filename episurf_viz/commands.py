@@ -16,7 +16,7 @@ from episurf_viz.paths import sample_scenes_path
 
 
 def _open_dataset(args: argparse.Namespace):
-    from core.bop import BopDataset
+    from core.data.bop import BopDataset
 
     return BopDataset(args.dataset or sample_scenes_path(), split=args.split)
 
@@ -51,7 +51,7 @@ def cmd_make_scenes(args: argparse.Namespace) -> int:
 
 def cmd_info(args: argparse.Namespace) -> int:
     """Summarise a dataset: objects, scenes, and the multi-view groups of a scene."""
-    from core.groups import linked_instances, scene_groups
+    from core.data.groups import linked_instances, scene_groups
 
     ds = _open_dataset(args)
     objects = ds.objects  # every problem with the files is reported before anything is printed
@@ -100,8 +100,8 @@ def _check_scene_inputs(args: argparse.Namespace) -> None:
     """What ``scene`` reads, checked before the estimate (and the dataset before torch is
     imported): the dataset's files for the chosen instance (cameras, GT, models info, mesh)
     and the model file (read weights-only). DataError (one line) on the first problem."""
-    from core.bop import BopDataset
-    from core.crops import select_instance
+    from core.data.bop import BopDataset
+    from core.data.crops import select_instance
 
     ds = BopDataset(args.dataset or sample_scenes_path(), split=args.split)
     _, inst = select_instance(

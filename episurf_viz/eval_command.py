@@ -128,7 +128,7 @@ def eval_command(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from core.bop import BopDataset
+    from core.data.bop import BopDataset
     from episurf_viz.evaluate import (
         DEPTH_VARIANTS,
         EvalSettings,

@@ -32,22 +32,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.allocator import keep_freed_memory
-from core.bop import BopDataset
 from core.config import EstimatorConfig, canonical_preset, preset_config
-from core.crops import CropSet, make_crop_set
-from core.depth_refine import depth_refine
+from core.data.bop import BopDataset
+from core.data.crops import CropSet, make_crop_set
+from core.data.groups import LinkedInstance, ViewGroup, dataset_groups, linked_instances
+from core.data.surface import KeysCache
 from core.errors import DataError
-from core.estimate import estimate_pose
-from core.groups import LinkedInstance, ViewGroup, dataset_groups, linked_instances
-from core.metrics import mspd, mssd, symmetric_pixels, symmetric_points, vsd
-from core.multiview_refine import refine_over_views
-from core.problem import Normalisers
-from core.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
-from core.results_csv import ResultRow, write_results
-from core.stages import timed
-from core.surface import KeysCache
-from core.symmetry import symmetric_point_distance, symmetry_transforms
+from core.estimator.depth_refine import depth_refine
+from core.estimator.estimate import estimate_pose
+from core.estimator.multiview_refine import refine_over_views
+from core.estimator.problem import Normalisers
+from core.estimator.stages import timed
+from core.kernels.allocator import keep_freed_memory
+from core.metrics.pose_errors import mspd, mssd, symmetric_pixels, symmetric_points, vsd
+from core.metrics.recall import VSD_DELTA_TLESS, VSD_TAUS, ImageObjectErrors, recalls
+from core.metrics.results_csv import ResultRow, write_results
+from core.metrics.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, MaskSamples, MemoryTrace, Triplets
 
 VARIANTS = (
@@ -264,7 +264,7 @@ class SetEvaluator:
         self._groups: dict[tuple[int, int], ViewGroup] | None = None  # (scene, group) -> group
 
     def _renderer(self, w: int, h: int):
-        from core.render_gl import GLRenderer
+        from core.synth.render_gl import GLRenderer
 
         if (w, h) not in self._renderers:
             self._renderers[(w, h)] = GLRenderer(w, h)

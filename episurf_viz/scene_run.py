@@ -16,12 +16,12 @@ from pathlib import Path
 import torch
 
 from core import __version__
-from core.bop import BopDataset
 from core.config import EstimatorConfig, preset_name
-from core.crops import CropSet, make_crop_set, select_instance
+from core.data.bop import BopDataset
+from core.data.crops import CropSet, make_crop_set, select_instance
+from core.data.groups import LinkedInstance, ViewGroup
 from core.errors import DataError
-from core.estimate import Run, estimate_pose
-from core.groups import LinkedInstance, ViewGroup
+from core.estimator.estimate import Run, estimate_pose
 from core.models.base import CorrespondenceModel
 from core.trace import MemoryTrace
 from episurf_viz.paths import sample_scenes_path

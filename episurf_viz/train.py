@@ -41,7 +41,7 @@ def _model_default(name: str):
     """A default hyper-parameter of the compact model (torch-free, for ``--help``)."""
     from dataclasses import fields
 
-    from core.train_config import CompactConfig
+    from core.training.config import CompactConfig
 
     return next(f.default for f in fields(CompactConfig) if f.name == name)
 
@@ -117,7 +117,7 @@ def _widths(text: str) -> tuple[int, ...]:
 
 def add_train_arguments(p: argparse.ArgumentParser) -> None:
     """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
-    from core.train_config import TrainConfig
+    from core.training.config import TrainConfig
     from episurf_viz import checks
 
     d = TrainConfig()
@@ -260,7 +260,7 @@ def check_train_outputs(args: argparse.Namespace, dataset_root: Path) -> Path:
                 f"--out is required: the default {out} is the model shipped with the sample "
                 "scenes; pass --out FILE for the new model"
             )
-    ckpt = out.with_name(out.name + ".ckpt")  # core.training.checkpoint_path, without torch
+    ckpt = out.with_name(out.name + ".ckpt")  # core.training.train.checkpoint_path, without torch
     resuming = resume and ckpt.is_file()
     check_output_file(out, "--out", force=force, exists_ok=resuming)
     if ckpt.exists() and not (resume or force):
@@ -296,8 +296,8 @@ def estimated_memory_bytes(cfg, model_cfg) -> int:
     first two runs with the sample recipe, which peaked at 1.55 and 2.9 GB.
 
     Args:
-        cfg: a :class:`core.train_config.TrainConfig`; ``model_cfg``: its
-            :class:`core.train_config.CompactConfig` (widths, resolution).
+        cfg: a :class:`core.training.config.TrainConfig`; ``model_cfg``: its
+            :class:`core.training.config.CompactConfig` (widths, resolution).
     """
 
     def per_pixel(widths, dec_widths) -> float:  # activations per input pixel, all stages
@@ -352,7 +352,7 @@ def train_config_from_args(args: argparse.Namespace, dataset_root: Path):
     """The :class:`TrainConfig` of a ``train`` command line: its defaults, the options given,
     and on the sample scenes :data:`SAMPLE_OBJECT_WEIGHTS` and :data:`SAMPLE_RING_NEGATIVES`
     unless ``--object-weights`` / ``--ring-negatives`` are given."""
-    from core.train_config import TrainConfig
+    from core.training.config import TrainConfig
 
     cfg = TrainConfig()
     for name in _FIELDS:
@@ -372,7 +372,7 @@ def train_command(args: argparse.Namespace) -> int:
     """Run training as the ``train`` command does (see the module docstring)."""
     threads = int(getattr(args, "threads", 1) or 1)
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's software rasteriser
-    from core.bop import BopDataset
+    from core.data.bop import BopDataset
 
     dataset = BopDataset(getattr(args, "dataset", None) or sample_scenes_path(), args.split)
     out = check_train_outputs(args, dataset.root)
@@ -380,8 +380,8 @@ def train_command(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from core.errors import DataError
-    from core.train_config import CompactConfig
-    from core.training import TrainEvent, ring_specs, target_probabilities, train
+    from core.training.config import CompactConfig
+    from core.training.train import TrainEvent, ring_specs, target_probabilities, train
 
     torch.set_num_threads(threads)
     cfg = train_config_from_args(args, dataset.root)

@@ -8,7 +8,7 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from core.bop import BopDataset  # noqa: E402
+from core.data.bop import BopDataset  # noqa: E402
 from episurf_viz.paths import sample_scenes_path  # noqa: E402
 
 

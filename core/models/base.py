@@ -12,7 +12,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from core.crops import CropView
+from core.data.crops import CropView
 
 
 @dataclass

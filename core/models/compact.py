@@ -22,7 +22,7 @@ Input normalisation as SurfEmb (ImageNet mean / std of RGB in [0, 1]). The
 model is trained on upright cameras (small roll), as the scenes it serves.
 ``query_scale`` multiplies the queries at inference (temperature scaling of
 ``p(c | u)``, fitted on held-out renders after training, see
-:func:`core.training.calibrate_query_scale`).
+:func:`core.training.train.calibrate_query_scale`).
 
 Files (:meth:`CompactModel.to_dict` / :func:`compact_from_dict`): a dict of
 plain types and tensors only (format tag, hyper-parameters, the dataset's object
@@ -38,9 +38,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.blas import einsum
-from core.crops import CropView
+from core.data.crops import CropView
 from core.errors import DataError
+from core.kernels.blas import einsum
 from core.models.base import ModelOutput
 from core.models.surfemb import (
     ObjectMap,
@@ -51,7 +51,7 @@ from core.models.surfemb import (
     resize_maps,
     rotation_ensemble,
 )
-from core.train_config import CompactConfig
+from core.training.config import CompactConfig
 
 FORMAT = "episurf-viz-compact"
 VERSION = 1
@@ -217,7 +217,7 @@ class CompactModel(nn.Module):
         One crop per forward pass: a crop's outputs are the same bit for bit whichever
         crops it comes with (a batch of 4 rounds differently, ~4e-6), so the estimates of
         one crop alone and in a multi-view set share their normalisers
-        (:class:`core.problem.Normalisers`); no slower on the CPU."""
+        (:class:`core.estimator.problem.Normalisers`); no slower on the CPU."""
         i = self.objects.index(obj_id)
         rgb = crops_to_tensor(views).to(self.device)
         r = rgb.shape[-1]

@@ -41,8 +41,8 @@ import cv2
 import numpy as np
 import torch
 
-from core.bop import BopDataset, ObjectInfo
-from core.crops import CropView
+from core.data.bop import BopDataset, ObjectInfo
+from core.data.crops import CropView
 from core.errors import DataError
 from core.models.base import ModelOutput
 

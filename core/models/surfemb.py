@@ -39,9 +39,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from core.blas import serial_blas
-from core.crops import CropView
+from core.data.crops import CropView
 from core.errors import DataError
+from core.kernels.blas import serial_blas
 from core.models.base import ModelOutput
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -103,7 +103,7 @@ class Siren(nn.Module):
         if len(starts) > 1 and len(x) - starts[-1] < 64:
             starts.pop()
         out = []
-        with serial_blas(x.device):  # the same keys on any thread count (core.blas)
+        with serial_blas(x.device):  # the same keys on any thread count (core.kernels.blas)
             for a, b in zip(starts, starts[1:] + [len(x)], strict=True):
                 h = x[a:b]
                 for layer in layers:

@@ -4,7 +4,7 @@
 a textured table in resting poses, looks at them from ``n_views`` cameras on a
 hemisphere (elevation 15-75 degrees, distance 600-900 mm, Primesense-like
 intrinsics with a small per-image jitter, as in T-LESS) and renders colour,
-exact depth and per-instance masks with :class:`core.render_gl.GLRenderer`.
+exact depth and per-instance masks with :class:`core.synth.render_gl.GLRenderer`.
 Appearance: light grey PBR plastic (slight per-instance tint and roughness), a
 procedural wood / laminate / felt table in a plain room, an overhead spot light
 casting shadows plus a fill light and ambient light, all varied per view; RGB
@@ -96,7 +96,7 @@ def key_and_fill_lights(
     """The two lights of every render, in the camera frame: a spot key light at ``key_pos``
     (world, mm) aimed at ``target`` (cones 22 / 32 degrees), and a directional fill light
     travelling roughly along the optical axis and downwards (plus ``fill_noise``, (3,))."""
-    from core.render_gl import DirectionalLight, SpotLight
+    from core.synth.render_gl import DirectionalLight, SpotLight
 
     R = cam_T_world[:3, :3]
     fill_dir = R.T @ np.array([0.0, 0.0, 1.0]) + np.array([0.0, 0.0, -0.5])
@@ -449,7 +449,7 @@ def amodal_stats(padded, mesh, cam_T_obj: np.ndarray, K: np.ndarray) -> tuple[in
     """Whole-silhouette pixel count and box of an object that may leave the image.
 
     Args:
-        padded: a :class:`core.render_gl.GLRenderer` of size ``(3 W, 3 H)`` for
+        padded: a :class:`core.synth.render_gl.GLRenderer` of size ``(3 W, 3 H)`` for
             images of size ``(W, H)``: the image plus one image size on each side.
         mesh: the model (trimesh, mm).
         cam_T_obj: ``(4, 4)`` pose, mm.
@@ -567,7 +567,7 @@ def make_dataset(
     Raises:
         DataError: bad arguments, or a non-empty ``out_dir`` without ``overwrite``.
     """
-    from core.render_gl import GLRenderer, default_material, to_pyrender_mesh
+    from core.synth.render_gl import GLRenderer, default_material, to_pyrender_mesh
 
     out_dir = Path(out_dir)
     if int(n_scenes) < 1 or int(n_views) < 1:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import viser
 
-from core.groups import linked_instances, scene_groups
+from core.data.groups import linked_instances, scene_groups
 from episurf_viz.scene_run import run_scene
 from episurf_viz.threads import reapply
 

@@ -1,0 +1,1 @@
+"""Inputs: BOP datasets, multi-view groups and linked instances, crops, surface samples."""

@@ -1,0 +1,1 @@
+"""Evaluation: pose errors (MSSD, MSPD, VSD), object symmetries, recall, BOP results files."""

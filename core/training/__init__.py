@@ -1,0 +1,1 @@
+"""Training the compact correspondence model on rendered crops."""
