@@ -1,22 +1,35 @@
-"""BOP recalls and average recalls (BOP 2019-2023 semantics).
+"""BOP recalls and average recalls, following the BOP toolkit (BOP 2019-2023).
 
-Per (scene, image, object), estimates are taken in descending score order and
-each is matched greedily to the not yet matched GT instance of that object with
-the smallest error strictly below the threshold; a GT is matched at most once.
-Recall = matched targets / all targets; AR_X = mean recall over X's thresholds
-(VSD: 10 taus x 10 thresholds), AR = mean of AR_VSD, AR_MSSD and AR_MSPD.
+The protocol is the toolkit's ``eval_bop19_pose.py`` (``n_top = -1``, ``visib_gt_min = -1``),
+``eval_calc_errors.py``, ``eval_calc_scores.py`` and ``pose_matching.py``:
+
+- Valid GT instances (the targets): per image and target object, the ``inst_count`` most
+  visible GT instances of that object (``inst_count`` from ``test_targets_bop19.json``;
+  :func:`valid_gt_mask`). Only valid GT instances can take an estimate.
+- Top-n cut: per (scene, image, object), only the ``inst_count`` estimates with the highest
+  scores are evaluated (``inst_count`` = the item's number of targets); the others, and every
+  estimate of an object that is not a target in that image, do not count at all.
+- Matching: the evaluated estimates in descending score order (ties in input order), each
+  matched greedily to the not yet matched valid GT with the smallest error strictly below the
+  threshold (ties: the first GT); a GT is matched at most once.
+- Recall = matched targets / all targets (a target without an estimate is a miss at every
+  threshold); AR_X = mean recall over X's thresholds (VSD: 10 taus x 10 thresholds), AR =
+  mean of AR_VSD, AR_MSSD and AR_MSPD. The thresholds and taus are the toolkit's unrounded
+  floats (``np.arange(0.05, 0.51, 0.05)``: its third entry is 0.15000000000000002, so an error
+  of exactly 0.15 of the diameter is correct at that threshold).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-MSSD_THRESHOLDS = np.round(np.arange(0.05, 0.51, 0.05), 2)  # x object diameter
+MSSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)  # x object diameter
 MSPD_THRESHOLDS = np.arange(5.0, 51.0, 5.0)  # px, at an image width of 640
-VSD_TAUS = np.round(np.arange(0.05, 0.51, 0.05), 2)  # x object diameter
-VSD_THRESHOLDS = np.round(np.arange(0.05, 0.51, 0.05), 2)
+VSD_TAUS = np.arange(0.05, 0.51, 0.05)  # x object diameter
+VSD_THRESHOLDS = np.arange(0.05, 0.51, 0.05)
 VSD_DELTA_TLESS = 15.0  # mm
 
 
@@ -26,11 +39,12 @@ class ImageObjectErrors:
 
     Attributes:
         key: (scene_id, im_id, obj_id).
-        scores: (E,) estimate scores.
+        scores: (E,) estimate scores (E may be 0: targets without estimates).
         gt_ids: (G,) GT indices of the object's instances in the image.
-        is_target: (G,) bool, the GT counts as a target (BOP'19: visib_fract >= 0.1).
+        is_target: (G,) bool, the GT is valid (a target: :func:`valid_gt_mask`); the number
+            of targets is also the item's ``inst_count``, the number of estimates evaluated.
         mssd: (E, G) MSSD relative to the diameter; ``mspd``: (E, G) px at width 640;
-        vsd: (E, G, T) VSD per tau (NaN-free; 1.0 = worst).
+        vsd: (E, G, T) VSD per tau (1.0 = worst).
     """
 
     key: tuple[int, int, int]
@@ -42,36 +56,71 @@ class ImageObjectErrors:
     vsd: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0)))
 
 
+def valid_gt_mask(
+    obj_ids: Sequence[int], visib_fracts: Sequence[float], inst_counts: Mapping[int, int]
+) -> np.ndarray:
+    """The toolkit's valid GT instances of one image (``eval_calc_scores.py`` with
+    ``visib_gt_min = -1``): per object, its ``inst_counts[obj_id]`` most visible instances
+    (descending ``visib_fract``, ties in GT order).
+
+    Args:
+        obj_ids: (G,) object id of each GT instance of the image, in GT order.
+        visib_fracts: (G,) their visible fractions.
+        inst_counts: {obj_id: inst_count} of the image's targets (objects not in it have none).
+
+    Returns:
+        (G,) bool.
+    """
+    left = {int(k): int(v) for k, v in inst_counts.items()}
+    valid = np.zeros(len(obj_ids), dtype=bool)
+    for g in np.argsort(-np.asarray(visib_fracts, dtype=np.float64), kind="stable"):
+        obj = int(obj_ids[g])
+        if left.get(obj, 0) > 0:
+            valid[g] = True
+            left[obj] -= 1
+    return valid
+
+
+def evaluated(scores: np.ndarray, is_target: np.ndarray) -> np.ndarray:
+    """Indices of the estimates the toolkit evaluates, in matching order: the ``inst_count``
+    (= number of targets) highest scores, descending, ties in input order."""
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    return order[: int(np.count_nonzero(is_target))]
+
+
 def match_count(scores: np.ndarray, err: np.ndarray, is_target: np.ndarray, th: float) -> int:
-    """Targets matched by greedy matching with errors (E, G) strictly below ``th``."""
+    """Targets matched by the toolkit's greedy matching with errors (E, G) strictly below
+    ``th`` (the top-n cut, then valid GT only; see the module doc)."""
+    valid = np.asarray(is_target, dtype=bool)
     matched = np.zeros(err.shape[1], dtype=bool)
-    for e in np.argsort(-scores, kind="stable"):
-        cand = np.where(~matched & (err[e] < th), err[e], np.inf)
-        g = int(np.argmin(cand)) if len(cand) else -1
-        if g >= 0 and np.isfinite(cand[g]):
-            matched[g] = True
-    return int((matched & is_target).sum())
+    for e in evaluated(scores, valid):
+        cand = np.where(valid & ~matched & (err[e] < th), err[e], np.inf)
+        if len(cand) and np.isfinite(cand.min()):
+            matched[int(np.argmin(cand))] = True
+    return int(matched.sum())
 
 
 def match_counts(
     scores: np.ndarray, err: np.ndarray, is_target: np.ndarray, thresholds: np.ndarray
 ) -> np.ndarray:
     """:func:`match_count` at each of ``thresholds`` (T,): (T,) int. One estimate (the usual
-    case: one pose per image and object) matches the first GT of its smallest error, where
-    that error is below the threshold, so all thresholds take one comparison."""
+    case: one pose per image and object) matches the valid GT of its smallest error (the first
+    of equal ones) where that error is below the threshold, so all thresholds take one
+    comparison."""
     thresholds = np.asarray(thresholds, dtype=np.float64)
-    if err.shape[0] != 1 or err.shape[1] == 0:
-        return np.array([match_count(scores, err, is_target, th) for th in thresholds], int)
-    row = np.where(np.isnan(err[0]), np.inf, err[0])  # NaN is never below a threshold
-    g = int(np.argmin(row))
-    return ((row[g] < thresholds) & bool(is_target[g])).astype(int)
+    valid = np.asarray(is_target, dtype=bool)
+    if err.shape[0] != 1 or not valid.any():
+        return np.array([match_count(scores, err, valid, th) for th in thresholds], int)
+    row = np.where(valid & ~np.isnan(err[0]), err[0], np.inf)  # NaN is never below a threshold
+    return (row.min() < thresholds).astype(int)
 
 
 def recalls(items: list[ImageObjectErrors], n_targets: int | None = None) -> dict[str, float]:
     """Per-metric average recalls and AR over a set of images and objects.
 
     Args:
-        items: errors per (image, object).
+        items: errors per (image, object); an item may have no estimates (its targets are
+            misses).
         n_targets: the number of targets (default: those listed in ``items``).
 
     Returns:

@@ -1,4 +1,4 @@
-"""BOP pose errors, recalls and the results CSV: hand-computed cases."""
+"""BOP pose errors and the results CSV: hand-computed cases (recalls: test_recall.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from scipy.spatial.transform import Rotation
 
 from core.errors import DataError
 from core.metrics.pose_errors import min_max_distance, mspd, mssd, vsd
-from core.metrics.recall import ImageObjectErrors, match_count, match_counts, recalls
 from core.metrics.results_csv import HEADER, ResultRow, bop_file_name, read_results, write_results
 from core.metrics.symmetry import (
     continuous_structure,
@@ -166,48 +165,6 @@ def test_vsd_on_rendered_depth(sample_dataset):
     assert errs[1].mean() > 0.02 and np.all(errs[2] >= errs[1]) and errs[2].mean() > 0.1
     empty = np.zeros((h, w), np.float32)
     assert np.all(vsd(empty, empty, scene.depth(0), cam.K, 15.0, taus, d) == 1.0)
-
-
-def test_greedy_matching_and_average_recall():
-    # two GT instances of one object; the higher-scored estimate takes the GT it fits best
-    err = np.array([[0.02, 0.30], [0.04, 0.08]])
-    scores = np.array([0.9, 0.5])
-    target = np.array([True, True])
-    assert match_count(scores, err, target, 0.05) == 1  # est 0 takes GT 0; est 1 misses GT 1
-    assert match_count(scores, err, target, 0.10) == 2
-    assert match_count(scores, err, target, 0.01) == 0
-    assert match_count(scores, err, np.array([True, False]), 0.10) == 1  # non-targets don't count
-    item = ImageObjectErrors(
-        key=(1, 0, 1),
-        scores=np.array([1.0]),
-        gt_ids=np.array([0]),
-        is_target=np.array([True]),
-        mssd=np.array([[0.12]]),
-        mspd=np.array([[12.0]]),
-        vsd=np.full((1, 1, 10), 0.2),
-    )
-    r = recalls([item], n_targets=2)  # one more target that got no estimate
-    # MSSD: correct for thresholds 0.15..0.5 (8 of 10); MSPD: 15..50 (8 of 10);
-    # VSD: error 0.2 < thresholds 0.25..0.5 (6 of 10) for every tau; each recall halved
-    assert r["AR_MSSD"] == pytest.approx(0.4)
-    assert r["AR_MSPD"] == pytest.approx(0.4)
-    assert r["AR_VSD"] == pytest.approx(0.3)
-    assert r["AR"] == pytest.approx((0.4 + 0.4 + 0.3) / 3)
-
-
-def test_match_counts_at_all_thresholds_equal_the_greedy_matching():
-    """The one-estimate shortcut and the loop give the greedy matching's count at every
-    threshold: ties (the first GT), NaN errors (never matched), non-targets, no GT."""
-    rng = np.random.default_rng(3)
-    th = np.round(np.arange(0.05, 0.51, 0.05), 2)
-    cases = [rng.random((E, G)) * 0.6 for E, G in [(1, 1), (1, 3), (1, 5), (2, 3), (3, 2)] * 20]
-    cases += [np.array([[0.2, 0.2, 0.4]]), np.array([[np.nan, 0.1]]), np.array([[np.nan]])]
-    cases += [np.zeros((1, 0)), np.array([[0.3, 0.1]])]
-    for err in cases:
-        for target in (np.ones(err.shape[1], bool), rng.random(err.shape[1]) < 0.5):
-            scores = rng.random(err.shape[0])
-            want = [match_count(scores, err, target, t) for t in th]
-            assert match_counts(scores, err, target, th).tolist() == want
 
 
 def test_results_csv_round_trip(tmp_path):
