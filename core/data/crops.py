@@ -10,7 +10,7 @@ square (``geometry``):
   without rotation or offset, box from the hull): with ``lo, hi`` the extremes of the
   projected convex hull's vertices (pixel-centre coordinates), ``side = pad * max(hi - lo)``
   and ``u_crop = s * (u - (lo + hi) / 2) + res / 2`` (:func:`reference_crop_box`);
-- ``edges`` (this project's rule before, and what training's renders use): the extent of the
+- ``edges`` (what training's renders use): the extent of the
   projected pixels' edges, ``side = pad * max(hi - lo + 1)``, centred on the crop centre
   (:func:`crop_box`): 1 px more extent (~0.7 % in scale at 224 px) and a shift of
   ``s/2 - 1/2`` crop px (< 0.5 px).
@@ -24,6 +24,11 @@ casting of the mesh through every crop pixel centre (no 8-bit colour coding);
 the visible mask is the dataset's ``mask_visib`` resampled (nearest) and
 limited to the full mask.
 
+A detection's crop (:func:`detection_crop_view`) is the reference's ``DetectorCropDataset``
+crop at inference: the detector's box rounded to whole pixels, the same square rule as
+``reference`` on its corners (:func:`detection_crop_affine`), the RGB image bilinear (the
+inference auxs pass the tuple ``(cv2.INTER_LINEAR,)``), no GT fields.
+
 Typical use::
 
     from core.data.bop import BopDataset
@@ -31,6 +36,8 @@ Typical use::
     ds = BopDataset("sample_scenes")
     crops = gt_crop_set(ds, scene_id=1)          # first 4-view group, first instance
     crops.views[0].K_crop, crops.world_T_obj      # (3, 3), (4, 4) mm
+    det = gt_detections(ds, 1)[0]                  # core.data.detections
+    view = detection_crop_view(ds.scene(1), det)   # view.K_crop, view.rgb, view.mask_input
 """
 
 from __future__ import annotations
@@ -41,7 +48,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from core.data.bop import BopDataset, Scene
+from core.data.bop import BopDataset, GtInstance, Scene
+from core.data.detections import Detection
 from core.data.groups import LinkedInstance, ViewGroup, linked_instances, scene_groups
 from core.errors import DataError
 
@@ -64,6 +72,9 @@ class CropView:
         obj_coords: (r, r, 3) float32 GT object coordinates of the first surface hit, mm;
             0 outside ``mask_full`` (None without GT).
         depth: (r, r) float32 dataset depth in mm, nearest-resampled (None if absent).
+        detection: the detection a detection crop was made from (None for GT crops).
+        mask_input: (r, r) float32 in [0, 1], the detection's mask in the crop (a model's
+            mask channel; None without one).
     """
 
     scene_id: int
@@ -81,6 +92,8 @@ class CropView:
     mask_visib: np.ndarray | None = None
     obj_coords: np.ndarray | None = None
     depth: np.ndarray | None = None
+    detection: Detection | None = None
+    mask_input: np.ndarray | None = None
 
     @property
     def res(self) -> int:
@@ -237,6 +250,64 @@ def _hull_box(
     return x0, y0, max(x0, x1), max(y0, y1)
 
 
+def _check_crop_options(res: int, interpolation: str, pad: float = 1.2) -> None:
+    """ValueError / DataError for an unknown resampling or a bad crop size or pad."""
+    if interpolation not in CROP_INTERPOLATIONS:
+        raise ValueError(
+            f"crop interpolation must be one of {', '.join(CROP_INTERPOLATIONS)}, "
+            f"got {interpolation!r}"
+        )
+    if not (isinstance(res, int) and res >= 8):
+        raise DataError(f"crop resolution must be a whole number of at least 8 pixels, got {res}")
+    if not (np.isfinite(pad) and pad > 0):
+        raise DataError(f"crop pad must be a number above 0, got {pad}")
+
+
+def _gt_instance(scene: Scene, im_id: int, gt_id: int) -> GtInstance:
+    """GT instance ``gt_id`` of image ``im_id``, with a clear error for a missing one."""
+    gts = scene.gt(im_id)
+    if not 0 <= gt_id < len(gts):
+        raise DataError(
+            f"{scene.path / 'scene_gt.json'}: image {im_id} has {len(gts)} instances, "
+            f"no GT index {gt_id}"
+        )
+    return gts[gt_id]
+
+
+def _warped_view(
+    scene: Scene,
+    im_id: int,
+    gt_id: int,
+    obj_id: int,
+    A: np.ndarray,
+    box: tuple[float, float, float],
+    res: int,
+    interpolation: str,
+    cam_T_world: np.ndarray,
+) -> CropView:
+    """The crop of image ``im_id`` by the full-image-to-crop map ``A`` (3, 3): RGB resampled
+    by ``interpolation``, the dataset's depth (if any) nearest, ``K_crop = A @ K``."""
+    cam = scene.camera(im_id)
+    rgb_full = scene.rgb(im_id)
+    view = CropView(
+        scene_id=scene.scene_id,
+        im_id=im_id,
+        gt_id=gt_id,
+        obj_id=obj_id,
+        rgb=_warp(rgb_full, A, res, nearest=interpolation == "nearest"),
+        K_crop=A @ cam.K,
+        cam_T_world=cam_T_world,
+        box=box,
+        image_size=(rgb_full.shape[1], rgb_full.shape[0]),
+        K=cam.K,
+    )
+    if (scene.path / "depth").is_dir():
+        depth = scene.depth(im_id)
+        _same_size(depth, rgb_full, scene, "depth", im_id)
+        view.depth = _warp(depth, A, res, nearest=True)
+    return view
+
+
 def make_crop_view(
     scene: Scene,
     im_id: int,
@@ -260,28 +331,14 @@ def make_crop_view(
         interpolation: the RGB resampling, ``nearest`` (the reference) or ``bilinear``.
         geometry: the crop rule, ``reference`` or ``edges`` (module doc; without ``box``).
     """
-    if interpolation not in CROP_INTERPOLATIONS:
-        raise ValueError(
-            f"crop interpolation must be one of {', '.join(CROP_INTERPOLATIONS)}, "
-            f"got {interpolation!r}"
-        )
-    if not (isinstance(res, int) and res >= 8):
-        raise DataError(f"crop resolution must be a whole number of at least 8 pixels, got {res}")
-    if not (np.isfinite(pad) and pad > 0):
-        raise DataError(f"crop pad must be a number above 0, got {pad}")
+    _check_crop_options(res, interpolation, pad)
     cam = scene.camera(im_id)
     if cam.cam_T_world is None:
         raise DataError(
             f"{scene.path / 'scene_camera.json'}: image {im_id} has no cam_R_w2c/cam_t_w2c; "
             "multi-view crops need camera extrinsics"
         )
-    gts = scene.gt(im_id)
-    if not 0 <= gt_id < len(gts):
-        raise DataError(
-            f"{scene.path / 'scene_gt.json'}: image {im_id} has {len(gts)} instances, "
-            f"no GT index {gt_id}"
-        )
-    inst = gts[gt_id]
+    inst = _gt_instance(scene, im_id, gt_id)
     mesh = scene.dataset.mesh(inst.obj_id)
     if box is None:
         uv, depth = project_points(outline_points(mesh), inst.cam_T_obj, cam.K)
@@ -292,32 +349,109 @@ def make_crop_view(
             )
         box = square_around(uv, pad, res, geometry)
     A = crop_affine(box, res)
-    K_crop = A @ cam.K
-    rgb_full = scene.rgb(im_id)
-    view = CropView(
-        scene_id=scene.scene_id,
-        im_id=im_id,
-        gt_id=gt_id,
-        obj_id=inst.obj_id,
-        rgb=_warp(rgb_full, A, res, nearest=interpolation == "nearest"),
-        K_crop=K_crop,
-        cam_T_world=cam.cam_T_world,
-        box=box,
-        image_size=(rgb_full.shape[1], rgb_full.shape[0]),
-        K=cam.K,
+    view = _warped_view(
+        scene, im_id, gt_id, inst.obj_id, A, box, res, interpolation, cam.cam_T_world
     )
-    if (scene.path / "depth").is_dir():
-        depth = scene.depth(im_id)
-        _same_size(depth, rgb_full, scene, "depth", im_id)
-        view.depth = _warp(depth, A, res, nearest=True)
     if with_gt:
         view.cam_T_obj = inst.cam_T_obj
-        view.mask_full, view.obj_coords = ray_cast_coords(mesh, inst.cam_T_obj, K_crop, res, res)
+        view.mask_full, view.obj_coords = ray_cast_coords(
+            mesh, inst.cam_T_obj, view.K_crop, res, res
+        )
         mask = scene.mask_visib(im_id, gt_id)
-        _same_size(mask, rgb_full, scene, f"mask_visib (GT {gt_id})", im_id)
+        _same_size(mask, scene.rgb(im_id), scene, f"mask_visib (GT {gt_id})", im_id)
         visib = _warp(mask.astype(np.uint8), A, res, nearest=True) > 0
         view.mask_visib = visib & view.mask_full
     return view
+
+
+def detection_crop_affine(bbox: np.ndarray, res: int = 224, crop_scale: float = 1.2) -> np.ndarray:
+    """The reference's crop of a detection box (``RandomRotatedMaskCrop`` with ``use_bbox``,
+    no rotation, no offset): (3, 3) map from full-image to crop pixels.
+
+    The box (left, top, right, bottom) is rounded to whole pixels (``.round().astype(int)``),
+    ``s = res / max(bottom - top, right - left) / crop_scale`` and the box's centre
+    ``((left + right) / 2, (top + bottom) / 2)`` maps to ``res / 2``:
+    ``u_crop = s * (u - cx) + res / 2`` (the same square as :func:`reference_crop_box` of the
+    rounded corners).
+    """
+    left, top, right, bottom = (int(v) for v in np.round(np.asarray(bbox, dtype=np.float64)))
+    extent = max(bottom - top, right - left)
+    if extent <= 0:
+        raise DataError(
+            f"detection box {np.asarray(bbox).tolist()} rounds to an empty box; nothing to crop"
+        )
+    cx, cy = (left + right) / 2, (top + bottom) / 2
+    s = res / extent / crop_scale
+    M = np.array([[1.0, -0.0, -cx], [0.0, 1.0, -cy]]) * s
+    M[:, 2] += res / 2
+    return np.concatenate([M, [[0.0, 0.0, 1.0]]])
+
+
+def detection_crop_view(
+    scene: Scene,
+    detection: Detection,
+    res: int = 224,
+    crop_scale: float = 1.2,
+    interpolation: str = "bilinear",
+) -> CropView:
+    """The crop of one detection as the reference's ``DetectorCropDataset`` with the inference
+    auxs of ``from_detections=True`` (``surface_embedding.py:get_infer_auxs``).
+
+    The map is :func:`detection_crop_affine`; the RGB image is resampled bilinearly (the
+    auxs' ``rgb_interpolation=(cv2.INTER_LINEAR,)``; ``interpolation`` may ask for
+    ``nearest``), the depth nearest as in GT crops. A detection's mask becomes
+    ``mask_input``, what a model with a mask channel reads: the folder format's crop mask as
+    it is, a full-image mask (RLE) resampled as the reference's GT-detection script makes its
+    crop masks (0/255, bilinear); both / 255. No GT fields; ``gt_id`` is the detection's
+    (-1 for a detector's). Camera extrinsics are the dataset's, or the identity where it has
+    none (world = camera: a single-view crop needs none).
+    """
+    _check_crop_options(res, interpolation)
+    if detection.scene_id != scene.scene_id:
+        raise ValueError(f"detection of scene {detection.scene_id} given scene {scene.scene_id}")
+    A = detection_crop_affine(detection.bbox, res, crop_scale)
+    s = A[0, 0]  # crop_affine's square: A[:, 2] = s (0.5 - (x0, y0)) - 0.5
+    box = (0.5 - (A[0, 2] + 0.5) / s, 0.5 - (A[1, 2] + 0.5) / s, res / s)
+    cam = scene.camera(detection.im_id)
+    cam_T_world = np.eye(4) if cam.cam_T_world is None else cam.cam_T_world
+    view = _warped_view(
+        scene,
+        detection.im_id,
+        detection.gt_id,
+        detection.obj_id,
+        A,
+        box,
+        res,
+        interpolation,
+        cam_T_world,
+    )
+    view.detection = detection
+    mask = _detection_mask_crop(detection, A, res, view.image_size)
+    if mask is not None:
+        view.mask_input = (mask / 255).astype(np.float32)
+    return view
+
+
+def _detection_mask_crop(
+    detection: Detection, A: np.ndarray, res: int, image_size: tuple[int, int]
+) -> np.ndarray | None:
+    """(res, res) uint8 crop mask of a detection (0-255), or None without a mask."""
+    if detection.mask_crop is not None:
+        if detection.mask_crop.shape != (res, res):
+            raise DataError(
+                f"{detection.source}: entry {detection.index} field 'masks.npy' is "
+                f"{detection.mask_crop.shape[1]} px square; the crops are {res} px"
+            )
+        return detection.mask_crop
+    full = detection.mask()
+    if full is None:
+        return None
+    if full.shape != (image_size[1], image_size[0]):
+        raise DataError(
+            f"{detection.source}: entry {detection.index} field 'segmentation' is "
+            f"{full.shape[1]} x {full.shape[0]} px, the image {image_size[0]} x {image_size[1]}"
+        )
+    return _warp(full.astype(np.uint8) * 255, A, res, nearest=False)
 
 
 def _same_size(img: np.ndarray, rgb: np.ndarray, scene: Scene, what: str, im_id: int) -> None:

@@ -6,7 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from core.data.crops import crop_affine, gt_crop_set, ray_cast_coords
+from core.data.crops import (
+    crop_affine,
+    detection_crop_affine,
+    detection_crop_view,
+    gt_crop_set,
+    ray_cast_coords,
+    reference_crop_box,
+)
+from core.data.detections import Detection, gt_detections
 from core.errors import DataError
 
 
@@ -93,3 +101,83 @@ def test_ray_cast_within_the_hull_box_hits_what_every_pixel_hits(crops, sample_d
         want[idx] = True
         assert want.sum() > 500 and np.array_equal(mask.reshape(-1), want)
         np.testing.assert_allclose(coords.reshape(-1, 3)[idx], locs, atol=1e-4)
+
+
+# ------------------------------------------------------------------ detection crops
+
+
+def _detection(bbox, **kw) -> Detection:
+    return Detection(scene_id=1, im_id=2, obj_id=3, score=0.9, bbox=np.array(bbox), **kw)
+
+
+def test_detection_crop_is_the_reference_formula_by_hand(sample_dataset):
+    """Box (100.4, 50.6, 160.2, 90.5) rounds to (100, 51, 160, 90): extent max(39, 60) = 60,
+    s = 224 / 60 / 1.2 = 3.111..., centre (130, 70.5) -> (112, 112), so
+    M = [[s, 0, 112 - 130 s], [0, s, 112 - 70.5 s]]; K_crop = M K and the RGB crop is
+    ``cv2.warpAffine(rgb, M, (224, 224), flags=INTER_LINEAR)``."""
+    scene = sample_dataset.scene(1)
+    det = _detection([100.4, 50.6, 160.2, 90.5])
+    s = 224 / 60 / 1.2
+    M = np.array([[s, 0, 112 - 130 * s], [0, s, 112 - 70.5 * s], [0, 0, 1]])
+    A = detection_crop_affine(det.bbox)
+    np.testing.assert_allclose(A, M, rtol=0, atol=1e-12)
+    v = detection_crop_view(scene, det)
+    K = scene.camera(2).K
+    np.testing.assert_allclose(v.K_crop, M @ K, rtol=1e-12, atol=1e-9)
+    want = cv2.warpAffine(scene.rgb(2), M[:2], (224, 224), flags=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(v.rgb, want)
+    # the box centre maps to the crop centre; the box's corners to 1/1.2 of the side
+    np.testing.assert_allclose(A @ [130, 70.5, 1], [112, 112, 1], atol=1e-12)
+    np.testing.assert_allclose((A @ [160, 70.5, 1])[0] - (A @ [100, 70.5, 1])[0], 224 / 1.2)
+    # the view's square is crop_affine's, and the reference rule on the rounded corners
+    np.testing.assert_allclose(crop_affine(v.box, 224), A, atol=1e-9)
+    corners = np.array([[100.0, 51.0], [160.0, 90.0]])
+    np.testing.assert_allclose(v.box, reference_crop_box(corners, 1.2, 224), atol=1e-9)
+    assert (v.gt_id, v.obj_id, v.cam_T_obj, v.mask_visib, v.mask_input) == (-1, 3, None, None, None)
+    assert v.detection is det and v.depth.shape == (224, 224)
+    np.testing.assert_array_equal(v.cam_T_world, scene.camera(2).cam_T_world)
+
+
+def test_detection_masks_in_the_crop(sample_dataset):
+    """A full-image mask (RLE) is cropped as the reference's GT-detection script crops
+    ``mask_visib``: 0/255, bilinear, / 255; a folder's crop mask (masks.npy) is used as it is."""
+    from pycocotools import mask as mask_utils
+
+    scene = sample_dataset.scene(1)
+    full = np.zeros((540, 720), np.uint8)
+    full[55:85, 110:150] = 1
+    enc = mask_utils.encode(np.asfortranarray(full))
+    rle = {"size": [540, 720], "counts": enc["counts"].decode()}
+    det = _detection([100.4, 50.6, 160.2, 90.5], rle=rle)
+    v = detection_crop_view(scene, det)
+    M = detection_crop_affine(det.bbox)
+    want = cv2.warpAffine(full * 255, M[:2], (224, 224), flags=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(v.mask_input, (want / 255).astype(np.float32))
+    assert v.mask_input.dtype == np.float32 and 0 < v.mask_input.mean() < 1
+    crop = np.zeros((224, 224), np.uint8)
+    crop[20:40, 50:90] = 255
+    w = detection_crop_view(scene, _detection([100, 51, 160, 90], mask_crop=crop))
+    np.testing.assert_array_equal(w.mask_input, crop / np.float32(255))
+    with pytest.raises(DataError, match="field 'masks.npy' is 224 px square; the crops are 128"):
+        detection_crop_view(scene, _detection([100, 51, 160, 90], mask_crop=crop), res=128)
+
+
+def test_detection_box_that_rounds_to_nothing_is_refused():
+    with pytest.raises(DataError, match="rounds to an empty box"):
+        detection_crop_affine(np.array([10.2, 5.0, 10.4, 5.3]))
+
+
+def test_gt_detection_crops_are_the_reference_crops_of_the_visible_mask(sample_dataset):
+    """The reference's GT-detection crop: its box is the visible mask's extreme pixels, so the
+    crop square is the reference rule on the mask's pixel centres."""
+    scene = sample_dataset.scene(1)
+    det = gt_detections(sample_dataset, 1)[0]
+    ys, xs = np.nonzero(scene.mask_visib(det.im_id, det.gt_id))
+    v = detection_crop_view(scene, det)
+    box = reference_crop_box(np.stack([xs, ys], 1).astype(float), 1.2, 224)
+    np.testing.assert_allclose(v.box, box, atol=1e-9)
+    assert v.gt_id == det.gt_id and v.mask_input is not None
+    # the visible mask fills the crop's middle 1/1.2 along its longer side
+    m = v.mask_input > 0.5
+    ys, xs = np.nonzero(m)
+    assert max(np.ptp(xs), np.ptp(ys)) == pytest.approx(224 / 1.2, abs=2)
