@@ -250,8 +250,9 @@ def _hull_box(
     return x0, y0, max(x0, x1), max(y0, y1)
 
 
-def _check_crop_options(res: int, interpolation: str, pad: float = 1.2) -> None:
-    """ValueError / DataError for an unknown resampling or a bad crop size or pad."""
+def _check_crop_options(res: int, interpolation: str, pad: float) -> None:
+    """ValueError / DataError for an unknown resampling or a bad crop size or pad (the crop
+    side / the box's longer side)."""
     if interpolation not in CROP_INTERPOLATIONS:
         raise ValueError(
             f"crop interpolation must be one of {', '.join(CROP_INTERPOLATIONS)}, "
@@ -406,7 +407,7 @@ def detection_crop_view(
     (-1 for a detector's). Camera extrinsics are the dataset's, or the identity where it has
     none (world = camera: a single-view crop needs none).
     """
-    _check_crop_options(res, interpolation)
+    _check_crop_options(res, interpolation, crop_scale)
     if detection.scene_id != scene.scene_id:
         raise ValueError(f"detection of scene {detection.scene_id} given scene {scene.scene_id}")
     A = detection_crop_affine(detection.bbox, res, crop_scale)

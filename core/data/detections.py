@@ -21,8 +21,8 @@ Bad input, checked against a :class:`~core.data.bop.BopDataset` when one is give
 :class:`core.errors.DataError` with one line naming the file, the entry's index and the field:
 not JSON, a missing or mistyped field, a box outside the image or with w or h <= 0, an unknown
 scene, image or object id, an RLE whose size is not the image's. An RLE's counts are checked
-and decoded (pycocotools) when its mask is first asked for (:meth:`Detection.mask`), or all
-at once when read with ``check_masks``.
+when its mask is first decoded (pycocotools, :meth:`Detection.mask`), or all at once when read
+with ``check_masks``.
 """
 
 from __future__ import annotations
@@ -79,13 +79,11 @@ class Detection:
         left, top, right, bottom = (float(v) for v in self.bbox)
         return [left, top, right - left, bottom - top]
 
-    def mask(self) -> np.ndarray | None:
-        """(H, W) bool full-image mask decoded from :attr:`rle` (pycocotools), or None; its
-        run lengths are checked first (:func:`rle_run_lengths`)."""
+    def check_mask(self) -> None:
+        """DataError unless :attr:`rle`'s runs (:func:`rle_run_lengths`) cover its size
+        exactly (pycocotools decodes a short string without an error, the rest undefined)."""
         if self.rle is None:
-            return None
-        from pycocotools import mask as mask_utils
-
+            return
         h, w = self.rle["size"]
         runs = rle_run_lengths(self.rle["counts"])
         where = f"{self.source}: entry {self.index} field 'segmentation'"
@@ -96,8 +94,18 @@ class Detection:
                 f"{where} counts' runs sum to {sum(runs)} pixels, not the {h} x {w} = {h * w} "
                 "of its size"
             )
+
+    def mask(self) -> np.ndarray | None:
+        """(H, W) bool full-image mask decoded from :attr:`rle` (pycocotools; checked first,
+        :meth:`check_mask`), or None."""
+        if self.rle is None:
+            return None
+        from pycocotools import mask as mask_utils
+
+        self.check_mask()
         rle = self.rle
         if isinstance(rle["counts"], list):
+            h, w = rle["size"]
             rle = mask_utils.frPyObjects(rle, h, w)
         with warnings.catch_warnings():
             # pycocotools' mask buffer predates numpy 2's __array__(copy=...) protocol
@@ -112,7 +120,7 @@ def rle_run_lengths(counts: str | bytes | list[int]) -> list[int] | None:
     difference to the run two before), or None for a string that ends inside a number.
 
     pycocotools decodes a string whose runs do not cover the image without an error (the rest
-    of the mask is left undefined), so :meth:`Detection.mask` checks their sum first.
+    of the mask is left undefined), so :meth:`Detection.check_mask` checks their sum.
     """
     if isinstance(counts, list):
         return [int(c) for c in counts]
@@ -277,8 +285,9 @@ def read_bop_detections(
 ) -> list[Detection]:
     """The BOP challenge's detections JSON file (module doc), in file order.
 
-    ``check_masks``: also decode every RLE now (:meth:`Detection.mask`, ~1 ms each), so that
-    a bad one is reported before any work; otherwise when its mask is first asked for.
+    ``check_masks``: also check every RLE's counts on reading (:meth:`Detection.check_mask`,
+    ~0.2 ms each), so that a bad one is reported before any work; otherwise they are checked
+    when its mask is first asked for.
     """
     path = Path(path)
     if not path.is_file():
@@ -320,7 +329,7 @@ def read_bop_detections(
             )
         )
         if check_masks:
-            out[-1].mask()
+            out[-1].check_mask()
     return out
 
 

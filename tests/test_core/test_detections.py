@@ -119,14 +119,23 @@ def test_reference_folder_reads(tmp_path, sample_dataset):
 
 
 def _bad_json(tmp_path, sample_dataset, entries, field: str, index: int = 1) -> str:
+    """The one-line error of reading ``entries`` with every mask checked; read without the
+    check, the same error comes on reading or when the bad mask is decoded."""
     path = _write(tmp_path, entries)
     with pytest.raises(DataError) as e:
-        dets = read_bop_detections(path, sample_dataset)
-        for d in dets:
-            d.mask()
+        read_bop_detections(path, sample_dataset, check_masks=True)
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith(f"{path}: entry {index}"), msg
     assert f"'{field}'" in msg, msg
+    try:
+        dets = read_bop_detections(path, sample_dataset)
+    except DataError as late:
+        assert str(late) == msg
+    else:
+        with pytest.raises(DataError) as late:
+            for d in dets:
+                d.mask()
+        assert str(late.value) == msg
     return msg
 
 
