@@ -3,7 +3,8 @@
 ``write_recording`` logs the view model of a scene run to an ``.rrd`` file with a default
 blueprint (:mod:`.recording`; one file per stage: :mod:`.info`, :mod:`.cameras`,
 :mod:`.draws`, :mod:`.triplets`, :mod:`.hypotheses`, :mod:`.refinement`; the layout in
-:mod:`.blueprint`), ``check_recording`` validates a file, ``serve_recording`` starts the
+:mod:`.blueprint`; every entity path and timeline name, which both use, in
+:mod:`.entities`), ``check_recording`` validates a file, ``serve_recording`` starts the
 rerun web viewer on 127.0.0.1 for it (:mod:`.server`).
 
 Frames and units: everything 3D is in the scene's world frame (a table frame, z up), mm.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import rerun.blueprint as rrb
 
+from episurf_viz.rerun import entities
 from episurf_viz.view import RunView
 
 
@@ -25,41 +26,42 @@ def build_blueprint(vm: RunView) -> rrb.Blueprint:
     target = sc.ref_pose[:3, 3]
     cams = np.stack([c.world_T_cam[:3, 3] for c in sc.cameras])
     eye = target + 2.5 * sc.diameter * _oblique(cams.mean(axis=0) - target)
-    hidden = [f"- world/cams/v{i}/full/**" for i in range(n)]
+    views = [entities.view(i) for i in range(n)]
+    hidden = [f"- {v.full}/**" for v in views]
     world = rrb.Spatial3DView(
-        origin="world",
+        origin=entities.WORLD,
         name="world (mm)",
         contents=["+ $origin/**", *hidden],
         eye_controls=rrb.EyeControls3D(position=eye, look_target=target, eye_up=[0, 0, 1]),
     )
     surface = rrb.Spatial3DView(
-        origin="world/draw/surface", name="p(c|u1) on the surface (object frame)"
+        origin=entities.DRAW_SURFACE, name="p(c|u1) on the surface (object frame)"
     )
     plots = rrb.Tabs(
         surface,
-        rrb.BarChartView(origin="plots/draw/p_u2", name="p(u2|u1,c0)"),
-        rrb.TimeSeriesView(origin="plots/triplet/snr", name="triplet SNR"),
-        rrb.TimeSeriesView(origin="plots/triplet/pose_err_mm", name="triplet error"),
-        rrb.TimeSeriesView(origin="plots/hypothesis/score", name="hypothesis scores"),
-        rrb.TimeSeriesView(origin="plots/hypothesis/pose_err_mm", name="hypothesis error"),
-        rrb.TextLogView(origin="info/hypothesis", name="hypotheses"),
-        rrb.TimeSeriesView(origin="plots/refine/objective", name="refine objective"),
-        rrb.TimeSeriesView(origin="plots/refine/pose_err_mm", name="refine error"),
+        rrb.BarChartView(origin=entities.PLOT_DRAW_P_U2, name="p(u2|u1,c0)"),
+        rrb.TimeSeriesView(origin=entities.PLOT_TRIPLET_SNR, name="triplet SNR"),
+        rrb.TimeSeriesView(origin=entities.PLOT_TRIPLET_POSE_ERR, name="triplet error"),
+        rrb.TimeSeriesView(origin=entities.PLOT_HYPOTHESIS_SCORE, name="hypothesis scores"),
+        rrb.TimeSeriesView(origin=entities.PLOT_HYPOTHESIS_POSE_ERR, name="hypothesis error"),
+        rrb.TextLogView(origin=entities.INFO_HYPOTHESIS, name="hypotheses"),
+        rrb.TimeSeriesView(origin=entities.PLOT_REFINE_OBJECTIVE, name="refine objective"),
+        rrb.TimeSeriesView(origin=entities.PLOT_REFINE_POSE_ERR, name="refine error"),
     )
     side = rrb.Vertical(
         rrb.Tabs(
-            rrb.TextDocumentView(origin="info/summary", name="summary"),
-            rrb.TextDocumentView(origin="info/config", name="config"),
+            rrb.TextDocumentView(origin=entities.INFO_SUMMARY, name="summary"),
+            rrb.TextDocumentView(origin=entities.INFO_CONFIG, name="config"),
         ),
         plots,
         row_shares=[1, 1],
     )
     crops = rrb.Horizontal(
-        *[rrb.Spatial2DView(origin=f"world/cams/v{i}/crop", name=f"crop v{i}") for i in range(n)],
+        *[rrb.Spatial2DView(origin=v.crop, name=f"crop v{i}") for i, v in enumerate(views)],
         name="crops",
     )
     fulls = rrb.Horizontal(
-        *[rrb.Spatial2DView(origin=f"world/cams/v{i}/full", name=f"image v{i}") for i in range(n)],
+        *[rrb.Spatial2DView(origin=v.full, name=f"image v{i}") for i, v in enumerate(views)],
         name="full images",
     )
     return rrb.Blueprint(
@@ -68,7 +70,7 @@ def build_blueprint(vm: RunView) -> rrb.Blueprint:
             rrb.Tabs(crops, fulls),
             row_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="draw", state="collapsed"),
+        rrb.TimePanel(timeline=entities.TIMELINE_DRAW, state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.BlueprintPanel(state="collapsed"),
         collapse_panels=False,

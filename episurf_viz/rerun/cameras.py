@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import rerun as rr
 
+from episurf_viz.rerun import entities
 from episurf_viz.rerun.common import mesh, radius, rr_K, rr_px, transform
 from episurf_viz.view import RunView, style
 
@@ -11,11 +12,11 @@ from episurf_viz.view import RunView, style
 def log_cameras(rec: rr.RecordingStream, vm: RunView) -> None:
     scene = vm.sr.dataset.scene(vm.sr.scene_id)
     for cam in vm.scene.cameras:
-        base = f"world/cams/v{cam.index}"
-        rec.log(base, transform(cam.world_T_cam), static=True)
+        paths = entities.view(cam.index)
+        rec.log(paths.cam, transform(cam.world_T_cam), static=True)
         r = cam.res
         rec.log(
-            f"{base}/crop",
+            paths.crop,
             rr.Pinhole(
                 image_from_camera=rr_K(cam.K_crop),
                 resolution=[r, r],
@@ -24,10 +25,10 @@ def log_cameras(rec: rr.RecordingStream, vm: RunView) -> None:
             ),
             static=True,
         )
-        rec.log(f"{base}/crop/rgb", rr.Image(cam.rgb, draw_order=0.0), static=True)
+        rec.log(paths.crop_rgb, rr.Image(cam.rgb, draw_order=0.0), static=True)
         w, h = cam.image_size
         rec.log(
-            f"{base}/full",
+            paths.full,
             rr.Pinhole(
                 image_from_camera=rr_K(cam.K),
                 resolution=[w, h],
@@ -36,10 +37,10 @@ def log_cameras(rec: rr.RecordingStream, vm: RunView) -> None:
             static=True,
         )
         full = rr.Image(scene.rgb(cam.im_id)).compress(jpeg_quality=90)
-        rec.log(f"{base}/full/rgb", full, static=True)
+        rec.log(paths.full_rgb, full, static=True)
         x0, y0, side = cam.box
         rec.log(
-            f"{base}/full/crop_box",
+            paths.crop_box,
             rr.Boxes2D(mins=[[x0, y0]], sizes=[[side, side]], colors=[style.LINE_COLOR]),
             static=True,
         )
@@ -47,13 +48,13 @@ def log_cameras(rec: rr.RecordingStream, vm: RunView) -> None:
 
 def log_masks(rec: rr.RecordingStream, vm: RunView) -> None:
     for cam in vm.scene.cameras:
-        base = f"world/cams/v{cam.index}/crop"
+        paths = entities.view(cam.index)
         if cam.mask_prob is not None:
             rgba = style.mask_rgba(cam.mask_prob)
-            rec.log(f"{base}/mask", rr.Image(rgba, draw_order=1.0), static=True)
+            rec.log(paths.crop_mask, rr.Image(rgba, draw_order=1.0), static=True)
         if vm.scene.n_u1:
             rec.log(
-                f"{base}/u1_all",
+                paths.u1_all,
                 rr.Points2D(
                     rr_px(cam.u1_pix), radii=0.5, colors=style.U1_SAMPLES_COLOR, draw_order=10.0
                 ),
@@ -64,10 +65,10 @@ def log_masks(rec: rr.RecordingStream, vm: RunView) -> None:
 def log_objects(rec: rr.RecordingStream, vm: RunView) -> None:
     sc = vm.scene
     if sc.gt_pose is not None:
-        rec.log("world/gt", transform(sc.gt_pose), static=True)
-        rec.log("world/gt/mesh", mesh(sc, style.GT_COLOR), static=True)
-    rec.log("world/estimate", transform(sc.est_pose), static=True)
-    rec.log("world/estimate/mesh", mesh(sc, style.EST_COLOR), static=True)
+        rec.log(entities.GT, transform(sc.gt_pose), static=True)
+        rec.log(entities.GT_MESH, mesh(sc, style.GT_COLOR), static=True)
+    rec.log(entities.ESTIMATE, transform(sc.est_pose), static=True)
+    rec.log(entities.ESTIMATE_MESH, mesh(sc, style.EST_COLOR), static=True)
 
 
 def log_correspondences(rec: rr.RecordingStream, vm: RunView) -> None:
@@ -75,7 +76,7 @@ def log_correspondences(rec: rr.RecordingStream, vm: RunView) -> None:
     if not sc.n_u1:
         return
     rec.log(
-        "world/corr",
+        entities.CORR,
         rr.Points3D(sc.cloud, radii=0.4 * radius(sc), colors=sc.cloud_colors),
         static=True,
     )

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import rerun as rr
 
+from episurf_viz.rerun import entities
 from episurf_viz.view.scene import SceneView
 
 
@@ -86,7 +87,7 @@ def pose_track(
     (sequence 0 .. N-1); returns the timeline's index column for the series beside it."""
     steps = [rr.TimeColumn(timeline, sequence=np.arange(len(poses)))]
     rec.set_time(timeline, sequence=0)
-    rec.log(f"{path}/mesh", mesh(scene, color))
+    rec.log(entities.mesh_of(path), mesh(scene, color))
     rec.reset_time()
     rec.send_columns(path, indexes=steps, columns=transform_columns(poses))
     return steps

@@ -7,6 +7,7 @@ import json
 import rerun as rr
 
 from core.trace import Result
+from episurf_viz.rerun import entities
 from episurf_viz.view import RunView, style
 from episurf_viz.view.summary import result_markdown, summary_lines
 
@@ -59,10 +60,10 @@ def log_info(rec: rr.RecordingStream, vm: RunView) -> None:
         ),
     )
     summary = rr.TextDocument(summary_markdown(vm), media_type="text/markdown")
-    rec.log("info/summary", summary, static=True)
+    rec.log(entities.INFO_SUMMARY, summary, static=True)
     text = "```json\n" + json.dumps(cfg, indent=2, sort_keys=True) + "\n```\n"
-    rec.log("info/config", rr.TextDocument(text, media_type="text/markdown"), static=True)
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log(entities.INFO_CONFIG, rr.TextDocument(text, media_type="text/markdown"), static=True)
+    rec.log(entities.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
 
 def log_result(rec: rr.RecordingStream, vm: RunView) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import rerun as rr
 
+from episurf_viz.rerun import entities
 from episurf_viz.rerun.common import closed, mesh, radius, scalar_series, transform_columns
 from episurf_viz.view import RunView, style
 
@@ -15,30 +16,30 @@ def log_triplets(rec: rr.RecordingStream, vm: RunView) -> None:
         return
     r = 0.4 * radius(vm.scene)
     for t in range(tv.n):
-        rec.set_time("triplet", sequence=t)
+        rec.set_time(entities.TIMELINE_TRIPLET, sequence=t)
         rec.log(
-            "world/triplet/x",
+            entities.TRIPLET_X,
             rr.LineStrips3D([closed(tv.x[t])], colors=[style.TRIANGLE_X_COLOR], radii=r),
         )
         rec.log(
-            "world/triplet/c_pose",
+            entities.TRIPLET_C_POSE,
             rr.LineStrips3D([closed(tv.c_pose[t])], colors=[style.TRIANGLE_C_COLOR], radii=r),
         )
         if tv.c_gt is not None:
             rec.log(
-                "world/triplet/c_gt",
+                entities.TRIPLET_C_GT,
                 rr.LineStrips3D([closed(tv.c_gt[t])], colors=[style.GT_COLOR], radii=r),
             )
         if t == 0:
-            rec.log("world/triplet/pose/mesh", mesh(vm.scene, (*style.GHOST_COLOR, 120)))
+            rec.log(entities.TRIPLET_POSE_MESH, mesh(vm.scene, (*style.GHOST_COLOR, 120)))
     rec.reset_time()
-    steps = [rr.TimeColumn("triplet", sequence=np.arange(tv.n))]
-    rec.send_columns("world/triplet/pose", indexes=steps, columns=transform_columns(tv.poses))
-    scalar_series(rec, "plots/triplet/snr", "SNR", steps, tv.snr, style.SNR_COLOR)
+    steps = [rr.TimeColumn(entities.TIMELINE_TRIPLET, sequence=np.arange(tv.n))]
+    rec.send_columns(entities.TRIPLET_POSE, indexes=steps, columns=transform_columns(tv.poses))
+    scalar_series(rec, entities.PLOT_TRIPLET_SNR, "SNR", steps, tv.snr, style.SNR_COLOR)
     if tv.pose_err is not None:
         scalar_series(
             rec,
-            "plots/triplet/pose_err_mm",
+            entities.PLOT_TRIPLET_POSE_ERR,
             "pose error (mm)",
             steps,
             tv.pose_err,

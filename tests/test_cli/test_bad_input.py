@@ -755,7 +755,7 @@ def test_sigterm_ends_scene_promptly_while_it_records_the_most_draws(tmp_path, u
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_an_interrupted_recording_write_leaves_no_file_or_a_valid_one(sig, tmp_path, user):
-    from episurf_viz.rerun_sink import check_recording
+    from episurf_viz.rerun import check_recording
 
     rc, _, err, out = _interrupted_run(tmp_path, user, sig, ("timings:", "out"))
     assert rc in (0, 130)  # 0: the signal came after the write had finished
@@ -767,7 +767,7 @@ def test_an_interrupted_recording_write_leaves_no_file_or_a_valid_one(sig, tmp_p
 
 @pytest.mark.slow
 def test_serving_scene_removes_its_recording_when_stopped(tmp_path, user):
-    from episurf_viz.rerun_sink import free_port
+    from episurf_viz.rerun import free_port
 
     args = ["scene", "1", "--model", "oracle", "--port", str(free_port())]
     args += ["--rerun-port", str(free_port())]
