@@ -24,6 +24,7 @@ from core.errors import DataError
 from core.trace import Correspondences, Hypotheses, MemoryTrace, Refinement, Triplets
 from episurf_viz.rerun import (
     check_recording,
+    entities,
     recording_id,
     rerun_binary,
     serve_recording,
@@ -114,6 +115,28 @@ def _canonical(path: Path) -> list[tuple]:
     return sorted(rows)
 
 
+def _blueprint_paths(path: Path) -> set[str]:
+    """Every entity path the file's default blueprint names: each view's origin and the
+    path of each of its content rules (``$origin`` resolved; ``+ ``, ``- `` and ``/**``
+    stripped)."""
+    origins: dict[str, str] = {}
+    rules: dict[str, list[str]] = {}
+    for c in _chunks(path, blueprint=True):
+        rb = c.to_record_batch()
+        if "ViewBlueprint:space_origin" in rb.schema.names:
+            origins[c.entity_path] = rb.column("ViewBlueprint:space_origin").to_pylist()[-1][0]
+        if "ViewContents:query" in rb.schema.names:
+            view = c.entity_path.removesuffix("/ViewContents")
+            rules[view] = rb.column("ViewContents:query").to_pylist()[-1]
+    assert origins and set(rules) <= set(origins)
+    named = set(origins.values())
+    for view, view_rules in rules.items():
+        for rule in view_rules:
+            rule = rule.removeprefix("+ ").removeprefix("- ").removesuffix("/**")
+            named.add(rule.replace("$origin", origins[view]))
+    return named
+
+
 def _verify(path: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
         [str(rerun_binary()), "rrd", "verify", str(path)],
@@ -173,6 +196,20 @@ def test_every_stage_is_recorded(scene_run_fast, rrd):
         assert rows[(f"/{ent}", None)] >= 1, ent
     assert _chunks(rrd, blueprint=True), "no default blueprint in the file"
     assert _verify(rrd).returncode == 0
+
+
+def test_recording_writes_the_named_entities_and_the_blueprint_shows_them(scene_run_fast, rrd):
+    """The entity paths in the file are exactly those :mod:`episurf_viz.rerun.entities`
+    names, and every path the default blueprint names is one of them or a parent of some."""
+    n_views = len(scene_run_fast.crops)
+    rows = _rows(rrd)
+    written = {e.removeprefix("/") for e, _ in rows if not e.startswith("/__properties")}
+    assert written == entities.written_paths(n_views)
+    assert {t for _, t in rows if t is not None} == set(entities.TIMELINES)
+    named = _blueprint_paths(rrd)
+    assert {entities.WORLD, entities.view(n_views - 1).full, entities.INFO_HYPOTHESIS} <= named
+    for path in named:
+        assert any(w == path or w.startswith(f"{path}/") for w in written), path
 
 
 def test_logged_values_match_the_trace(scene_run_fast, rrd):
