@@ -524,6 +524,299 @@ def write_models(models_dir: Path, parts: list[Part]) -> dict:
     return info
 
 
+@dataclass(frozen=True)
+class _Settings:
+    """The dataset's parameters (those of :func:`make_dataset`; image size in px, RGB sensor
+    noise in grey levels) and the cv2 write parameters of the RGB and the PNG files."""
+
+    seed: int
+    n_scenes: int
+    n_views: int
+    width: int
+    height: int
+    rgb_format: str
+    jpeg_quality: int
+    rgb_noise: float
+
+    @property
+    def png_params(self) -> list[int]:
+        # zlib level 6: near the smallest files at a fraction of level 9's time (~1 s per RGB).
+        return [cv2.IMWRITE_PNG_COMPRESSION, 6]
+
+    @property
+    def rgb_params(self) -> list[int]:
+        if self.rgb_format == "jpg":
+            return [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
+        return self.png_params
+
+
+def _checked_settings(
+    seed: int,
+    n_scenes: int,
+    n_views: int,
+    width: int,
+    height: int,
+    rgb_format: str,
+    jpeg_quality: int,
+    rgb_noise: float,
+) -> _Settings:
+    """:func:`make_dataset`'s arguments as settings (counts and sizes as ints); DataError
+    for bad ones."""
+    if int(n_scenes) < 1 or int(n_views) < 1:
+        raise DataError(f"need at least 1 scene and 1 view, got {n_scenes} and {n_views}")
+    if width < 16 or height < 16:
+        raise DataError(f"image size must be at least 16x16, got {width}x{height}")
+    if rgb_format not in ("jpg", "png"):
+        raise DataError(f"rgb_format must be 'jpg' or 'png', got {rgb_format!r}")
+    return _Settings(
+        seed=seed,
+        n_scenes=int(n_scenes),
+        n_views=int(n_views),
+        width=int(width),
+        height=int(height),
+        rgb_format=rgb_format,
+        jpeg_quality=jpeg_quality,
+        rgb_noise=rgb_noise,
+    )
+
+
+def _write_dataset_files(out_dir: Path, parts: list[Part], s: _Settings) -> None:
+    """``camera.json`` (the nominal camera at the image size) and ``dataset_info.json``."""
+    sx, sy = s.width / PRIMESENSE_W, s.height / PRIMESENSE_H
+    camera = {
+        "cx": PRIMESENSE_CX * sx,
+        "cy": PRIMESENSE_CY * sy,
+        "depth_scale": DEPTH_SCALE,
+        "fx": PRIMESENSE_FX * sx,
+        "fy": PRIMESENSE_FY * sy,
+        "height": s.height,
+        "width": s.width,
+    }
+    _dump(out_dir / "camera.json", camera)
+    info = {
+        "generator": GENERATOR,
+        "version": GENERATOR_VERSION,
+        "seed": int(s.seed),
+        "n_scenes": s.n_scenes,
+        "n_views": s.n_views,
+        "width": s.width,
+        "height": s.height,
+        "rgb_format": s.rgb_format,
+        "jpeg_quality": int(s.jpeg_quality) if s.rgb_format == "jpg" else None,
+        "rgb_noise": float(s.rgb_noise),
+        "depth_scale": DEPTH_SCALE,
+        "split": "test",
+        "world_frame": "table top, z up",
+        "objects": [
+            {"obj_id": p.obj_id, "name": p.name, "symmetry": p.symmetry_class} for p in parts
+        ],
+    }
+    _dump(out_dir / "dataset_info.json", info)
+
+
+class _Renderers:
+    """The image renderer and, made on first need, the one of a canvas padded by one image
+    size on every side (for the whole silhouette of objects the image cuts)."""
+
+    def __init__(self, width: int, height: int):
+        from core.synth.render_gl import GLRenderer
+
+        self.width, self.height = width, height
+        self.image = GLRenderer(width, height, znear=10.0, zfar=20000.0)
+        self._padded: GLRenderer | None = None
+
+    def padded(self):
+        """The ``(3 W, 3 H)`` renderer :func:`amodal_stats` takes."""
+        from core.synth.render_gl import GLRenderer
+
+        if self._padded is None:
+            self._padded = GLRenderer(3 * self.width, 3 * self.height, znear=10.0, zfar=20000.0)
+        return self._padded
+
+    def clear_cache(self) -> None:
+        self.image.clear_cache()
+        if self._padded is not None:
+            self._padded.clear_cache()
+
+    def close(self) -> None:
+        self.image.close()
+        if self._padded is not None:
+            self._padded.close()
+
+
+@dataclass
+class _Scene:
+    """What the images of one scene share: the layout, the pyrender meshes (instances in GT
+    order, table, room), the cameras and the lights' base values (world frame, mm)."""
+
+    layout: SceneLayout
+    inst_meshes: list
+    table: object
+    room: object
+    cam_T_worlds: list[np.ndarray]
+    Ks: list[np.ndarray]
+    key_pos: np.ndarray  # (3,) mm
+    key_int: float
+    ambient: float
+
+
+def _sample_scene(
+    rng: np.random.Generator, infos: list[PartInfo], scene_id: int, s: _Settings
+) -> _Scene:
+    """Layout, environment, materials, cameras and lights of scene ``scene_id``, drawn from
+    ``rng`` in this order."""
+    from core.synth.render_gl import default_material, to_pyrender_mesh
+
+    # Each scene features two objects in turn, so that any 4 consecutive
+    # scenes show every object at least once (duplicates aside).
+    featured = (2 * (scene_id - 1) % len(infos), (2 * scene_id - 1) % len(infos))
+    layout = sample_layout(rng, infos, include=featured)
+    table, room, _ = environment(rng)
+    by_id = {info.part.obj_id: info.part for info in infos}
+    inst_meshes = []
+    for obj_id in layout.obj_ids:
+        grey = rng.uniform(0.5, 0.68)
+        tint = rng.normal(0.0, 0.015, size=3)
+        mat = default_material(np.clip(grey + tint, 0, 1), rng.uniform(0.4, 0.7))
+        inst_meshes.append(to_pyrender_mesh(by_id[obj_id].mesh, mat))
+    cam_T_worlds, Ks = sample_cameras(rng, layout.centre, s.n_views, s.width, s.height)
+    # Lights in the world frame: an overhead key light and a fill light.
+    key_pos = np.array([rng.uniform(-500, 500), rng.uniform(-500, 500), rng.uniform(1100, 1600)])
+    key_int = rng.uniform(1.6, 2.8) * float(key_pos @ key_pos)
+    ambient = rng.uniform(0.12, 0.25)
+    return _Scene(layout, inst_meshes, table, room, cam_T_worlds, Ks, key_pos, key_int, ambient)
+
+
+@dataclass
+class _View:
+    """One rendered image: RGB (H, W, 3) uint8 after the sensor model, exact depth (H, W)
+    mm, per-instance full and visible masks (N, H, W) bool, GT poses ``cam_T_obj``."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    full: np.ndarray
+    visib: np.ndarray
+    cam_T_objs: list[np.ndarray]
+
+
+def _render_view(
+    renderer, rng: np.random.Generator, scene: _Scene, im_id: int, rgb_noise: float
+) -> _View:
+    """Render image ``im_id`` of ``scene`` with its per-view light jitter drawn from ``rng``."""
+    cam_T_world, K = scene.cam_T_worlds[im_id], scene.Ks[im_id]
+    cam_T_objs = [cam_T_world @ T for T in scene.layout.world_T_objs]
+    kp = scene.key_pos + rng.normal(0.0, 80.0, size=3)
+    fill_noise = rng.normal(0.0, 0.25, size=3)
+    k_int = scene.key_int * rng.uniform(0.8, 1.2)
+    lights = key_and_fill_lights(
+        cam_T_world, kp, scene.layout.centre, k_int, fill_noise, rng.uniform(0.6, 1.2)
+    )
+    rgb, depth = renderer.render(
+        [*scene.inst_meshes, scene.table, scene.room],
+        [*cam_T_objs, cam_T_world, cam_T_world],
+        K,
+        lights=lights,
+        ambient=scene.ambient * rng.uniform(0.9, 1.1),
+        shadows=True,
+    )
+    full, visib, _ = renderer.instance_masks(scene.inst_meshes, cam_T_objs, K, scene_depth=depth)
+    return _View(_rgb_sensor(rng, rgb, rgb_noise), depth, full, visib, cam_T_objs)
+
+
+def _instance_gt_info(
+    renderers: _Renderers, mesh, cam_T_obj: np.ndarray, K: np.ndarray, view: _View, gt_id: int
+) -> dict:
+    """The ``scene_gt_info.json`` entry of one instance (BOP toolkit's fields)."""
+    m_full, m_vis = view.full[gt_id], view.visib[gt_id]
+    touches = m_full[0].any() or m_full[-1].any() or m_full[:, 0].any() or m_full[:, -1].any()
+    if touches:
+        # (a pyrender mesh lives in one GL context: give this one the trimesh)
+        px_all, bbox_obj = amodal_stats(renderers.padded(), mesh, cam_T_obj, K)
+    else:
+        px_all = int(m_full.sum())
+        bbox_obj = bbox_xywh(m_full)
+    px_vis = int(m_vis.sum())
+    return {
+        "bbox_obj": bbox_obj,
+        "bbox_visib": bbox_xywh(m_vis),
+        "px_count_all": px_all,
+        "px_count_valid": int((m_full & (view.depth > 0)).sum()),
+        "px_count_visib": px_vis,
+        "visib_fract": float(px_vis / px_all) if px_all > 0 else 0.0,
+    }
+
+
+def _write_images(scene_dir: Path, im_id: int, view: _View, s: _Settings) -> None:
+    """RGB, depth (0.1 mm steps) and every instance's full and visible mask of one image."""
+    name = f"{im_id:06d}"
+    png = s.png_params
+    depth_u16 = np.clip(np.rint(view.depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
+    _imwrite(scene_dir / "rgb" / f"{name}.{s.rgb_format}", view.rgb, s.rgb_params)
+    _imwrite(scene_dir / "depth" / f"{name}.png", depth_u16, png)
+    for gt_id, (m_full, m_vis) in enumerate(zip(view.full, view.visib, strict=True)):
+        _imwrite(scene_dir / "mask" / f"{name}_{gt_id:06d}.png", m_full.astype(np.uint8) * 255, png)
+        mask_visib = m_vis.astype(np.uint8) * 255
+        _imwrite(scene_dir / "mask_visib" / f"{name}_{gt_id:06d}.png", mask_visib, png)
+
+
+def _targets(scene_id: int, im_id: int, gts: list[dict], gt_infos: list[dict]) -> list[dict]:
+    """BOP19 test targets of one image: per object, its instances with ``visib_fract >= 0.1``."""
+    counts: dict[int, int] = {}
+    for e, gi in zip(gts, gt_infos, strict=True):
+        if gi["visib_fract"] >= 0.1:
+            counts[e["obj_id"]] = counts.get(e["obj_id"], 0) + 1
+    return [
+        {"im_id": im_id, "inst_count": counts[obj_id], "obj_id": obj_id, "scene_id": scene_id}
+        for obj_id in sorted(counts)
+    ]
+
+
+def _write_scene(
+    renderers: _Renderers,
+    out_dir: Path,
+    scene_id: int,
+    infos: list[PartInfo],
+    s: _Settings,
+    on_image: Callable[[], None],
+) -> list[dict]:
+    """Draw, render and write scene ``scene_id`` (images, ``scene_camera.json``,
+    ``scene_gt.json``, ``scene_gt_info.json``); returns its test targets."""
+    rng = np.random.default_rng([int(s.seed), scene_id])
+    scene = _sample_scene(rng, infos, scene_id, s)
+    by_id = {info.part.obj_id: info.part for info in infos}
+    scene_dir = out_dir / "test" / f"{scene_id:06d}"
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    scene_camera, scene_gt, scene_gt_info, targets = {}, {}, {}, []
+    for im_id in range(s.n_views):
+        cam_T_world, K = scene.cam_T_worlds[im_id], scene.Ks[im_id]
+        view = _render_view(renderers.image, rng, scene, im_id, s.rgb_noise)
+        _write_images(scene_dir, im_id, view, s)
+        instances = list(zip(scene.layout.obj_ids, view.cam_T_objs, strict=True))
+        gts = [
+            {"cam_R_m2c": _flat(T[:3, :3]), "cam_t_m2c": _flat(T[:3, 3]), "obj_id": int(obj_id)}
+            for obj_id, T in instances
+        ]
+        gt_infos = [
+            _instance_gt_info(renderers, by_id[obj_id].mesh, T, K, view, gt_id)
+            for gt_id, (obj_id, T) in enumerate(instances)
+        ]
+        scene_camera[str(im_id)] = {
+            "cam_K": _flat(K),
+            "cam_R_w2c": _flat(cam_T_world[:3, :3]),
+            "cam_t_w2c": _flat(cam_T_world[:3, 3]),
+            "depth_scale": DEPTH_SCALE,
+        }
+        scene_gt[str(im_id)] = gts
+        scene_gt_info[str(im_id)] = gt_infos
+        targets += _targets(scene_id, im_id, gts, gt_infos)
+        on_image()
+    _dump(scene_dir / "scene_camera.json", scene_camera)
+    _dump(scene_dir / "scene_gt.json", scene_gt)
+    _dump(scene_dir / "scene_gt_info.json", scene_gt_info)
+    return targets
+
+
 def make_dataset(
     out_dir: Path,
     seed: int,
@@ -567,196 +860,31 @@ def make_dataset(
     Raises:
         DataError: bad arguments, or a non-empty ``out_dir`` without ``overwrite``.
     """
-    from core.synth.render_gl import GLRenderer, default_material, to_pyrender_mesh
-
     out_dir = Path(out_dir)
-    if int(n_scenes) < 1 or int(n_views) < 1:
-        raise DataError(f"need at least 1 scene and 1 view, got {n_scenes} and {n_views}")
-    if width < 16 or height < 16:
-        raise DataError(f"image size must be at least 16x16, got {width}x{height}")
-    if rgb_format not in ("jpg", "png"):
-        raise DataError(f"rgb_format must be 'jpg' or 'png', got {rgb_format!r}")
-    n_scenes, n_views, width, height = int(n_scenes), int(n_views), int(width), int(height)
+    s = _checked_settings(
+        seed, n_scenes, n_views, width, height, rgb_format, jpeg_quality, rgb_noise
+    )
     _prepare_out_dir(out_dir, overwrite)
-
     parts = make_parts()
     write_models(out_dir / "models", parts)
     infos = part_infos(parts)
-    by_id = {p.obj_id: p for p in parts}
+    _write_dataset_files(out_dir, parts, s)
 
-    sx, sy = width / PRIMESENSE_W, height / PRIMESENSE_H
-    _dump(
-        out_dir / "camera.json",
-        {
-            "cx": PRIMESENSE_CX * sx,
-            "cy": PRIMESENSE_CY * sy,
-            "depth_scale": DEPTH_SCALE,
-            "fx": PRIMESENSE_FX * sx,
-            "fy": PRIMESENSE_FY * sy,
-            "height": height,
-            "width": width,
-        },
-    )
-    _dump(
-        out_dir / "dataset_info.json",
-        {
-            "generator": GENERATOR,
-            "version": GENERATOR_VERSION,
-            "seed": int(seed),
-            "n_scenes": n_scenes,
-            "n_views": n_views,
-            "width": width,
-            "height": height,
-            "rgb_format": rgb_format,
-            "jpeg_quality": int(jpeg_quality) if rgb_format == "jpg" else None,
-            "rgb_noise": float(rgb_noise),
-            "depth_scale": DEPTH_SCALE,
-            "split": "test",
-            "world_frame": "table top, z up",
-            "objects": [
-                {"obj_id": p.obj_id, "name": p.name, "symmetry": p.symmetry_class} for p in parts
-            ],
-        },
-    )
+    total, done = s.n_scenes * s.n_views, 0
 
-    total = n_scenes * n_views
-    done = 0
+    def on_image() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
     targets = []
-    # zlib level 6: near the smallest files at a fraction of level 9's time (~1 s per RGB).
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 6]
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if rgb_format == "jpg" else png
-    renderer = GLRenderer(width, height, znear=10.0, zfar=20000.0)
-    padded: GLRenderer | None = None
+    renderers = _Renderers(s.width, s.height)
     try:
-        for scene_id in range(1, n_scenes + 1):
-            rng = np.random.default_rng([int(seed), scene_id])
-            # Each scene features two objects in turn, so that any 4 consecutive
-            # scenes show every object at least once (duplicates aside).
-            featured = (2 * (scene_id - 1) % len(infos), (2 * scene_id - 1) % len(infos))
-            layout = sample_layout(rng, infos, include=featured)
-            table, room, _ = environment(rng)
-            inst_meshes = []
-            for obj_id in layout.obj_ids:
-                grey = rng.uniform(0.5, 0.68)
-                tint = rng.normal(0.0, 0.015, size=3)
-                mat = default_material(np.clip(grey + tint, 0, 1), rng.uniform(0.4, 0.7))
-                inst_meshes.append(to_pyrender_mesh(by_id[obj_id].mesh, mat))
-            cam_T_worlds, Ks = sample_cameras(rng, layout.centre, n_views, width, height)
-            # Lights in the world frame: an overhead key light and a fill light.
-            key_pos = np.array(
-                [rng.uniform(-500, 500), rng.uniform(-500, 500), rng.uniform(1100, 1600)]
-            )
-            key_int = rng.uniform(1.6, 2.8) * float(key_pos @ key_pos)
-            ambient = rng.uniform(0.12, 0.25)
-
-            scene_dir = out_dir / "test" / f"{scene_id:06d}"
-            for sub in ("rgb", "depth", "mask", "mask_visib"):
-                (scene_dir / sub).mkdir(parents=True, exist_ok=True)
-            scene_camera, scene_gt, scene_gt_info = {}, {}, {}
-            for im_id in range(n_views):
-                cam_T_world, K = cam_T_worlds[im_id], Ks[im_id]
-                cam_T_objs = [cam_T_world @ T for T in layout.world_T_objs]
-                kp = key_pos + rng.normal(0.0, 80.0, size=3)
-                fill_noise = rng.normal(0.0, 0.25, size=3)
-                k_int = key_int * rng.uniform(0.8, 1.2)
-                lights = key_and_fill_lights(
-                    cam_T_world, kp, layout.centre, k_int, fill_noise, rng.uniform(0.6, 1.2)
-                )
-                rgb, depth = renderer.render(
-                    [*inst_meshes, table, room],
-                    [*cam_T_objs, cam_T_world, cam_T_world],
-                    K,
-                    lights=lights,
-                    ambient=ambient * rng.uniform(0.9, 1.1),
-                    shadows=True,
-                )
-                full, visib, _ = renderer.instance_masks(
-                    inst_meshes, cam_T_objs, K, scene_depth=depth
-                )
-                rgb = _rgb_sensor(rng, rgb, rgb_noise)
-                depth_u16 = np.clip(np.rint(depth / DEPTH_SCALE), 0, 65535).astype(np.uint16)
-
-                name = f"{im_id:06d}"
-                _imwrite(scene_dir / "rgb" / f"{name}.{rgb_format}", rgb, params)
-                _imwrite(scene_dir / "depth" / f"{name}.png", depth_u16, png)
-                gts, gt_infos = [], []
-                for gt_id, (obj_id, T) in enumerate(zip(layout.obj_ids, cam_T_objs, strict=True)):
-                    m_full, m_vis = full[gt_id], visib[gt_id]
-                    _imwrite(
-                        scene_dir / "mask" / f"{name}_{gt_id:06d}.png",
-                        m_full.astype(np.uint8) * 255,
-                        png,
-                    )
-                    _imwrite(
-                        scene_dir / "mask_visib" / f"{name}_{gt_id:06d}.png",
-                        m_vis.astype(np.uint8) * 255,
-                        png,
-                    )
-                    touches = (
-                        m_full[0].any()
-                        or m_full[-1].any()
-                        or m_full[:, 0].any()
-                        or m_full[:, -1].any()
-                    )
-                    if touches:
-                        if padded is None:
-                            padded = GLRenderer(3 * width, 3 * height, znear=10.0, zfar=20000.0)
-                        # (a pyrender mesh lives in one GL context: give this one the trimesh)
-                        px_all, bbox_obj = amodal_stats(padded, by_id[obj_id].mesh, T, K)
-                    else:
-                        px_all = int(m_full.sum())
-                        bbox_obj = bbox_xywh(m_full)
-                    px_vis = int(m_vis.sum())
-                    gts.append(
-                        {
-                            "cam_R_m2c": _flat(T[:3, :3]),
-                            "cam_t_m2c": _flat(T[:3, 3]),
-                            "obj_id": int(obj_id),
-                        }
-                    )
-                    gt_infos.append(
-                        {
-                            "bbox_obj": bbox_obj,
-                            "bbox_visib": bbox_xywh(m_vis),
-                            "px_count_all": px_all,
-                            "px_count_valid": int((m_full & (depth > 0)).sum()),
-                            "px_count_visib": px_vis,
-                            "visib_fract": float(px_vis / px_all) if px_all > 0 else 0.0,
-                        }
-                    )
-                scene_camera[str(im_id)] = {
-                    "cam_K": _flat(K),
-                    "cam_R_w2c": _flat(cam_T_world[:3, :3]),
-                    "cam_t_w2c": _flat(cam_T_world[:3, 3]),
-                    "depth_scale": DEPTH_SCALE,
-                }
-                scene_gt[str(im_id)] = gts
-                scene_gt_info[str(im_id)] = gt_infos
-                counts: dict[int, int] = {}
-                for e, gi in zip(gts, gt_infos, strict=True):
-                    if gi["visib_fract"] >= 0.1:
-                        counts[e["obj_id"]] = counts.get(e["obj_id"], 0) + 1
-                for obj_id in sorted(counts):
-                    targets.append(
-                        {
-                            "im_id": im_id,
-                            "inst_count": counts[obj_id],
-                            "obj_id": obj_id,
-                            "scene_id": scene_id,
-                        }
-                    )
-                done += 1
-                if progress is not None:
-                    progress(done, total)
-            _dump(scene_dir / "scene_camera.json", scene_camera)
-            _dump(scene_dir / "scene_gt.json", scene_gt)
-            _dump(scene_dir / "scene_gt_info.json", scene_gt_info)
-            renderer.clear_cache()
-            if padded is not None:
-                padded.clear_cache()
+        for scene_id in range(1, s.n_scenes + 1):
+            targets += _write_scene(renderers, out_dir, scene_id, infos, s, on_image)
+            renderers.clear_cache()
     finally:
-        renderer.close()
-        if padded is not None:
-            padded.close()
+        renderers.close()
     _dump(out_dir / "test_targets_bop19.json", targets)
     return out_dir
