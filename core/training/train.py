@@ -122,7 +122,8 @@ def target_probabilities(
 ) -> np.ndarray | None:
     """(n,) chances of each object (index order of ``obj_ids``) being a training render's
     target under ``TrainConfig.object_weights`` (unlisted objects weigh 1); None when no
-    weights are given (uniform, drawn as before weights existed)."""
+    weights are given (the target is then drawn by ``rng.integers(n)``; ``rng.choice`` with
+    equal chances would draw other targets)."""
     if not weights:
         return None
     w = np.ones(len(obj_ids))
@@ -150,6 +151,20 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def _object_coords(depth: np.ndarray, K: np.ndarray, cam_T_obj: np.ndarray) -> np.ndarray:
+    """(r, r, 3) float32: each pixel with depth > 0 back-projected through its centre to the
+    object's surface point, object frame, mm (0 elsewhere); ``depth`` (r, r) mm, K (3, 3)."""
+    ys, xs = np.nonzero(depth > 0)
+    d = depth[ys, xs].astype(np.float64)
+    pix = np.stack([xs, ys, np.ones_like(xs)], axis=1).astype(np.float64)
+    x_cam = (pix @ np.linalg.inv(K).T) * d[:, None]
+    obj_T_cam = np.linalg.inv(cam_T_obj)
+    x_obj = x_cam @ obj_T_cam[:3, :3].T + obj_T_cam[:3, 3]
+    coords = np.zeros((*depth.shape, 3), np.float32)
+    coords[ys, xs] = x_obj
+    return coords
 
 
 def _primitives():
@@ -260,10 +275,46 @@ class TrainingRenderer:
         raise RuntimeError("could not render a training sample with the target in view")
 
     def _try_sample(self, rng: np.random.Generator, p: np.ndarray | None) -> Sample | None:
-        from core.data.crops import crop_affine, crop_box, project_points
-        from core.synth.scenes import key_and_fill_lights, look_at, primesense_K, sample_layout
+        """One attempt at a sample drawn from ``rng`` (target probabilities ``p``, None:
+        uniform); None when the target left the layout, comes within 50 mm of the camera or
+        covers under 20 pixels (the caller tries again with the same ``rng``)."""
+        from core.data.crops import crop_affine
 
-        cfg = self.cfg
+        placed = self._place_target(rng, p)
+        if placed is None:
+            return None
+        t, ti, obj_ids, world_T_objs = placed
+        centre = world_T_objs[ti][:3, 3]
+        cam_T_world, K = self._camera(rng, centre)
+        cam_T_objs = [cam_T_world @ T for T in world_T_objs]
+        T_t = cam_T_objs[ti]
+        box = self._crop_box(rng, t, T_t, K)
+        if box is None:
+            return None
+        r, ss = self.cfg.res, self.cfg.supersample
+        K_big = crop_affine(box, r * ss) @ K
+        K_small = crop_affine(box, r) @ K
+        meshes, poses = self._scene_meshes(rng, t, ti, obj_ids, cam_T_objs)
+        table, room = self.environments[int(rng.integers(len(self.environments)))]
+        meshes += [table, room]
+        poses += [cam_T_world, cam_T_world]
+        rgb = self._render_rgb(rng, meshes, poses, K_big, cam_T_world, centre)
+        depth = self.small.depth_only([self.plain[t]], [T_t], K_small)
+        mask = depth > 0
+        if mask.sum() < 20:
+            return None
+        rgb = self._augment(rng, rgb)
+        coords = _object_coords(depth, K_small, T_t)
+        return Sample(rgb=rgb, mask=mask, coords=coords, obj_index=t)
+
+    def _place_target(
+        self, rng: np.random.Generator, p: np.ndarray | None
+    ) -> tuple[int, int, list[int], list[np.ndarray]] | None:
+        """The target's object index ``t``, a layout that contains it (its GT index ``ti``,
+        the object ids, ``world_T_obj`` (4, 4) mm each), the target floating at a random
+        orientation in a share ``p_free``; None when a duplicate replaced the target."""
+        from core.synth.scenes import sample_layout
+
         n = len(self.obj_ids)
         t = int(rng.integers(n)) if p is None else int(rng.choice(n, p=p))
         layout = sample_layout(rng, self.infos, include=(t,))
@@ -271,13 +322,21 @@ class TrainingRenderer:
             return None
         ti = layout.obj_ids.index(self.obj_ids[t])
         world_T_objs = [T.copy() for T in layout.world_T_objs]
-        if rng.uniform() < cfg.p_free:
+        if rng.uniform() < self.cfg.p_free:
             R = _random_rotation(rng)
             v = np.asarray(self.meshes[t].vertices) @ R.T
             world_T_objs[ti][:3, :3] = R
             world_T_objs[ti][2, 3] = -v[:, 2].min() + rng.uniform(0.0, 40.0)
-        centre = world_T_objs[ti][:3, 3]
+        return t, ti, layout.obj_ids, world_T_objs
 
+    def _camera(
+        self, rng: np.random.Generator, centre: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``cam_T_world`` (4, 4) on the hemisphere around ``centre`` (3,) mm, looking near
+        it, and Primesense-like intrinsics K (3, 3) with jittered focal lengths and centre."""
+        from core.synth.scenes import look_at, primesense_K
+
+        cfg = self.cfg
         el = np.deg2rad(rng.uniform(*cfg.elevation_deg))
         az = rng.uniform(0, 2 * np.pi)
         dist = rng.uniform(*cfg.distance_mm)
@@ -288,43 +347,68 @@ class TrainingRenderer:
         cam_T_world = look_at(eye, look, np.deg2rad(rng.normal(0.0, cfg.roll_deg)))
         fx_gain, dcx = 1 + rng.normal(0, 0.01), rng.uniform(-5, 5)
         fy_gain, dcy = 1 + rng.normal(0, 0.01), rng.uniform(-5, 5)
-        K = primesense_K(fx_gain=fx_gain, fy_gain=fy_gain, dcx=dcx, dcy=dcy)
-        cam_T_objs = [cam_T_world @ T for T in world_T_objs]
-        T_t = cam_T_objs[ti]
-        uv, depth = project_points(self.hulls[t], T_t, K)
+        return cam_T_world, primesense_K(fx_gain=fx_gain, fy_gain=fy_gain, dcx=dcx, dcy=dcy)
+
+    def _crop_box(
+        self, rng: np.random.Generator, t: int, cam_T_obj: np.ndarray, K: np.ndarray
+    ) -> tuple[float, float, float] | None:
+        """The crop square ``(x0, y0, side)`` px of the target's convex hull (``pad`` jittered
+        in size, the corner by 2.5 % of the side); None when the hull comes within 50 mm of
+        the camera."""
+        from core.data.crops import crop_box, project_points
+
+        uv, depth = project_points(self.hulls[t], cam_T_obj, K)
         if np.any(depth <= 50.0):
             return None
-        x0, y0, side = crop_box(uv, cfg.pad * rng.uniform(0.95, 1.12))
+        x0, y0, side = crop_box(uv, self.cfg.pad * rng.uniform(0.95, 1.12))
         x0 += rng.normal(0.0, 0.025) * side
         y0 += rng.normal(0.0, 0.025) * side
-        box = (x0, y0, side)
-        r, ss = cfg.res, cfg.supersample
-        K_big = crop_affine(box, r * ss) @ K
-        K_small = crop_affine(box, r) @ K
+        return x0, y0, side
 
-        # drop neighbours whose bounding sphere contains the camera
+    def _scene_meshes(
+        self,
+        rng: np.random.Generator,
+        t: int,
+        ti: int,
+        obj_ids: list[int],
+        cam_T_objs: list[np.ndarray],
+    ) -> tuple[list, list[np.ndarray]]:
+        """The layout's objects in a random material variant each, without neighbours whose
+        bounding sphere holds the camera, plus an occluder in a share ``p_occluder``: pyrender
+        meshes and their ``cam_T_obj`` (4, 4) mm."""
         meshes, poses = [], []
-        for i, (oid, T) in enumerate(zip(layout.obj_ids, cam_T_objs, strict=True)):
+        for i, (oid, T) in enumerate(zip(obj_ids, cam_T_objs, strict=True)):
             k = self.obj_ids.index(oid)
             if i != ti and np.linalg.norm(T[:3, 3]) < self.diameters[k]:
                 continue
             meshes.append(self.materials[k][int(rng.integers(len(self.materials[k])))])
             poses.append(T)
-        if rng.uniform() < cfg.p_occluder:
+        if rng.uniform() < self.cfg.p_occluder:
             shape, pm = self.occluders[int(rng.integers(len(self.occluders)))]
             # apparent size 0.25-0.7 of the target's, somewhere over its silhouette
             frac = rng.uniform(0.35, 0.85)
             size = self.diameters[t] * frac * rng.uniform(0.25, 0.7)
-            p = T_t[:3, 3] * frac
+            p = cam_T_objs[ti][:3, 3] * frac
             p[:2] += rng.normal(0.0, 0.3 * self.diameters[t] * frac, size=2)
             Tocc = np.eye(4)
             Tocc[:3, :3] = _random_rotation(rng) * size
             Tocc[:3, 3] = p
             meshes.append(pm)
             poses.append(Tocc)
-        table, room = self.environments[int(rng.integers(len(self.environments)))]
-        meshes += [table, room]
-        poses += [cam_T_world, cam_T_world]
+        return meshes, poses
+
+    def _render_rgb(
+        self,
+        rng: np.random.Generator,
+        meshes: list,
+        poses: list[np.ndarray],
+        K_big: np.ndarray,
+        cam_T_world: np.ndarray,
+        centre: np.ndarray,
+    ) -> np.ndarray:
+        """The supersampled colour render (uint8) under a key light above ``centre`` (3,) mm,
+        a fill light and ambient light, with shadows in a share ``p_shadows``."""
+        from core.synth.scenes import key_and_fill_lights
 
         key_pos = centre + np.array(
             [rng.uniform(-600, 600), rng.uniform(-600, 600), rng.uniform(900, 1700)]
@@ -341,22 +425,9 @@ class TrainingRenderer:
                 K_big,
                 lights=lights,
                 ambient=rng.uniform(0.1, 0.3),
-                shadows=bool(rng.uniform() < cfg.p_shadows),
+                shadows=bool(rng.uniform() < self.cfg.p_shadows),
             )
-        depth = self.small.depth_only([self.plain[t]], [T_t], K_small)
-        mask = depth > 0
-        if mask.sum() < 20:
-            return None
-        rgb = self._augment(rng, rgb)
-        ys, xs = np.nonzero(mask)
-        d = depth[ys, xs].astype(np.float64)
-        pix = np.stack([xs, ys, np.ones_like(xs)], axis=1).astype(np.float64)
-        x_cam = (pix @ np.linalg.inv(K_small).T) * d[:, None]
-        obj_T_cam = np.linalg.inv(T_t)
-        x_obj = x_cam @ obj_T_cam[:3, :3].T + obj_T_cam[:3, 3]
-        coords = np.zeros((r, r, 3), np.float32)
-        coords[ys, xs] = x_obj
-        return Sample(rgb=rgb, mask=mask, coords=coords, obj_index=t)
+        return rgb
 
     def _augment(self, rng: np.random.Generator, rgb_big: np.ndarray) -> np.ndarray:
         r = self.cfg.res
@@ -752,6 +823,188 @@ class _Pool:
         return Batch.collate([self.slots[int(i)] for i in pick])
 
 
+@dataclass
+class _Run:
+    """A training run's state, what its checkpoint holds: the config, the model, the
+    optimiser, the steps done and the logs (per 25 steps, per validation, the calibration's
+    ``[scale, log-likelihood]`` rows)."""
+
+    cfg: TrainConfig
+    model: Any
+    opt: torch.optim.Optimizer
+    step: int = 0
+    history: list[dict[str, float]] = field(default_factory=list)
+    val_log: list[dict[str, float]] = field(default_factory=list)
+    calibration: list[list[float]] = field(default_factory=list)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The checkpoint dict (tensors and plain types)."""
+        return {
+            "format": "episurf-viz-train",
+            "config": self.cfg.to_dict(),
+            "model": self.model.to_dict(),
+            "optimizer": self.opt.state_dict(),
+            "step": self.step,
+            "history": self.history,
+            "val": self.val_log,
+            "calibration": self.calibration,
+        }
+
+
+def _resumed_model(
+    state: dict[str, Any], cfg: TrainConfig, dataset: BopDataset, ckpt_file: Path
+) -> tuple[TrainConfig, Any]:
+    """The checkpoint's config (``steps`` raised to ``cfg.steps`` if that is more) and model;
+    DataError (naming ``ckpt_file``) for a bad one or one trained on other objects."""
+    from core.models.compact import compact_from_dict
+
+    try:
+        resumed = TrainConfig.from_dict(dict(state["config"]))
+    except DataError as e:
+        raise DataError(f"{ckpt_file}: {e}") from None
+    resumed.steps = max(cfg.steps, resumed.steps)
+    try:
+        model = compact_from_dict(state["model"])
+    except DataError as e:
+        raise DataError(f"{ckpt_file}: {e}") from None
+    if model.objects.obj_ids != list(dataset.obj_ids):
+        raise DataError(
+            f"{ckpt_file}: trained on objects {model.objects.obj_ids}, the dataset has "
+            f"{list(dataset.obj_ids)}"
+        )
+    return resumed, model
+
+
+def _start_run(
+    dataset: BopDataset,
+    ckpt_file: Path,
+    cfg: TrainConfig,
+    model_cfg,
+    resume: bool,
+    say: Callable[[TrainEvent], None],
+) -> _Run:
+    """A new run (the compact model built from ``model_cfg``, seeded by ``cfg.seed``), or
+    with ``resume`` and an existing ``ckpt_file`` the checkpoint's run."""
+    from core.models.checkpoint import read_file
+    from core.models.compact import CompactConfig, build_compact
+
+    state = None
+    if resume and ckpt_file.is_file():
+        state = read_file(ckpt_file)
+        _check_checkpoint(state, ckpt_file)
+        cfg, model = _resumed_model(state, cfg, dataset, ckpt_file)
+        say(TrainEvent("info", int(state["step"]), cfg.steps, message=f"resumed {ckpt_file}"))
+    else:
+        mc = model_cfg or CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
+        if mc.res != cfg.res:
+            raise DataError(f"model res {mc.res} differs from the training res {cfg.res}")
+        model = build_compact(dataset, mc, seed=cfg.seed)
+    model.train()
+    opt = torch.optim.AdamW(
+        [
+            {"params": list(model.cnn.parameters()), "lr": cfg.lr, "name": "cnn"},
+            {"params": list(model.mlps.parameters()), "lr": cfg.lr_keys, "name": "keys"},
+        ],
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+    )
+    run = _Run(cfg, model, opt)
+    if state is not None:
+        try:
+            opt.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError, TypeError, RuntimeError) as e:
+            raise DataError(
+                f"{ckpt_file}: its 'optimizer' entry does not fit the model ({type(e).__name__})"
+            ) from None
+        run.step = int(state["step"])
+        run.history = list(state.get("history", []))
+        run.val_log = list(state.get("val", []))
+    return run
+
+
+@dataclass
+class _Inputs:
+    """What the steps read besides the run: the replay pool, the held-out crops, and per
+    object index its surface samples (S, 3) mm, symmetry transforms (K, 4, 4), diameter
+    (mm), canonical-coordinate target and ring negatives."""
+
+    pool: _Pool
+    val: Batch
+    surface: list[torch.Tensor]
+    syms: list[torch.Tensor]
+    diameters: list[float]
+    canon: list[Callable[[torch.Tensor], torch.Tensor]]
+    rings: list[Ring | None]
+
+
+def _optimise(run: _Run, batch: Batch, inputs: _Inputs) -> dict[str, float]:
+    """One AdamW step on ``batch`` at the schedule's learning rate for ``run.step`` (the
+    loss's draws seeded by the seed and step); the loss parts and the learning rate."""
+    cfg, model, opt = run.cfg, run.model, run.opt
+    gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + run.step)
+    for g in opt.param_groups:
+        g["lr"] = lr_at(run.step, cfg) * (cfg.lr_keys / cfg.lr if g["name"] == "keys" else 1)
+    out = model.forward_images(batch.rgb, batch.obj_index)
+    loss, stats = surfemb_loss(
+        model, out, batch, inputs.surface, cfg, gen, inputs.canon, inputs.rings
+    )
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+    run.step += 1
+    stats["lr"] = opt.param_groups[0]["lr"]
+    return stats
+
+
+def _loop(
+    run: _Run,
+    inputs: _Inputs,
+    say: Callable[[TrainEvent], None],
+    save: Callable[[], None],
+    limit_reached: Callable[[float], bool],
+) -> None:
+    """Steps until ``cfg.steps`` or ``limit_reached(now)``: the mean stats every 25 steps
+    into ``run.history``, a validation every ``val_every`` steps, a save every
+    ``save_every`` steps, at the end and when stopping early."""
+    cfg = run.cfg
+    acc: dict[str, list[float]] = {}
+    t_last = time.time()
+    while run.step < cfg.steps:
+        stats = _optimise(run, inputs.pool.batch(run.step), inputs)
+        step, now = run.step, time.time()
+        stats["s_per_step"] = now - t_last
+        t_last = now
+        for k, v in stats.items():
+            acc.setdefault(k, []).append(v)
+        say(TrainEvent("step", step, cfg.steps, stats=stats))
+        if step % 25 == 0 or step == cfg.steps:
+            run.history.append({"step": step, **{k: float(np.mean(v)) for k, v in acc.items()}})
+            acc = {}
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            v = validate(run.model, inputs.val, inputs.surface, inputs.syms, inputs.diameters)
+            run.val_log.append({"step": step, **v})
+            say(TrainEvent("val", step, cfg.steps, stats=v))
+        stop = limit_reached(now)
+        if step % cfg.save_every == 0 or step == cfg.steps or stop:
+            save()
+        if stop:
+            say(TrainEvent("info", step, cfg.steps, message="stopped early (limit reached)"))
+            break
+
+
+def _calibrate(run: _Run, inputs: _Inputs, say: Callable[[TrainEvent], None]) -> None:
+    """Set the model's query scale to :func:`calibrate_query_scale`'s on the held-out crops
+    and keep its table in ``run.calibration``."""
+    scale, table = calibrate_query_scale(run.model, inputs.val, inputs.surface)
+    run.model.cfg.query_scale = scale
+    run.calibration[:] = [[k, v] for k, v in table.items()]
+    message = (
+        f"query scale {scale:g}: held-out log-likelihood {table[1.0]:.3f} -> {table[scale]:.3f}"
+    )
+    say(TrainEvent("info", run.step, run.cfg.steps, message=message))
+
+
 def train(
     dataset: BopDataset,
     weights_path: str | Path,
@@ -780,141 +1033,40 @@ def train(
         the final checkpoint dict (``step``, ``history``, ``val``, ...).
     """
     from core.metrics.symmetry import symmetry_transforms
-    from core.models.checkpoint import read_file, save_file
-    from core.models.compact import CompactConfig, build_compact, compact_from_dict
+    from core.models.checkpoint import save_file
 
     t_start = time.time()
     say = progress or (lambda _e: None)
-    cfg = cfg or TrainConfig()
     ckpt_file = checkpoint_path(weights_path)
-    state = None
-    if resume and ckpt_file.is_file():
-        state = read_file(ckpt_file)
-        _check_checkpoint(state, ckpt_file)
-        steps = cfg.steps
-        try:
-            cfg = TrainConfig.from_dict(dict(state["config"]))
-        except DataError as e:
-            raise DataError(f"{ckpt_file}: {e}") from None
-        cfg.steps = max(steps, cfg.steps)
-        try:
-            model = compact_from_dict(state["model"])
-        except DataError as e:
-            raise DataError(f"{ckpt_file}: {e}") from None
-        if model.objects.obj_ids != list(dataset.obj_ids):
-            raise DataError(
-                f"{ckpt_file}: trained on objects {model.objects.obj_ids}, the dataset has "
-                f"{list(dataset.obj_ids)}"
-            )
-        say(TrainEvent("info", int(state["step"]), cfg.steps, message=f"resumed {ckpt_file}"))
-    else:
-        mc = model_cfg or CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
-        if mc.res != cfg.res:
-            raise DataError(f"model res {mc.res} differs from the training res {cfg.res}")
-        model = build_compact(dataset, mc, seed=cfg.seed)
-    model.train()
-    opt = torch.optim.AdamW(
-        [
-            {"params": list(model.cnn.parameters()), "lr": cfg.lr, "name": "cnn"},
-            {"params": list(model.mlps.parameters()), "lr": cfg.lr_keys, "name": "keys"},
-        ],
-        lr=cfg.lr,
-        weight_decay=cfg.weight_decay,
-    )
-    canon = canonical_targets(dataset, model)
+    run = _start_run(dataset, ckpt_file, cfg or TrainConfig(), model_cfg, resume, say)
+    cfg, first_step = run.cfg, run.step
+    canon = canonical_targets(dataset, run.model)
     rings = ring_specs(dataset, list(dataset.obj_ids), cfg)
-    step = 0
-    history: list[dict[str, float]] = []
-    val_log: list[dict[str, float]] = []
-    calibration: list[list[float]] = []
-    if state is not None:
-        try:
-            opt.load_state_dict(state["optimizer"])
-        except (ValueError, KeyError, TypeError, RuntimeError) as e:
-            raise DataError(
-                f"{ckpt_file}: its 'optimizer' entry does not fit the model ({type(e).__name__})"
-            ) from None
-        step = int(state["step"])
-        history = list(state.get("history", []))
-        val_log = list(state.get("val", []))
-
     renderer = TrainingRenderer(dataset, cfg, n_environments=cfg.n_environments, seed=cfg.seed)
     try:
-        surface = renderer.surface
         syms = [torch.from_numpy(symmetry_transforms(dataset.object(o))) for o in renderer.obj_ids]
         val = renderer.batch(cfg.val_seed, 1, 0, cfg.val_size)
         pool = _Pool(renderer, cfg)
-        say(TrainEvent("info", step, cfg.steps, message=f"rendering the pool ({cfg.pool_size})"))
-        pool.fill(step)
-
-        def snapshot() -> dict[str, Any]:
-            return {
-                "format": "episurf-viz-train",
-                "config": cfg.to_dict(),
-                "model": model.to_dict(),
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "history": history,
-                "val": val_log,
-                "calibration": calibration,
-            }
+        say(
+            TrainEvent("info", run.step, cfg.steps, message=f"rendering the pool ({cfg.pool_size})")
+        )
+        pool.fill(run.step)
+        inputs = _Inputs(pool, val, renderer.surface, syms, renderer.diameters, canon, rings)
 
         def save() -> None:
-            snap = snapshot()
+            snap = run.snapshot()
             save_file(snap["model"], weights_path)
             save_file(snap, ckpt_file)
-            say(TrainEvent("save", step, cfg.steps, message=str(ckpt_file)))
+            say(TrainEvent("save", run.step, cfg.steps, message=str(ckpt_file)))
 
-        acc: dict[str, list[float]] = {}
-        t_last = time.time()
-        first_step = step
-        while step < cfg.steps:
-            batch = pool.batch(step)
-            gen = torch.Generator().manual_seed(int(cfg.seed) * 1_000_003 + step)
-            for g in opt.param_groups:
-                g["lr"] = lr_at(step, cfg) * (cfg.lr_keys / cfg.lr if g["name"] == "keys" else 1)
-            out = model.forward_images(batch.rgb, batch.obj_index)
-            loss, stats = surfemb_loss(model, out, batch, surface, cfg, gen, canon, rings)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
-            step += 1
-            now = time.time()
-            stats["lr"] = opt.param_groups[0]["lr"]
-            stats["s_per_step"] = now - t_last
-            t_last = now
-            for k, v in stats.items():
-                acc.setdefault(k, []).append(v)
-            say(TrainEvent("step", step, cfg.steps, stats=stats))
-            if step % 25 == 0 or step == cfg.steps:
-                history.append({"step": step, **{k: float(np.mean(v)) for k, v in acc.items()}})
-                acc = {}
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                v = validate(model, val, surface, syms, renderer.diameters)
-                val_log.append({"step": step, **v})
-                say(TrainEvent("val", step, cfg.steps, stats=v))
-            out_of_time = max_minutes is not None and (now - t_start) > 60.0 * max_minutes
-            out_of_time |= stop_after is not None and step - first_step >= stop_after
-            if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
-                save()
-            if out_of_time:
-                say(TrainEvent("info", step, cfg.steps, message="stopped early (limit reached)"))
-                break
+        def limit_reached(now: float) -> bool:
+            late = max_minutes is not None and (now - t_start) > 60.0 * max_minutes
+            return late or (stop_after is not None and run.step - first_step >= stop_after)
+
+        _loop(run, inputs, say, save, limit_reached)
         if cfg.calibrate:
-            scale, table = calibrate_query_scale(model, val, surface)
-            model.cfg.query_scale = scale
-            calibration[:] = [[k, v] for k, v in table.items()]
-            say(
-                TrainEvent(
-                    "info",
-                    step,
-                    cfg.steps,
-                    message=f"query scale {scale:g}: held-out log-likelihood "
-                    f"{table[1.0]:.3f} -> {table[scale]:.3f}",
-                )
-            )
+            _calibrate(run, inputs, say)
             save()
-        return snapshot()
+        return run.snapshot()
     finally:
         renderer.close()
