@@ -7,7 +7,6 @@ import argparse
 import base64
 import re
 import zlib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,9 +19,9 @@ from core.models.checkpoint import load_model_file, save_model_file
 from core.models.compact import CompactConfig, CompactQueryNet, build_compact
 from core.models.surfemb import SIREN_BLOCK, ObjectMap, Siren, SurfEmbModel
 
-TSV_PATH = Path("/work/shared/notes/surfemb-state-dict.tsv")
-# zlib + base64 of /work/shared/notes/surfemb-state-dict.tsv (the parameter names, shapes
-# and dtypes of a public SurfEmb checkpoint, object 0 only), so the test needs no outside file.
+# zlib + base64 of a TSV of the parameter names, shapes and dtypes of a public SurfEmb
+# checkpoint (emb_dim 12, mlp_hidden_features 256, mlp_hidden_layers 2, separate decoders;
+# object 0 only, its header says how the others repeat), so the test needs no outside file.
 TSV_Z = (
     "eNqlW11vo1YQfc7+iivtQ5yVlzIXb3a16uu+VVXV9q1aIQzXMRt8seA6aVr1v/eCHWMwNnMmUkQcPB9w5ngmnEne"
     "q9+SKtkYZypl/fd6rup1sjW1SmymMvfSvCxXKlF/7KrVt83yp2/b/PBSpWuTPm7L3LrbWtUucSbO8tSpmdks/auN"
@@ -117,10 +116,89 @@ def small() -> SurfEmbModel:
     return SurfEmbModel(n_objs=1, emb_dim=12, mlp_hidden_features=32, mlp_hidden_layers=1)
 
 
-def test_embedded_tsv_is_the_shared_one():
-    if not TSV_PATH.is_file():
-        pytest.skip("shared notes not present")
-    assert _tsv_text() == TSV_PATH.read_text()
+Entries = dict[str, tuple[tuple[int, ...], torch.dtype]]
+
+
+def _resnet18_entries(prefix: str) -> Entries:
+    """torchvision's ``resnet18().state_dict()`` names, shapes and dtypes, written out from
+    the architecture: a 7x7 stem, two basic blocks per stage of 64, 128, 256 and 512
+    channels, a 1x1 downsample entering stages 2-4, ``fc`` to 1,000 classes."""
+    out: Entries = {}
+
+    def conv(name: str, c_out: int, c_in: int, k: int) -> None:
+        out[f"{prefix}{name}.weight"] = ((c_out, c_in, k, k), torch.float32)
+
+    def bn(name: str, c: int) -> None:
+        for p in ("weight", "bias", "running_mean", "running_var"):
+            out[f"{prefix}{name}.{p}"] = ((c,), torch.float32)
+        out[f"{prefix}{name}.num_batches_tracked"] = ((), torch.int64)
+
+    conv("conv1", 64, 3, 7)
+    bn("bn1", 64)
+    c_in = 64
+    for stage, c in enumerate((64, 128, 256, 512), start=1):
+        for b in range(2):
+            block = f"layer{stage}.{b}"
+            conv(f"{block}.conv1", c, c_in if b == 0 else c, 3)
+            bn(f"{block}.bn1", c)
+            conv(f"{block}.conv2", c, c, 3)
+            bn(f"{block}.bn2", c)
+            if b == 0 and stage > 1:
+                conv(f"{block}.downsample.0", c, c_in, 1)
+                bn(f"{block}.downsample.1", c)
+        c_in = c
+    out[f"{prefix}fc.weight"] = ((1000, 512), torch.float32)
+    out[f"{prefix}fc.bias"] = ((1000,), torch.float32)
+    return out
+
+
+def _decoder_and_key_entries(emb_dim: int, hidden: int, hidden_layers: int) -> Entries:
+    """Object 0's decoder of SurfEmb's ResNet U-Net (1x1 skip convs, up convs over the
+    upsampled and skip channels, mask + ``emb_dim`` output channels) and its SIREN key model
+    (3 -> ``hidden`` for ``1 + hidden_layers`` sine layers -> ``emb_dim``)."""
+    convs = {
+        "layer0_1x1.0": (64, 64, 1),
+        "layer1_1x1.0": (64, 64, 1),
+        "layer2_1x1.0": (128, 128, 1),
+        "layer3_1x1.0": (256, 256, 1),
+        "layer4_1x1.0": (512, 512, 1),
+        "conv_up3.0": (512, 256 + 512, 3),
+        "conv_up2.0": (256, 128 + 512, 3),
+        "conv_up1.0": (256, 64 + 256, 3),
+        "conv_up0.0": (128, 64 + 256, 3),
+        "conv_original_size.0": (64, 128, 3),
+        "conv_last": (1 + emb_dim, 64, 1),
+    }
+    out: Entries = {}
+    for name, (c_out, c_in, k) in convs.items():
+        out[f"cnn.decoder0_{name}.weight"] = ((c_out, c_in, k, k), torch.float32)
+        out[f"cnn.decoder0_{name}.bias"] = ((c_out,), torch.float32)
+    widths = [3] + [hidden] * (1 + hidden_layers)
+    for i in range(1 + hidden_layers):
+        out[f"mlps.0.net.{i}.linear.weight"] = ((widths[i + 1], widths[i]), torch.float32)
+        out[f"mlps.0.net.{i}.linear.bias"] = ((widths[i + 1],), torch.float32)
+    out[f"mlps.0.net.{1 + hidden_layers}.weight"] = ((emb_dim, hidden), torch.float32)
+    out[f"mlps.0.net.{1 + hidden_layers}.bias"] = ((emb_dim,), torch.float32)
+    return out
+
+
+def test_embedded_tsv_is_a_resnet18_unet_with_siren_keys():
+    """The embedded checkpoint listing is what its header says: a torchvision ResNet-18
+    encoder under ``cnn.base_model``, the same tensors again under ``cnn.layer0..4``
+    (aliases of every encoder entry but ``fc``), and a U-Net decoder and SIREN key model of
+    emb_dim 12, 256 hidden features and 2 hidden layers."""
+    entries = _tsv_entries(1)
+    encoder = {k: v for k, v in entries.items() if k.startswith("cnn.base_model.")}
+    assert encoder == _resnet18_entries("cnn.base_model.")
+    aliased = {k: v for k, v in entries.items() if _alias(k) is not None}
+    for k, v in aliased.items():
+        assert entries[_alias(k)] == v, k
+    assert {_alias(k) for k in aliased} == set(encoder) - {
+        "cnn.base_model.fc.weight",
+        "cnn.base_model.fc.bias",
+    }
+    rest = {k: v for k, v in entries.items() if k not in encoder and k not in aliased}
+    assert rest == _decoder_and_key_entries(emb_dim=12, hidden=256, hidden_layers=2)
 
 
 def test_state_dict_names_shapes_dtypes_match_the_tsv(surfemb):
