@@ -489,7 +489,7 @@ def test_cli_scene_saves_a_valid_recording(tmp_path):
 
 
 def test_cli_scene_reads_the_split_it_is_given(tmp_path, capsys):
-    """`scene --split NAME` reads that split folder (it used to be ignored)."""
+    """`scene --split NAME` reads that split folder."""
     from episurf_viz.cli import main
     from episurf_viz.paths import sample_scenes_path
 
