@@ -1,5 +1,5 @@
 """The ``episurf-viz`` command line: argparse and dispatch (the commands: ``commands.py``,
-``eval_command.py``, ``train.py``)."""
+``eval/command.py``, ``train.py``)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,15 @@ from pathlib import Path
 from core.errors import DataError
 from core.kernels.allocator import keep_freed_memory
 from episurf_viz import checks
-from episurf_viz.cli_args import dataset_arg, model_arg, preset_arg, threads_arg
+from episurf_viz.cli_args import (
+    dataset_arg,
+    model_arg,
+    port_arg,
+    preset_arg,
+    seed_arg,
+    threads_arg,
+    views_arg,
+)
 from episurf_viz.commands import cmd_bench, cmd_info, cmd_make_scenes, cmd_open, cmd_scene
 from episurf_viz.versions import version_text
 
@@ -40,21 +48,8 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="episurf-viz",
-        description="Visual debugger for EpiSurfEmb multi-view object pose estimation.",
-    )
-    parser.add_argument(
-        "--version",
-        action=_VersionAction,
-        help="print the version of episurf-viz and of the packages a run depends on",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    seed_help = f"seed of every random draw, 0 to {checks.SEED_MAX} (default %(default)s)"
-    port_range = f"0 to {checks.PORT_MAX}, 0: any free port"
-
-    p = sub.add_parser("make-scenes", help="generate a procedural T-LESS-like BOP dataset")
+def add_make_scenes_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``make-scenes``."""
     p.add_argument("--out", type=Path, required=True, help="output folder (must be new or empty)")
     p.add_argument(
         "--seed",
@@ -76,20 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"images per scene, {checks.range_text(images)} (%(default)s)",
     )
     p.add_argument("--force", action="store_true", help="overwrite a non-empty --out folder")
-    p.set_defaults(func=cmd_make_scenes)
 
-    p = sub.add_parser("info", help="list a dataset's objects, scenes and multi-view groups")
+
+def add_info_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``info``."""
     dataset_arg(p)
     p.add_argument(
         "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
     )
-    views = checks.count_to(checks.VIEWS_MAX)
-    p.add_argument(
-        "--views", type=views, default=4, help=f"views per group, {checks.range_text(views)} (4)"
-    )
-    p.set_defaults(func=cmd_info)
+    views_arg(p)
 
-    p = sub.add_parser("scene", help="estimate one instance's pose and show every stage")
+
+def add_scene_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``scene``: the instance, the estimator, the recording and the viewers."""
     p.add_argument("scene_id", type=checks.scene_id, help="scene id, e.g. 000001")
     dataset_arg(p)
     p.add_argument(
@@ -104,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     model_arg(p)
     preset_arg(p)
-    p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
+    seed_arg(p)
     p.add_argument(
         "--device",
         type=checks.device,
@@ -130,18 +124,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="print where the wall time went (start-up and imports, checks, each stage, the "
         "recording) as one line 'profile: {JSON of seconds}'",
     )
-    p.add_argument(
-        "--port", type=checks.port, default=8080, help=f"viser debugger port ({port_range})"
-    )
-    p.add_argument(
-        "--rerun-port",
-        type=checks.port,
-        default=9090,
-        help=f"rerun web viewer port ({port_range})",
-    )
-    p.set_defaults(func=cmd_scene)
+    port_arg(p, "--port", 8080, "viser debugger port")
+    port_arg(p, "--rerun-port", 9090, "rerun web viewer port")
 
-    p = sub.add_parser("bench", help="time every estimator stage (the reference preset by default)")
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``bench``."""
     dataset_arg(p)
     preset_arg(p)
     repeats, load = checks.count_to(checks.REPEATS_MAX), checks.count0_to(checks.LOAD_MAX)
@@ -169,24 +157,78 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json file")
-    p.set_defaults(func=cmd_bench)
 
-    from episurf_viz.eval_command import add_eval_arguments, eval_command
 
-    p = sub.add_parser("eval", help="BOP metrics (AR) on every multi-view group, worst cases")
-    add_eval_arguments(p)
-    p.set_defaults(func=eval_command)
+def add_open_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``open``."""
+    p.add_argument("file", type=Path, help="recording written by 'scene --save'")
+    port_arg(p, "--port", 9090, "web viewer port")
 
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``episurf-viz`` parser: ``--version`` and one sub-command each, whose ``func`` runs
+    it (``args.func(args)``)."""
+    from episurf_viz.eval.command import add_eval_arguments, eval_command
     from episurf_viz.train import add_train_arguments, train_command
 
-    p = sub.add_parser("train", help="train the compact correspondence model on synthetic renders")
-    add_train_arguments(p)
-    p.set_defaults(func=train_command)
-
-    p = sub.add_parser("open", help="serve the rerun web viewer for a saved .rrd recording")
-    p.add_argument("file", type=Path, help="recording written by 'scene --save'")
-    p.add_argument("--port", type=checks.port, default=9090, help=f"web viewer port ({port_range})")
-    p.set_defaults(func=cmd_open)
+    parser = _Parser(
+        prog="episurf-viz",
+        description="Visual debugger for EpiSurfEmb multi-view object pose estimation.",
+    )
+    parser.add_argument(
+        "--version",
+        action=_VersionAction,
+        help="print the version of episurf-viz and of the packages a run depends on",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    commands = [
+        (
+            "make-scenes",
+            "generate a procedural T-LESS-like BOP dataset",
+            add_make_scenes_arguments,
+            cmd_make_scenes,
+        ),
+        (
+            "info",
+            "list a dataset's objects, scenes and multi-view groups",
+            add_info_arguments,
+            cmd_info,
+        ),
+        (
+            "scene",
+            "estimate one instance's pose and show every stage",
+            add_scene_arguments,
+            cmd_scene,
+        ),
+        (
+            "bench",
+            "time every estimator stage (the reference preset by default)",
+            add_bench_arguments,
+            cmd_bench,
+        ),
+        (
+            "eval",
+            "BOP metrics (AR) on every multi-view group, worst cases",
+            add_eval_arguments,
+            eval_command,
+        ),
+        (
+            "train",
+            "train the compact correspondence model on synthetic renders",
+            add_train_arguments,
+            train_command,
+        ),
+        (
+            "open",
+            "serve the rerun web viewer for a saved .rrd recording",
+            add_open_arguments,
+            cmd_open,
+        ),
+    ]
+    for name, help_text, add_arguments, func in commands:
+        p = sub.add_parser(name, help=help_text)
+        add_arguments(p)
+        p.set_defaults(func=func)
     return parser
 
 

@@ -10,6 +10,7 @@ from episurf_viz import checks
 
 
 def dataset_arg(p: argparse.ArgumentParser) -> None:
+    """``--dataset`` (a BOP dataset folder, default the sample scenes) and ``--split``."""
     p.add_argument(
         "--dataset",
         type=Path,
@@ -19,7 +20,36 @@ def dataset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
 
 
+def seed_arg(p: argparse.ArgumentParser) -> None:
+    """``--seed``: the seed of every random draw of an estimate (default 0)."""
+    p.add_argument(
+        "--seed",
+        type=checks.seed,
+        default=0,
+        help=f"seed of every random draw, 0 to {checks.SEED_MAX} (default %(default)s)",
+    )
+
+
+def views_arg(p: argparse.ArgumentParser) -> None:
+    """``--views``: the views per multi-view group (default 4)."""
+    views = checks.count_to(checks.VIEWS_MAX)
+    p.add_argument(
+        "--views", type=views, default=4, help=f"views per group, {checks.range_text(views)} (4)"
+    )
+
+
+def port_arg(p: argparse.ArgumentParser, name: str, default: int, what: str) -> None:
+    """A TCP port option ``name`` (0: any free port); ``what`` starts its help."""
+    p.add_argument(
+        name,
+        type=checks.port,
+        default=default,
+        help=f"{what} (0 to {checks.PORT_MAX}, 0: any free port)",
+    )
+
+
 def threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
+    """``--threads``: torch CPU threads or ``auto``; ``what`` ends its help."""
     p.add_argument(
         "--threads",
         type=checks.threads,
@@ -37,6 +67,7 @@ def _preset(value: str) -> str:
 
 
 def preset_arg(p: argparse.ArgumentParser) -> None:
+    """``--preset``: the estimator's parameters (:data:`core.config.PRESETS`)."""
     p.add_argument(
         "--preset",
         type=_preset,
@@ -51,6 +82,7 @@ def preset_arg(p: argparse.ArgumentParser) -> None:
 
 
 def model_arg(p: argparse.ArgumentParser) -> None:
+    """``--model``: the correspondence model (default: the dataset's, else the oracle)."""
     p.add_argument(
         "--model",
         default=None,

@@ -24,7 +24,8 @@ from PIL import Image
 from core.config import fast_config
 from core.metrics.results_csv import read_results
 from episurf_viz.cli import main
-from episurf_viz.evaluate import VARIANTS, EvalSettings, variant_paths
+from episurf_viz.eval.report import variant_paths
+from episurf_viz.eval.settings import VARIANTS, EvalSettings
 from episurf_viz.paths import sample_scenes_path
 from episurf_viz.threads import cpu_cores
 

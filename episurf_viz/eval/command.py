@@ -1,9 +1,11 @@
-"""``episurf-viz eval``: its options and the command (the work is in ``evaluate``)."""
+"""``episurf-viz eval``: its options and the command (the work is in the other modules of
+:mod:`episurf_viz.eval`)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from core.errors import DataError
 from episurf_viz import checks
@@ -11,16 +13,21 @@ from episurf_viz.cli_args import (
     dataset_arg,
     model_arg,
     preset_arg,
+    seed_arg,
     threads_arg,
+    views_arg,
     write_text_atomic,
 )
 from episurf_viz.paths import sample_scenes_path
 
+if TYPE_CHECKING:
+    from core.data.bop import BopDataset
+    from episurf_viz.eval.resume import EvalPlan
+    from episurf_viz.eval.settings import EvalSettings
+
 
 def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``eval``."""
-    seed_help = f"seed of every random draw, 0 to {checks.SEED_MAX} (default %(default)s)"
-    views = checks.count_to(checks.VIEWS_MAX)
     workers = checks.count_to(checks.WORKERS_MAX)
     dataset_arg(p)
     p.add_argument(
@@ -28,10 +35,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     )
     model_arg(p)
     preset_arg(p)
-    p.add_argument(
-        "--views", type=views, default=4, help=f"views per group, {checks.range_text(views)} (4)"
-    )
-    p.add_argument("--seed", type=checks.seed, default=0, help=seed_help)
+    views_arg(p)
+    seed_arg(p)
     p.add_argument(
         "--out",
         type=Path,
@@ -105,9 +110,10 @@ def _check_distinct(paths: list[tuple[Path, str]]) -> None:
 
 
 def _local_workers(args: argparse.Namespace) -> int:
-    """``--workers``, at most one per core of this machine when the sets run here (a process
-    pool or a local Ray instance; a cluster's own resources decide there): more would only
-    share the cores, at ~1 GB of memory each. Says so in a line when it clamps."""
+    """``--workers``, at most one per core of the machine the command runs on when the sets run
+    there (a process pool or a local Ray instance; a cluster's own resources decide on a
+    cluster): more would only share the cores, at ~1 GB of memory each. Says so in a line when
+    it clamps."""
     if args.ray not in (None, "local"):
         return args.workers
     from episurf_viz.threads import cpu_cores
@@ -123,46 +129,51 @@ def _wrote(paths: list[Path]) -> str:
     return "wrote " + ", ".join(str(p) for p in paths)
 
 
-def eval_command(args: argparse.Namespace) -> int:
-    """BOP metrics over every multi-view group; the paper's table and the worst cases."""
-    import json
-    import sys
-
-    from core.data.bop import BopDataset
-    from episurf_viz.evaluate import (
-        DEPTH_VARIANTS,
-        EvalSettings,
-        finish_partial,
-        format_summary,
-        list_sets,
-        parse_variants,
-        partial_path,
-        plan_eval,
-        run_eval,
-    )
-    from episurf_viz.scene_run import resolve_model_spec
-
-    # output folders first (cheap), then the inputs, then whether the outputs may be replaced
+def _check_output_folders(args: argparse.Namespace) -> list[tuple[Path, str]]:
+    """The folders of every file the run writes exist and are writable (DataError otherwise);
+    returns ``--json`` and ``--records`` as (path, option), those given."""
     extra = [(p, o) for p, o in [(args.json, "--json"), (args.records, "--records")] if p]
     outputs = ([(args.out, "--out")] if args.out is not None else []) + extra
     for path, option in outputs:
         checks.check_output_file(path, option, force=True)
+    return extra
+
+
+def _available_variants(
+    args: argparse.Namespace, ds: BopDataset, variants: tuple[str, ...]
+) -> tuple[str, ...]:
+    """``variants`` less the depth rows when a chosen scene has no depth images: said in a
+    line when the rows were the default, DataError when ``--variants`` asked for them."""
+    from episurf_viz.eval.sets import list_sets
+    from episurf_viz.eval.settings import DEPTH_VARIANTS
+
+    if not set(variants) & set(DEPTH_VARIANTS):
+        return variants
+    scenes = sorted({s.scene_id for s in list_sets(ds, args.scenes, args.views)})
+    no_depth = [i for i in scenes if not (ds.scene(i).path / "depth").is_dir()]
+    if no_depth and args.variants is not None:
+        raise DataError(
+            f"--variants {args.variants}: the depth rows need depth images; "
+            f"{ds.scene(no_depth[0]).path / 'depth'} does not exist"
+        )
+    if no_depth:
+        variants = tuple(v for v in variants if v not in DEPTH_VARIANTS)
+        print(f"no depth images in scene {no_depth[0]:06d}: the depth rows are left out")
+    return variants
+
+
+def _settings(args: argparse.Namespace) -> EvalSettings:
+    """The run's settings: the dataset (resolved path), the model (``--model`` or the
+    dataset's default), the rows and the estimator's preset."""
+    from core.data.bop import BopDataset
+    from episurf_viz.eval.settings import EvalSettings, parse_variants
+    from episurf_viz.scene_run import resolve_model_spec
+
     ds_path = str((args.dataset or sample_scenes_path()).resolve())
     ds = BopDataset(ds_path, split=args.split)
     model = resolve_model_spec(args.model, ds)
-    variants = parse_variants(args.variants)
-    if set(variants) & set(DEPTH_VARIANTS):
-        scenes = sorted({s.scene_id for s in list_sets(ds, args.scenes, args.views)})
-        no_depth = [i for i in scenes if not (ds.scene(i).path / "depth").is_dir()]
-        if no_depth and args.variants is not None:
-            raise DataError(
-                f"--variants {args.variants}: the depth rows need depth images; "
-                f"{ds.scene(no_depth[0]).path / 'depth'} does not exist"
-            )
-        if no_depth:
-            variants = tuple(v for v in variants if v not in DEPTH_VARIANTS)
-            print(f"no depth images in scene {no_depth[0]:06d}: the depth rows are left out")
-    settings = EvalSettings(
+    variants = _available_variants(args, ds, parse_variants(args.variants))
+    return EvalSettings(
         dataset=ds_path,
         split=args.split,
         model=model,
@@ -172,6 +183,16 @@ def eval_command(args: argparse.Namespace) -> int:
         preset=args.preset,
         variants=variants,
     )
+
+
+def _plan(
+    args: argparse.Namespace, settings: EvalSettings, extra: list[tuple[Path, str]]
+) -> EvalPlan:
+    """The run's plan (:func:`~episurf_viz.eval.resume.plan_eval`), after checking that the
+    files it writes are distinct and may be written (existing ones: with ``--force``, or as
+    this run's own when it resumes)."""
+    from episurf_viz.eval.resume import partial_path, plan_eval
+
     fresh = args.fresh or args.force
     plan = plan_eval(settings, args.scenes, args.out, limit=args.limit, fresh=fresh)
     written = [*plan.outputs(), *extra]
@@ -181,11 +202,17 @@ def eval_command(args: argparse.Namespace) -> int:
         _check_distinct(written)
     for path, option in written:
         checks.check_output_file(path, option, force=args.force, exists_ok=plan.resumes)
-    print(f"model: {model}")
-    print(f"preset: {settings.preset}")
-    workers = _local_workers(args)
+    return plan
+
+
+def _announce(args: argparse.Namespace, settings: EvalSettings, plan: EvalPlan) -> tuple[int, int]:
+    """Prints what the run uses (model, preset, threads, backend, outputs, resume) and
+    returns ``(workers, threads)``."""
     from episurf_viz.threads import choose_threads
 
+    print(f"model: {settings.model}")
+    print(f"preset: {settings.preset}")
+    workers = _local_workers(args)
     threads, line = choose_threads(args.threads, workers)
     print(line)
     if args.ray is not None:
@@ -196,19 +223,30 @@ def eval_command(args: argparse.Namespace) -> int:
     start = plan.start_line()
     if start:
         print(start)
+    return workers, threads
+
+
+def _run_with_progress(
+    args: argparse.Namespace, settings: EvalSettings, plan: EvalPlan, workers: int, threads: int
+) -> tuple[dict[str, Any], list[dict]]:
+    """:func:`~episurf_viz.eval.runners.run_eval` with a progress bar; on Ctrl+C, says where
+    the finished sets are kept before the interrupt goes on."""
+    import sys
 
     from tqdm import tqdm
 
+    from episurf_viz.eval.runners import run_eval
+
     bar: list[tqdm] = []
+
+    def progress(done: int, total: int, failed: int) -> None:
+        if not bar:  # created at the first report, so a resumed run's ETA counts new sets
+            bar.append(tqdm(desc="instance sets", unit="set", total=total, initial=done))
+        bar[0].update(done + failed - bar[0].n)
+        bar[0].set_postfix(failed=failed, refresh=True)
+
     try:
-
-        def progress(done: int, total: int, failed: int) -> None:
-            if not bar:  # created at the first report, so a resumed run's ETA counts new sets
-                bar.append(tqdm(desc="instance sets", unit="set", total=total, initial=done))
-            bar[0].update(done + failed - bar[0].n)
-            bar[0].set_postfix(failed=failed, refresh=True)
-
-        summary, records = run_eval(
+        return run_eval(
             settings, plan, workers=workers, progress=progress, threads=threads, ray=args.ray
         )
     except KeyboardInterrupt:
@@ -222,7 +260,13 @@ def eval_command(args: argparse.Namespace) -> int:
     finally:
         if bar:
             bar[0].close()
-    print(format_summary(summary, profile=args.profile))
+
+
+def _write_outputs(args: argparse.Namespace, summary: dict[str, Any], records: list[dict]) -> None:
+    """``--json`` and ``--records`` (each replaced whole), and the line naming every file the
+    run wrote (the results files included)."""
+    import json
+
     files = [Path(p) for p in summary["results_files"]]
     if args.json is not None:
         write_text_atomic(args.json, json.dumps(summary, indent=2))
@@ -232,6 +276,22 @@ def eval_command(args: argparse.Namespace) -> int:
         files.append(args.records)
     if files:
         print(_wrote(files))
+
+
+def eval_command(args: argparse.Namespace) -> int:
+    """BOP metrics over every multi-view group; the paper's table and the worst cases. Checks
+    the output folders first (cheap), then the inputs, then whether the outputs may be
+    replaced, all before any estimate. Exit code 1 if a set failed."""
+    from episurf_viz.eval.report import format_summary
+    from episurf_viz.eval.resume import finish_partial
+
+    extra = _check_output_folders(args)
+    settings = _settings(args)
+    plan = _plan(args, settings, extra)
+    workers, threads = _announce(args, settings, plan)
+    summary, records = _run_with_progress(args, settings, plan, workers, threads)
+    print(format_summary(summary, profile=args.profile))
+    _write_outputs(args, summary, records)
     kept = finish_partial(plan, summary)
     if kept:
         print(kept)

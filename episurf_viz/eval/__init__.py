@@ -1,0 +1,22 @@
+"""``episurf-viz eval``: BOP metrics on every multi-view group, the paper's table, diagnostics.
+
+Every linked instance set of every view group (sets of 1 to V GT crops, the paper's protocol)
+is estimated once with the multi-view method (sets of one crop fall back to the single-view
+method, as in the paper) and, for the single-view rows, once per crop from that crop alone.
+Each estimate gives one BOP result row per view (``cam_T_obj = cam_T_world @ world_T_obj``).
+The rows (:data:`episurf_viz.eval.settings.VARIANTS`, Table 1's order): ``single_view``
+(SurfEmb), ``single_view_depth`` (+ its depth refinement), ``single_view_mv_refined`` and
+``single_view_depth_mv_refined`` (+ the multi-view refinement of each over the linked views),
+``multi_view`` (the best multi-view hypothesis, EpiSurfEmb) and ``multi_view_refined``
+(+ multi-view refinement).
+
+Finished sets are appended to ``<out>.partial.jsonl`` (keyed by the run's settings and code:
+:func:`episurf_viz.eval.settings.code_fingerprint`), so an interrupted or failed run resumes
+where it stopped; a run that completes removes it. Without ``--out`` nothing is kept. Sets run
+in one process, in parallel worker processes or as Ray tasks.
+
+Modules: ``settings`` (the rows, the settings that key a run, the code fingerprint), ``sets``
+(listing the sets, the per-set evaluator), ``diagnostics`` (per-stage shares of good samples),
+``resume`` (the partial file, the plan of a run), ``runners`` (serial, process pool, Ray),
+``report`` (summary, table, worst sets, results CSVs) and ``command`` (the CLI command).
+"""

@@ -1,0 +1,251 @@
+"""What a run reports: the summary (recalls per row and object, error reductions, timings, the
+profile, diagnostics, the worst sets), the paper-like table and the BOP results files."""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.metrics.recall import ImageObjectErrors, recalls
+from core.metrics.results_csv import ResultRow, write_results
+from episurf_viz.eval.settings import SINGLE_VIEW_VARIANTS, VARIANT_NAMES, VARIANTS, EvalSettings
+
+
+def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
+    """One variant's rows grouped per (scene, image, object), the unit BOP's recalls match."""
+    by_key: dict[tuple[int, int, int], list[dict]] = {}
+    for r in results:
+        for row in r[variant]:
+            by_key.setdefault((r["scene_id"], row["im_id"], row["obj_id"]), []).append(row)
+    items = []
+    for k, rows in by_key.items():
+        gt_ids = rows[0]["gt_ids"]
+        items.append(
+            ImageObjectErrors(
+                key=k,
+                scores=np.array([x["score"] for x in rows]),
+                gt_ids=np.array(gt_ids),
+                is_target=np.any([x["is_target"] for x in rows], axis=0),
+                mssd=np.array([x["mssd"] for x in rows]),
+                mspd=np.array([x["mspd"] for x in rows]),
+                vsd=np.array([x["vsd"] for x in rows]),
+            )
+        )
+    return items
+
+
+def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str, list]:
+    """Share of target estimates with MSSD below ``tol`` of the diameter, by set size.
+
+    Multi-view variants: one estimate per set (its MSSD is the same in every view); the
+    single-view variants: one estimate per crop. Returns ``{"<views>": [share, count], ...,
+    "all": [share, count]}``, views as the number of crops in the set.
+    """
+    by_views: dict[str, list[float]] = {}
+    for r in results:
+        rows = r[variant] if variant in SINGLE_VIEW_VARIANTS else r[variant][:1]
+        errs = [row["mssd"][row["is_target"].index(True)] for row in rows]
+        by_views.setdefault(str(len(r["im_ids"])), []).extend(errs)
+        by_views.setdefault("all", []).extend(errs)
+    return {
+        k: [float(np.mean(np.array(e) < tol)), len(e)]
+        for k, e in sorted(by_views.items(), key=lambda kv: (kv[0] == "all", kv[0]))
+    }
+
+
+def _default_dataset() -> str:
+    """The dataset ``scene`` opens without ``--dataset`` (the sample scenes), as a string."""
+    from episurf_viz.paths import sample_scenes_path
+
+    return str(sample_scenes_path())
+
+
+def scene_command(inst, settings: EvalSettings) -> str:
+    """The ``episurf-viz scene`` command that opens a set (a result dict or a
+    :class:`LinkedInstance`) in the debugger with this run's settings."""
+    get = inst.get if isinstance(inst, dict) else lambda k: getattr(inst, k)
+    dataset_arg = (
+        ""
+        if settings.dataset == _default_dataset()
+        else f" --dataset {shlex.quote(settings.dataset)}"
+    )
+    return (
+        f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --group {get('group_id')} "
+        f"--instance {get('gt_id')} --seed {settings.seed} --model {settings.model}"
+        + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
+    )
+
+
+def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
+    """Average recalls per variant and object, error reductions, timings, the profile,
+    diagnostics and the worst sets.
+
+    ``variants[v]``: AR, AR_VSD, AR_MSSD, AR_MSPD, n, views (crops per estimate: 1 for
+    single-view rows, the largest set for the others), ``error_reduction``: 1 - (1 - AR) /
+    (1 - AR of the best single-view row), as the paper compares (None without a single-view
+    row or when that row is perfect).
+    """
+    variants = [v for v in settings.variants if all(v in r for r in results)]
+    summary: dict[str, Any] = {
+        "preset": settings.preset,
+        "config": json.loads(settings.config),
+        "variants": {},
+        "per_object": {},
+        "settings": asdict(settings),
+    }
+    views = max(len(r["im_ids"]) for r in results)
+    for variant in variants:
+        rec = recalls(_items(results, variant))
+        summary["variants"][variant] = {
+            k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")
+        }
+        summary["variants"][variant]["views"] = (
+            1 if variant in ("single_view", "single_view_depth") else views
+        )
+    single = [summary["variants"][v]["AR"] for v in variants if v in SINGLE_VIEW_VARIANTS[:2]]
+    best = max(single) if single else None
+    for row in summary["variants"].values():
+        row["error_reduction"] = (
+            None if best is None or best >= 1.0 else float(1 - (1 - row["AR"]) / (1 - best))
+        )
+    for obj in sorted({r["obj_id"] for r in results}):
+        sub = [r for r in results if r["obj_id"] == obj]
+        summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in variants}
+    summary["within_10pct_mssd"] = {v: within_mssd(results, v) for v in variants}
+    summary["sets"] = len(results)
+    multi = [r["time_multi_s"] for r in results if "time_multi_s" in r]
+    if multi:
+        summary["mean_time_multi_view_s"] = float(np.mean(multi))
+    profiles = [r["profile"] for r in results if "profile" in r]
+    if profiles:
+        parts = sorted({k for p in profiles for k in p})
+        summary["profile_mean_s"] = {
+            k: float(np.sum([p.get(k, 0.0) for p in profiles]) / len(profiles)) for k in parts
+        }
+        summary["mean_time_per_set_s"] = float(np.mean([sum(p.values()) for p in profiles]))
+    diags = [r["diagnostics"] for r in results if "diagnostics" in r]
+    if diags:
+        summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
+    ranked = "multi_view_refined" if "multi_view_refined" in variants else variants[-1]
+    worst = sorted(
+        results,
+        key=lambda r: -max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
+    )
+    summary["worst_by"] = ranked
+    summary["worst"] = [
+        {
+            "set": r["set"],
+            "obj_id": r["obj_id"],
+            "views": len(r["im_ids"]),
+            "mssd_rel": max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
+            "command": scene_command(r, settings),
+        }
+        for r in worst[:10]
+    ]
+    return summary
+
+
+def variant_paths(out_csv: Path) -> dict[str, Path]:
+    """The results file of every variant: refined multi-view in ``out_csv``, the others beside."""
+    return {
+        v: out_csv
+        if v == "multi_view_refined"
+        else out_csv.with_name(f"{out_csv.stem}.{v.replace('_', '-')}{out_csv.suffix}")
+        for v in VARIANTS
+    }
+
+
+def write_variant_csvs(
+    results: list[dict], out_csv: Path, variants: tuple[str, ...] = VARIANTS
+) -> list[Path]:
+    """The refined multi-view rows to ``out_csv``; the other variants beside it."""
+    paths = []
+    for variant, path in variant_paths(out_csv).items():
+        if variant not in variants:
+            continue
+        rows = [
+            ResultRow(
+                r["scene_id"],
+                row["im_id"],
+                row["obj_id"],
+                row["score"],
+                np.array(row["cam_T_obj"]),
+                row["time"],
+            )
+            for r in results
+            for row in r[variant]
+        ]
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
+        try:  # a complete file or the old one, never half of one
+            write_results(tmp, rows)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        paths.append(path)
+    return paths
+
+
+def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
+    """The paper-like table (Table 1's layout), per-object AR, timings, diagnostics, failed
+    and worst sets; ``profile``: also the seconds per part of a set."""
+    names = VARIANT_NAMES
+    lines = [
+        f"{'':<30}{'views':>6}{'AR':>7}{'1-AR':>7}{'AR_VSD':>8}{'AR_MSSD':>9}{'AR_MSPD':>9}"
+        f"{'n':>6}{'err. red.':>11}"
+    ]
+    for v, row in summary["variants"].items():
+        red = row.get("error_reduction")
+        lines.append(
+            f"{names[v]:<30}{row.get('views', ''):>6}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}"
+            f"{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}{row['AR_MSPD']:>9.3f}{row['n']:>6}"
+            + (f"{100 * red:>10.0f}%" if red is not None else f"{'-':>11}")
+        )
+    lines.append("(err. red.: 1 - (1-AR) / (1-AR) of the best single-view row, as in the paper)")
+    shown = list(summary["variants"])
+    short = {v: v.replace("single_view", "sv").replace("multi_view", "mv") for v in shown}
+    lines.append("AR per object: " + " / ".join(short[v] for v in shown))
+    for o, a in summary["per_object"].items():
+        lines.append(f"  object {o:>3}: " + " / ".join(f"{a[v]:.2f}" for v in shown))
+    if "within_10pct_mssd" in summary:
+        lines.append("MSSD < 10 % of the diameter (share of target estimates, by crops per set):")
+        for v, by in summary["within_10pct_mssd"].items():
+            lines.append(
+                f"  {names[v].strip():<28}"
+                + "  ".join(f"{k} views {a:.3f} (n={n})" for k, (a, n) in by.items() if k != "all")
+                + f"  all {by['all'][0]:.3f} (n={by['all'][1]})"
+            )
+    timing = f"{summary['sets']} sets"
+    if "mean_time_multi_view_s" in summary:
+        timing += f"; multi-view estimate {summary['mean_time_multi_view_s']:.1f} s on average"
+    if "mean_time_per_set_s" in summary:
+        timing += f"; {summary['mean_time_per_set_s']:.1f} s per set in all"
+    lines.append(timing)
+    if profile and "profile_mean_s" in summary:
+        prof = summary["profile_mean_s"]
+        total = sum(prof.values()) or 1.0
+        lines.append("seconds per set, by part (mean over sets; --profile):")
+        for part, t in sorted(prof.items(), key=lambda kv: -kv[1]):
+            lines.append(f"  {part:<44}{t:>8.2f} s {100 * t / total:>5.1f} %")
+    if "diagnostics_mean" in summary:
+        lines.append(
+            "stage diagnostics (mean over multi-view sets): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in summary["diagnostics_mean"].items())
+        )
+    if summary.get("failed"):
+        lines.append(f"FAILED sets ({len(summary['failed'])}; the others are in the table):")
+        for f in summary["failed"]:
+            lines.append(f"  {f['set']}: {f['reason']}   reproduce: {f['command']}")
+    by = names.get(summary.get("worst_by", "multi_view_refined"), "").strip()
+    lines.append(f"worst sets by {by} (open one in the debugger with its command):")
+    for w in summary["worst"]:
+        lines.append(
+            f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
+            f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,277 @@
+"""The instance sets of a dataset and the per-set evaluator: every row of one set, its errors
+against every GT, its diagnostics and the seconds per part (:class:`SetEvaluator`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from core.config import EstimatorConfig
+from core.data.bop import BopDataset
+from core.data.crops import CropSet, make_crop_set
+from core.data.groups import LinkedInstance, ViewGroup, dataset_groups, linked_instances
+from core.data.surface import KeysCache
+from core.errors import DataError
+from core.estimator.depth_refine import depth_refine
+from core.estimator.estimate import estimate_pose
+from core.estimator.multiview_refine import refine_over_views
+from core.estimator.problem import Normalisers
+from core.estimator.stages import timed
+from core.metrics.pose_errors import mspd, mssd, symmetric_pixels, symmetric_points, vsd
+from core.metrics.recall import VSD_DELTA_TLESS, VSD_TAUS
+from core.metrics.symmetry import symmetry_transforms
+from core.trace import MemoryTrace
+from episurf_viz.eval.diagnostics import stage_diagnostics
+from episurf_viz.eval.settings import DEPTH_VARIANTS, SINGLE_VIEW_VARIANTS, VARIANTS, EvalSettings
+
+
+def list_sets(ds: BopDataset, scenes: list[int] | None, views: int) -> list[LinkedInstance]:
+    """Every linked instance set of every view group of the chosen scenes."""
+    if scenes:
+        missing = sorted(set(scenes) - set(ds.scene_ids))
+        if missing:
+            raise DataError(f"--scenes: no scene {missing[0]:06d} in {ds.split_path}")
+    out = []
+    for g in dataset_groups(ds, n_views=views):
+        if scenes and g.scene_id not in scenes:
+            continue
+        out.extend(linked_instances(ds, g))
+    return out
+
+
+def set_id(inst: LinkedInstance) -> str:
+    """A set's id, ``<scene, 6 digits>-<group>-<GT index>`` (the key of its records)."""
+    return f"{inst.scene_id:06d}-{inst.group_id}-{inst.gt_id}"
+
+
+_CPU = torch.device("cpu")
+
+
+class Profile:
+    """Seconds spent per part of a set's evaluation (``with prof("part"): ...`` adds up)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, part: str):
+        return timed(self.seconds, part, _CPU)
+
+    def add(self, part: str, seconds: float) -> None:
+        self.seconds[part] = self.seconds.get(part, 0.0) + seconds
+
+    def add_estimate(self, what: str, timings: dict[str, float], total: float) -> None:
+        """An estimate's own stage timings as ``what/<stage>`` (the rest as ``what/other``)."""
+        for stage, t in timings.items():
+            self.add(f"{what}/{stage}", t)
+        self.add(f"{what}/other", max(0.0, total - sum(timings.values())))
+
+
+class SetEvaluator:
+    """Estimates and scores instance sets (one per worker process)."""
+
+    def __init__(self, settings: EvalSettings):
+        from episurf_viz.scene_run import load_model
+
+        self.s = settings
+        self.ds = BopDataset(settings.dataset, split=settings.split)
+        self.model = load_model(settings.model, self.ds, seed=settings.seed)
+        self.cfg = EstimatorConfig.from_dict(json.loads(settings.config))
+        self._renderers: dict[tuple[int, int], Any] = {}
+        # per GT of the current set, (im_id, gt_id): its symmetric model points and pixels and
+        # its depth render, the same for every variant's rows
+        self._gt: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor, np.ndarray]] = {}
+        self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
+        self._normalisers = Normalisers()  # the set's crops, estimated together and alone
+        self._keys: KeysCache = {}  # the model's keys of each object's surface samples
+        self._groups: dict[tuple[int, int], ViewGroup] | None = None  # (scene, group) -> group
+
+    def _renderer(self, w: int, h: int):
+        from core.synth.render_gl import GLRenderer
+
+        if (w, h) not in self._renderers:
+            self._renderers[(w, h)] = GLRenderer(w, h)
+        return self._renderers[(w, h)]
+
+    def run(self, inst: LinkedInstance) -> dict[str, Any]:
+        """Rows of every variant, errors, diagnostics and the profile of one set (JSON-able)."""
+        want = set(self.s.variants)
+        prof = Profile()
+        with prof("crops"):
+            crops = make_crop_set(self.ds, inst, **self.cfg.crop_options())
+        out: dict[str, Any] = {
+            "set": set_id(inst),
+            "scene_id": inst.scene_id,
+            "group_id": inst.group_id,
+            "gt_id": inst.gt_id,
+            "obj_id": inst.obj_id,
+            "im_ids": list(inst.im_ids),
+        }
+        self._gt, self._sensor_depth, self._normalisers = {}, {}, Normalisers()
+        trace = MemoryTrace(draws_wanted=0) if self.s.diagnostics and len(crops) > 1 else None
+        if want & {"multi_view", "multi_view_refined"} or len(crops) == 1:
+            t0 = time.perf_counter()
+            run = self._estimate(crops, trace)
+            t_multi = time.perf_counter() - t0
+            what = "multi_view" if len(crops) > 1 else "single_view"
+            prof.add_estimate(f"{what} estimate", run.result.timings, t_multi)
+            res = run.result
+            out["time_multi_s"] = t_multi
+            with prof("metrics"):
+                out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
+                out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
+            if trace is not None:
+                with prof("diagnostics"):
+                    out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
+        if want & set(SINGLE_VIEW_VARIANTS):
+            self._single_view_rows(crops, want, out, prof, run if len(crops) == 1 else None)
+        for v in VARIANTS:
+            if v not in want:
+                out.pop(v, None)
+        out["profile"] = prof.seconds
+        return out
+
+    def _estimate(self, crops: CropSet, trace: MemoryTrace | None = None):
+        """``estimate_pose`` with the worker's keys and the set's normalisers."""
+        return estimate_pose(
+            crops,
+            self.model,
+            self.ds,
+            config=self.cfg,
+            trace=trace,
+            keys_cache=self._keys,
+            normalisers=self._normalisers,
+        )
+
+    def _single_view_rows(self, crops: CropSet, want: set, out: dict, prof: Profile, run1) -> None:
+        """The single-view rows: SurfEmb's estimate from each crop alone, its depth refinement
+        and the multi-view refinement of both over the set's views (one row per crop each)."""
+        rows: dict[str, list] = {v: [] for v in SINGLE_VIEW_VARIANTS}
+        for v in crops.views:
+            one = replace(crops, views=[v])
+            if run1 is not None:  # a one-crop set: its multi-view estimate is the single-view one
+                r1, t_sv = run1, out["time_multi_s"]
+            else:
+                t0 = time.perf_counter()
+                r1 = self._estimate(one)
+                t_sv = time.perf_counter() - t0
+                prof.add_estimate("single_view estimate", r1.result.timings, t_sv)
+            score = r1.result.score
+            starts = {"single_view": (r1.result.world_T_obj, t_sv)}
+            if want & set(DEPTH_VARIANTS):
+                t0 = time.perf_counter()
+                with prof("depth refinement"):
+                    world = self._depth_refined(v, r1)
+                starts["single_view_depth"] = (world, t_sv + time.perf_counter() - t0)
+            for name, (world, t) in starts.items():
+                if name in want:
+                    with prof("metrics"):
+                        rows[name] += self._rows(one, world, score, t)
+                refined = f"{name}_mv_refined"
+                if refined in want:
+                    t0 = time.perf_counter()
+                    with prof("multi-view refinement of single-view"):
+                        world_r, _ = refine_over_views(
+                            self.ds,
+                            crops,
+                            self.model,
+                            world,
+                            self.cfg,
+                            keys_cache=self._keys,
+                            group_im_ids=self._group_im_ids(crops),
+                        )
+                    t_r = t + time.perf_counter() - t0
+                    with prof("metrics"):
+                        rows[refined] += self._rows(one, world_r, score, t_r)
+        for name, r in rows.items():
+            if name in want:
+                out[name] = r
+
+    def _group_im_ids(self, crops: CropSet) -> tuple[int, ...]:
+        """Every image of the view group of ``crops`` (the reference refines over them all)."""
+        if self._groups is None:
+            groups = dataset_groups(self.ds, n_views=self.s.views)
+            self._groups = {(g.scene_id, g.group_id): g for g in groups}
+        return self._groups[(crops.scene_id, crops.group_id)].im_ids
+
+    def _depth_refined(self, v, r1) -> np.ndarray:
+        """``world_T_obj`` of a single-view estimate after SurfEmb's depth refinement."""
+        p = r1.problem
+        cam_T_obj = v.cam_T_world @ r1.result.world_T_obj
+        mesh = self.ds.mesh(p.obj_id)
+        depth_render = self._renderer(p.r, p.r).depth_only([mesh], [cam_T_obj], v.K_crop)
+        ref = depth_refine(
+            cam_T_obj,
+            p.mask_logits[0].cpu().numpy(),
+            p.queries[0].reshape(p.r, p.r, -1).cpu().numpy(),
+            v.K_crop,
+            v.K,
+            self._depth_image(v.scene_id, v.im_id),
+            depth_render,
+        )
+        return v.world_T_cam @ ref.cam_T_obj
+
+    def _depth_image(self, scene_id: int, im_id: int) -> np.ndarray:
+        """(H, W) sensor depth of an image of the current set, mm (read once per set)."""
+        if im_id not in self._sensor_depth:
+            self._sensor_depth[im_id] = self.ds.scene(scene_id).depth(im_id)
+        return self._sensor_depth[im_id]
+
+    def _rows(self, crops: CropSet, world_T_obj: np.ndarray, score: float, t: float) -> list:
+        """One row per view, with its errors against every GT of the object in that image."""
+        rows = []
+        scene = self.ds.scene(crops.scene_id)
+        info = self.ds.object(crops.obj_id)
+        mesh = self.ds.mesh(crops.obj_id)
+        pts = torch.tensor(np.asarray(mesh.vertices), dtype=torch.float64)
+        syms = torch.tensor(symmetry_transforms(info))
+        for v in crops.views:
+            cam_T_obj = v.cam_T_world @ world_T_obj
+            gts = [g for g in scene.gt(v.im_id) if g.obj_id == crops.obj_id]
+            T = torch.tensor(cam_T_obj)[None]
+            e_mssd, e_mspd, e_vsd = [], [], []
+            w, h = v.image_size
+            ren = self._renderer(w, h)
+            depth_test = self._depth_image(crops.scene_id, v.im_id)
+            d_est = ren.depth_only([mesh], [cam_T_obj], v.K)
+            for g in gts:
+                G = torch.tensor(g.cam_T_obj)
+                key = (v.im_id, g.gt_id)
+                K = torch.tensor(v.K)
+                if key not in self._gt:
+                    at_gt = symmetric_points(G, pts, syms)
+                    depth_gt = ren.depth_only([mesh], [g.cam_T_obj], v.K)
+                    self._gt[key] = (at_gt, symmetric_pixels(K, at_gt), depth_gt)
+                at_gt, px_gt, depth_gt = self._gt[key]
+                e_mssd.append(float(mssd(T, G, pts, syms, at_gt)[0][0]) / info.diameter)
+                e_mspd.append(float(mspd(T, G, K, pts, syms, w, px_gt)[0]))
+                e_vsd.append(
+                    vsd(
+                        d_est,
+                        depth_gt,
+                        depth_test,
+                        v.K,
+                        VSD_DELTA_TLESS,
+                        VSD_TAUS,
+                        info.diameter,
+                    ).tolist()
+                )
+            rows.append(
+                {
+                    "im_id": v.im_id,
+                    "obj_id": crops.obj_id,
+                    "score": float(score),
+                    "cam_T_obj": cam_T_obj.tolist(),
+                    "time": float(t),
+                    "gt_ids": [g.gt_id for g in gts],
+                    "is_target": [g.gt_id == crops.gt_id for g in gts],
+                    "mssd": e_mssd,
+                    "mspd": e_mspd,
+                    "vsd": e_vsd,
+                }
+            )
+        return rows

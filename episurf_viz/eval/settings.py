@@ -1,0 +1,172 @@
+"""The rows of eval's table, the settings that determine a run's results (its resume key) and
+the fingerprint of the code that computes them."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from core.config import canonical_preset, preset_config
+from core.errors import DataError
+
+VARIANTS = (
+    "single_view",
+    "single_view_depth",
+    "single_view_mv_refined",
+    "single_view_depth_mv_refined",
+    "multi_view",
+    "multi_view_refined",
+)
+"""Every row of the table, in the paper's order (Table 1): SurfEmb single-view; + its depth
+refinement; + the multi-view refinement of each (over the linked views); the multi-view
+hypotheses (EpiSurfEmb); + multi-view refinement."""
+
+SINGLE_VIEW_VARIANTS = VARIANTS[:4]
+DEPTH_VARIANTS = ("single_view_depth", "single_view_depth_mv_refined")
+VARIANT_NAMES = {
+    "single_view": "SurfEmb single-view",
+    "single_view_depth": "  + depth refinement",
+    "single_view_mv_refined": "  + multi-view refinement",
+    "single_view_depth_mv_refined": "  + depth + multi-view ref.",
+    "multi_view": "multi-view hypotheses",
+    "multi_view_refined": "  + multi-view refinement",
+}
+
+
+def parse_variants(text: str | None) -> tuple[str, ...]:
+    """``--variants``: comma-separated names of :data:`VARIANTS` (any order; ``all``); returned
+    in the table's order. DataError naming the unknown one."""
+    if text is None or text.strip() == "all":
+        return VARIANTS
+    names = [t.strip().replace("-", "_") for t in text.split(",") if t.strip()]
+    for n in names:
+        if n not in VARIANTS:
+            raise DataError(
+                f"--variants: unknown variant {n!r}; expected some of "
+                + ", ".join(v.replace("_", "-") for v in VARIANTS)
+                + " (comma-separated) or all"
+            )
+    if not names:
+        raise DataError("--variants: expected at least one variant name")
+    return tuple(v for v in VARIANTS if v in names)
+
+
+#: The packages whose versions change eval's numbers (part of :func:`code_fingerprint`).
+NUMERIC_PACKAGES = (
+    "torch",
+    "numpy",
+    "scipy",
+    "numba",
+    "llvmlite",
+    "trimesh",
+    "pyrender-maintained",
+)
+
+#: The source files of ``episurf_viz/`` outside this package that shape eval's numbers besides
+#: ``core/``: the model loader.
+OTHER_SOURCES = ("scene_run.py",)
+
+
+def _py_files(folder: Path, prefix: str) -> dict[str, Path]:
+    """Every ``.py`` file under ``folder`` (``__pycache__`` left out), by ``prefix/<relative
+    path>``."""
+    return {
+        f"{prefix}/{p.relative_to(folder).as_posix()}": p
+        for p in folder.rglob("*.py")
+        if "__pycache__" not in p.relative_to(folder).parts
+    }
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> tuple[str, dict[str, Any]]:
+    """What code computes an evaluation: ``(digest, about)``.
+
+    ``about``: ``version`` (the package's), ``files`` (``{path: SHA-256, first 12 hex
+    digits}``, sorted by path, of every ``.py`` file of ``core/`` and of this package,
+    ``episurf_viz/eval/`` (rows, metrics' inputs, the summary, the runners), ``__pycache__``
+    left out, and of :data:`OTHER_SOURCES` in ``episurf_viz/``) and ``packages``
+    (:data:`NUMERIC_PACKAGES`' installed versions). ``digest``: 16 hex digits of SHA-256 over
+    all of it (the full file digests). Reading ~60 small files: a few milliseconds, once per
+    process (the code a process runs is what it imported at its start)."""
+    from importlib import metadata
+
+    import core
+
+    eval_dir = Path(__file__).resolve().parent
+    paths = _py_files(Path(core.__file__).resolve().parent, "core")
+    paths.update(_py_files(eval_dir, "episurf_viz/eval"))
+    paths.update({f"episurf_viz/{name}": eval_dir.parent / name for name in OTHER_SOURCES})
+    full = {rel: hashlib.sha256(paths[rel].read_bytes()).hexdigest() for rel in sorted(paths)}
+    packages = {}
+    for name in NUMERIC_PACKAGES:
+        try:
+            packages[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            packages[name] = "not installed"
+    about = {
+        "version": core.__version__,
+        "files": {rel: d[:12] for rel, d in full.items()},
+        "packages": packages,
+    }
+    blob = json.dumps({**about, "files": full}, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16], about
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What determines an evaluation's results (the resume key).
+
+    ``config`` (the estimator's parameters as JSON), ``model_digest`` (SHA-256 of the model
+    file, ``oracle`` for the oracle) and ``code`` (:func:`code_fingerprint`: the package
+    version, the source of ``core/`` and of eval, the numeric packages' versions) are filled in
+    when left empty, so a resume notices a changed estimator default, a model file replaced at
+    the same path or a change of the code. ``variants``: the rows computed (:data:`VARIANTS`,
+    the table's order).
+    """
+
+    dataset: str
+    split: str | None
+    model: str
+    views: int
+    seed: int
+    diagnostics: bool
+    preset: str = "reference"
+    config: str = ""
+    model_digest: str = ""
+    variants: tuple[str, ...] = VARIANTS
+    code: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "preset", canonical_preset(self.preset))
+        if not self.config:
+            cfg = preset_config(self.preset, seed=self.seed).to_dict()
+            object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
+        if not self.model_digest:
+            object.__setattr__(self, "model_digest", _model_digest(self.model))
+        if not self.code:
+            object.__setattr__(self, "code", code_fingerprint()[0])
+        object.__setattr__(self, "variants", tuple(v for v in VARIANTS if v in self.variants))
+
+    def key(self) -> str:
+        """16 hex digits of SHA-256 over every field (the partial file's key of a run)."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _model_digest(spec: str) -> str:
+    """SHA-256 (first 16 hex digits) of a model file; the spec itself for ``oracle`` or a
+    missing file (loading it reports that)."""
+    path = Path(spec)
+    if spec == "oracle" or not path.is_file():
+        return spec
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise DataError(f"--model {spec}: cannot read the file ({e.strerror})") from None
+    return h.hexdigest()[:16]
