@@ -1,11 +1,11 @@
 """``episurf-viz bench``: per-stage timings of the estimator (reported, never asserted).
 
-Runs the estimator on sample scene 000001 (first 4-view group, first instance
-seen in >= 2 views) with the paper's defaults and the null trace, several
-times, and reports the median time of every stage, the peak resident memory,
-the overhead of a full in-memory trace, whether the pose is the same on 1 thread,
-the wall time of ``scene 000001 --no-serve --save`` and its parts (:mod:`episurf_viz.scene_bench`),
-and how the time grows with the number of mask samples, views and surface samples.
+Runs the estimator on sample scene 000001 (first 4-view group, first instance seen in >= 2
+views) at a preset's parameters (``reference`` by default) with the oracle model and the null
+trace, several times, and reports the median time of every stage, the peak resident memory,
+the overhead of a full in-memory trace, whether the pose is the same on 1 thread, the wall time
+of ``scene 000001 --no-serve --save`` and its parts (:mod:`episurf_viz.scene_bench`), and how
+the time grows with the number of mask samples, views and surface samples.
 """
 
 from __future__ import annotations
@@ -104,6 +104,108 @@ def _busy_processes(n: int) -> list:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
+def _under_load(
+    crops: CropSet,
+    model,
+    ds: BopDataset,
+    cfg: EstimatorConfig,
+    repeats: int,
+    device: str,
+    threads: int | str,
+    load: int,
+) -> dict[str, Any]:
+    """The estimate timed beside ``load`` busy processes of the benchmark's own (threads chosen
+    again for them, and once more after they end): ``{"processes", "threads", "stages",
+    "total_s"}``."""
+    from episurf_viz.threads import apply_threads
+
+    busy = _busy_processes(load)
+    try:
+        time.sleep(0.5)  # let them start
+        loaded_line = apply_threads(threads)
+        loaded = _time_runs(crops, model, ds, cfg, repeats, device)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait()
+        apply_threads(threads)
+    return {
+        "processes": load,
+        "threads": loaded_line,
+        "stages": {k: v for k, v in loaded.items() if k != "total_s"},
+        "total_s": loaded["total_s"],
+    }
+
+
+def _scaling(
+    crops: CropSet,
+    model,
+    ds: BopDataset,
+    cfg: EstimatorConfig,
+    device: str,
+    say: Callable[[str], None],
+) -> dict[str, dict[str, float]]:
+    """Total seconds (one run each) as the mask samples, the views and the surface samples
+    grow: ``{"n_mask_samples": {n: s}, "views": {v: s}, "n_surface": {n: s}}``."""
+    grow: dict[str, dict[str, float]] = {"n_mask_samples": {}, "views": {}, "n_surface": {}}
+    for n in (1000, 2500, 5000, 10000):
+        say(f"scaling: {n} mask samples")
+        grow["n_mask_samples"][str(n)] = _time_runs(
+            crops, model, ds, replace(cfg, n_mask_samples=n), 1, device
+        )["total_s"]
+    for v in range(2, len(crops) + 1):
+        say(f"scaling: {v} views")
+        sub = replace(crops, views=crops.views[:v])
+        grow["views"][str(v)] = _time_runs(sub, model, ds, cfg, 1, device)["total_s"]
+    for n in (10_000, 20_000, 40_000, 70_000):
+        say(f"scaling: {n} surface samples")
+        grow["n_surface"][str(n)] = _time_runs(
+            crops, model, ds, replace(cfg, n_surface=n), 1, device
+        )["total_s"]
+    return grow
+
+
+def _stage_report(
+    crops: CropSet,
+    model,
+    ds: BopDataset,
+    cfg: EstimatorConfig,
+    preset: str,
+    repeats: int,
+    device: str,
+    thread_line: str,
+) -> dict[str, Any]:
+    """The quiet runs: a warm-up estimate, the median stage times with the null trace and the
+    total with a full in-memory trace, the peak RSS and the parameters."""
+    estimate_pose(crops, model, ds, config=replace(cfg, n_mask_samples=500), device=device)
+    stages = _time_runs(crops, model, ds, cfg, repeats, device)
+    total = stages.pop("total_s")
+    traced = _time_runs(
+        crops,
+        model,
+        ds,
+        cfg,
+        max(1, repeats // 2),
+        device,
+        trace_factory=lambda: MemoryTrace(draws_wanted=8),
+    )
+    return {
+        "stages": stages,
+        "total_s": total,
+        "threads": thread_line,
+        "total_with_memory_trace_s": traced["total_s"],
+        "peak_rss_mb": _peak_rss_mb(),
+        "params": {
+            "preset": preset,
+            **cfg.to_dict(),
+            "views": len(crops),
+            "res": crops.res,
+            "device": device,
+            "threads": torch.get_num_threads(),
+        },
+    }
+
+
 def run_bench(
     dataset: Path | None = None,
     preset: str = "reference",
@@ -137,55 +239,17 @@ def run_bench(
         f"scene 000001, object {crops.obj_id}, {len(crops)} views, crop {crops.res} px, "
         f"device {device}, {torch.get_num_threads()} threads, {repeats} runs per setting"
     )
-    estimate_pose(crops, model, ds, config=replace(cfg, n_mask_samples=500), device=device)
-    stages = _time_runs(crops, model, ds, cfg, repeats, device)
-    total = stages.pop("total_s")
-    traced = _time_runs(
-        crops,
-        model,
-        ds,
-        cfg,
-        max(1, repeats // 2),
-        device,
-        trace_factory=lambda: MemoryTrace(draws_wanted=8),
-    )
-    report: dict[str, Any] = {
-        "stages": stages,
-        "total_s": total,
-        "threads": thread_line,
-        "total_with_memory_trace_s": traced["total_s"],
-        "peak_rss_mb": _peak_rss_mb(),
-        "params": {
-            "preset": preset,
-            **cfg.to_dict(),
-            "views": len(crops),
-            "res": crops.res,
-            "device": device,
-            "threads": torch.get_num_threads(),
-        },
-    }
+    report = _stage_report(crops, model, ds, cfg, preset, repeats, device, thread_line)
     if device == "cpu":
         say("the same pose on 1 thread?")
         report["thread_independence"] = thread_independence(crops, model, ds, cfg, device)
     if load:
         say(f"under load: {load} busy processes")
-        busy = _busy_processes(load)
-        try:
-            time.sleep(0.5)  # let them start
-            loaded_line = apply_threads(threads)
-            loaded = _time_runs(crops, model, ds, cfg, repeats, device)
-        finally:
-            for b in busy:
-                b.kill()
-                b.wait()
-            apply_threads(threads)
-        report["load"] = {
-            "processes": load,
-            "threads": loaded_line,
-            "stages": {k: v for k, v in loaded.items() if k != "total_s"},
-        }
-        report["loaded_total_s"] = loaded["total_s"]
-        report["load_ratio"] = loaded["total_s"] / total
+        loaded = _under_load(crops, model, ds, cfg, repeats, device, threads, load)
+        loaded_total = loaded.pop("total_s")
+        report["load"] = loaded
+        report["loaded_total_s"] = loaded_total
+        report["load_ratio"] = loaded_total / report["total_s"]
     if scene:
         from episurf_viz.scene_bench import scene_split
 
@@ -195,22 +259,7 @@ def run_bench(
         say("viewer latency")
         report["viewer_ms"] = viewer_latency(dataset, device)
     if scaling:
-        grow: dict[str, dict[str, float]] = {"n_mask_samples": {}, "views": {}, "n_surface": {}}
-        for n in (1000, 2500, 5000, 10000):
-            say(f"scaling: {n} mask samples")
-            grow["n_mask_samples"][str(n)] = _time_runs(
-                crops, model, ds, replace(cfg, n_mask_samples=n), 1, device
-            )["total_s"]
-        for v in range(2, len(crops) + 1):
-            say(f"scaling: {v} views")
-            sub = replace(crops, views=crops.views[:v])
-            grow["views"][str(v)] = _time_runs(sub, model, ds, cfg, 1, device)["total_s"]
-        for n in (10_000, 20_000, 40_000, 70_000):
-            say(f"scaling: {n} surface samples")
-            grow["n_surface"][str(n)] = _time_runs(
-                crops, model, ds, replace(cfg, n_surface=n), 1, device
-            )["total_s"]
-        report["scaling_total_s"] = grow
+        report["scaling_total_s"] = _scaling(crops, model, ds, cfg, device, say)
     return report
 
 
