@@ -22,9 +22,14 @@ import argparse
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from episurf_viz.paths import sample_scenes_path
+
+if TYPE_CHECKING:
+    from core.data.bop import BopDataset
+    from core.training.config import CompactConfig, TrainConfig
+    from core.training.train import TrainEvent
 
 SAMPLE_OBJECT_WEIGHTS = ((7, 4.0), (1, 2.0))
 """``--object-weights`` when training on the sample scenes (the shipped model's recipe): the
@@ -32,9 +37,9 @@ keyed bushing (7) and the plain box (1), the two objects whose pose hinges on sm
 no features, are drawn 4x and 2x as often. Any other dataset: all objects alike."""
 
 SAMPLE_RING_NEGATIVES = ((7, 8),)
-"""``--ring-negatives`` when training on the sample scenes (the shipped model's recipe since
-session 16): 8 ring negatives per pixel of the keyed bushing (7), the nearly rotationally
-symmetric part. Any other dataset: none (SurfEmb)."""
+"""``--ring-negatives`` when training on the sample scenes (the shipped model's recipe): 8 ring
+negatives per pixel of the keyed bushing (7), the nearly rotationally symmetric part. Any other
+dataset: none (SurfEmb)."""
 
 
 def _model_default(name: str):
@@ -115,12 +120,8 @@ def _widths(text: str) -> tuple[int, ...]:
     return out
 
 
-def add_train_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
-    from core.training.config import TrainConfig
-    from episurf_viz import checks
-
-    d = TrainConfig()
+def _add_output_arguments(p: argparse.ArgumentParser) -> None:
+    """``--dataset``, ``--split``, ``--out``, ``--resume`` and ``--force``."""
     p.add_argument("--dataset", type=Path, default=None, help="BOP dataset (default: samples)")
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
     p.add_argument(
@@ -132,9 +133,16 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--resume", action="store_true", help="continue from <out>.ckpt")
     p.add_argument("--force", action="store_true", help="replace an existing <out> and <out>.ckpt")
+
+
+def _add_schedule_arguments(p: argparse.ArgumentParser, d: TrainConfig) -> None:
+    """The run's numbers (steps, batch, learning rates, resolution, seed, intervals, pool);
+    ``d``: the :class:`core.training.config.TrainConfig` defaults they name."""
+    from episurf_viz import checks
+
     steps, batch = checks.count_to(STEPS_MAX), checks.count_to(BATCH_MAX)
     val_size, pool = checks.count_to(VAL_SIZE_MAX), checks.count0_to(POOL_MAX)
-    renders, threads = checks.count0_to(RENDER_PER_STEP_MAX), checks.count_to(checks.THREADS_MAX)
+    renders = checks.count0_to(RENDER_PER_STEP_MAX)
     rng = checks.range_text
     p.add_argument(
         "--steps", type=steps, default=None, help=f"training steps, {rng(steps)} ({d.steps})"
@@ -193,6 +201,11 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help=f"new renders per step, {rng(renders)} ({d.render_per_step})",
     )
+
+
+def _add_recipe_arguments(p: argparse.ArgumentParser, d: TrainConfig) -> None:
+    """What is learnt and by which network: object weights, ring negatives, stage widths;
+    ``d``: the :class:`core.training.config.TrainConfig` defaults."""
     p.add_argument(
         "--object-weights",
         type=_object_weights,
@@ -229,8 +242,18 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         + ",".join(map(str, _model_default("dec_widths")))
         + ")",
     )
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """``--threads``, ``--max-minutes`` and ``--log``."""
+    from episurf_viz import checks
+
+    threads = checks.count_to(checks.THREADS_MAX)
     p.add_argument(
-        "--threads", type=threads, default=1, help=f"torch CPU threads, {rng(threads)} (1)"
+        "--threads",
+        type=threads,
+        default=1,
+        help=f"torch CPU threads, {checks.range_text(threads)} (1)",
     )
     p.add_argument(
         "--max-minutes",
@@ -239,6 +262,17 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         help="stop and save after this wall time",
     )
     p.add_argument("--log", type=Path, default=None, help="append progress lines to this file")
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``train`` sub-command's arguments (``--dataset`` / ``--split`` included)."""
+    from core.training.config import TrainConfig
+
+    d = TrainConfig()
+    _add_output_arguments(p)
+    _add_schedule_arguments(p, d)
+    _add_recipe_arguments(p, d)
+    _add_run_arguments(p)
 
 
 def check_train_outputs(args: argparse.Namespace, dataset_root: Path) -> Path:
@@ -368,8 +402,90 @@ def train_config_from_args(args: argparse.Namespace, dataset_root: Path):
     return cfg
 
 
+def _checked_configs(
+    args: argparse.Namespace, dataset: BopDataset
+) -> tuple[TrainConfig, CompactConfig]:
+    """The run's training and model parameters, checked against the dataset (object ids, ring
+    negatives' objects, ``models_info.json``), each other (stage counts, ``--res``) and the
+    machine's memory: DataError before any render."""
+    from core.errors import DataError
+    from core.training.config import CompactConfig
+    from core.training.train import ring_specs, target_probabilities
+
+    cfg = train_config_from_args(args, dataset.root)
+    target_probabilities(list(dataset.obj_ids), cfg.object_weights)
+    ring_specs(dataset, list(dataset.obj_ids), cfg)
+    dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
+    model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
+    for name in ("widths", "dec_widths"):
+        if getattr(args, name, None) is not None:
+            setattr(model_cfg, name, getattr(args, name))
+    try:
+        model_cfg.check()
+    except DataError as e:
+        raise DataError(f"--widths / --dec-widths / --res: {e}") from None
+    check_train_memory(cfg, model_cfg)
+    return cfg, model_cfg
+
+
+class _TrainLog:
+    """A run's progress: the tqdm bar (loss terms per step), validation and info lines on the
+    terminal, and the same lines, time-stamped, appended to ``log_path`` (with every 25th
+    step's numbers). ``obj_ids``: the dataset's objects, which validation reports by index."""
+
+    def __init__(self, total: int, log_path: Path | None, obj_ids: list[int]) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc="train", unit="step", dynamic_ncols=True)
+        self.log_path, self.obj_ids = log_path, obj_ids
+
+    def _append(self, line: str) -> None:
+        if self.log_path is not None:
+            with open(self.log_path, "a") as f:
+                f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
+
+    def line(self, text: str) -> None:
+        """``text`` on the terminal (above the bar) and in the log file."""
+        self.bar.write(text)
+        self._append(text)
+
+    def __call__(self, e: TrainEvent) -> None:
+        """:func:`core.training.train.train`'s progress callback."""
+        s = e.stats
+        if e.kind == "step":
+            self.bar.total = e.total
+            self.bar.n = e.step
+            self.bar.set_postfix(
+                loss=f"{s['loss']:.3f}", nce=f"{s['nce']:.3f}", bce=f"{s['bce']:.3f}", refresh=False
+            )
+            self.bar.refresh()
+            if e.step % 25 == 0:
+                self._append(
+                    f"step {e.step}/{e.total} loss {s['loss']:.4f} nce {s['nce']:.4f} "
+                    f"bce {s['bce']:.4f} aux {s['aux']:.4f} lr {s['lr']:.2e} "
+                    f"{s['s_per_step']:.2f} s/step"
+                )
+        elif e.kind == "val":
+            per_obj = ", ".join(
+                f"{self.obj_ids[int(k.split('/')[1])]}: {100 * v:.0f} %"
+                for k, v in s.items()
+                if k.startswith("mode_within_10pct/")
+            )
+            self.line(
+                f"val @ {e.step}: log-likelihood {s['ll']:.3f}, mode error median "
+                f"{100 * s['mode_err']:.1f} % of the diameter ({100 * s['mode_within_10pct']:.0f} "
+                f"% within 10 %; by object {per_obj}), mask IoU {s['mask_iou']:.3f}"
+            )
+        elif e.kind == "info":
+            self.line(f"[{e.step}] {e.message}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def train_command(args: argparse.Namespace) -> int:
-    """Run training as the ``train`` command does (see the module docstring)."""
+    """Run training as the ``train`` command does (see the module docstring): every check
+    before torch is imported or anything is rendered, then :func:`core.training.train.train`."""
     threads = int(getattr(args, "threads", 1) or 1)
     os.environ.setdefault("LP_NUM_THREADS", str(threads))  # Mesa's software rasteriser
     from core.data.bop import BopDataset
@@ -377,69 +493,12 @@ def train_command(args: argparse.Namespace) -> int:
     dataset = BopDataset(getattr(args, "dataset", None) or sample_scenes_path(), args.split)
     out = check_train_outputs(args, dataset.root)
     import torch
-    from tqdm import tqdm
 
-    from core.errors import DataError
-    from core.training.config import CompactConfig
-    from core.training.train import TrainEvent, ring_specs, target_probabilities, train
+    from core.training.train import train
 
     torch.set_num_threads(threads)
-    cfg = train_config_from_args(args, dataset.root)
-    target_probabilities(list(dataset.obj_ids), cfg.object_weights)  # DataError before renders
-    ring_specs(dataset, list(dataset.obj_ids), cfg)  # likewise
-    dataset.objects  # noqa: B018 (a broken models_info.json is reported before any render)
-    model_cfg = CompactConfig(n_objs=len(dataset.obj_ids), res=cfg.res)
-    for name in ("widths", "dec_widths"):
-        if getattr(args, name, None) is not None:
-            setattr(model_cfg, name, getattr(args, name))
-    try:
-        model_cfg.check()  # the stage counts and --res, before any render
-    except DataError as e:
-        raise DataError(f"--widths / --dec-widths / --res: {e}") from None
-    check_train_memory(cfg, model_cfg)
-    log_path = getattr(args, "log", None)
-    bar = tqdm(total=cfg.steps, desc="train", unit="step", dynamic_ncols=True)
-
-    obj_ids = list(dataset.obj_ids)  # validation reports objects by index
-
-    def log(line: str) -> None:
-        tqdm.write(line)
-        if log_path is not None:
-            with open(log_path, "a") as f:
-                f.write(f"{time.strftime('%H:%M:%S')} {line}\n")
-
-    def progress(e: TrainEvent) -> None:
-        if e.kind == "step":
-            bar.total = e.total
-            bar.n = e.step
-            s = e.stats
-            bar.set_postfix(
-                loss=f"{s['loss']:.3f}", nce=f"{s['nce']:.3f}", bce=f"{s['bce']:.3f}", refresh=False
-            )
-            bar.refresh()
-            if log_path is not None and e.step % 25 == 0:
-                with open(log_path, "a") as f:
-                    f.write(
-                        f"{time.strftime('%H:%M:%S')} step {e.step}/{e.total} loss {s['loss']:.4f} "
-                        f"nce {s['nce']:.4f} bce {s['bce']:.4f} aux {s['aux']:.4f} "
-                        f"lr {s['lr']:.2e} "
-                        f"{s['s_per_step']:.2f} s/step\n"
-                    )
-        elif e.kind == "val":
-            s = e.stats
-            per_obj = ", ".join(
-                f"{obj_ids[int(k.split('/')[1])]}: {100 * v:.0f} %"
-                for k, v in s.items()
-                if k.startswith("mode_within_10pct/")
-            )
-            log(
-                f"val @ {e.step}: log-likelihood {s['ll']:.3f}, mode error median "
-                f"{100 * s['mode_err']:.1f} % of the diameter ({100 * s['mode_within_10pct']:.0f} "
-                f"% within 10 %; by object {per_obj}), mask IoU {s['mask_iou']:.3f}"
-            )
-        elif e.kind == "info":
-            log(f"[{e.step}] {e.message}")
-
+    cfg, model_cfg = _checked_configs(args, dataset)
+    log = _TrainLog(cfg.steps, getattr(args, "log", None), list(dataset.obj_ids))
     try:
         state = train(
             dataset,
@@ -447,15 +506,15 @@ def train_command(args: argparse.Namespace) -> int:
             cfg,
             model_cfg=model_cfg,
             resume=bool(getattr(args, "resume", False)),
-            progress=progress,
+            progress=log,
             max_minutes=getattr(args, "max_minutes", None),
         )
     finally:
-        bar.close()
+        log.close()
     size = Path(out).stat().st_size / 1e6
     ckpt = Path(out).with_name(Path(out).name + ".ckpt")
     also = f" and {ckpt} (to resume)" if ckpt.is_file() else ""
-    log(f"wrote {out} ({size:.1f} MB){also} after {state['step']} steps")
+    log.line(f"wrote {out} ({size:.1f} MB){also} after {state['step']} steps")
     return 0
 
 
