@@ -44,7 +44,7 @@ def test_own_threads_are_not_counted_as_load():
     quiet machine: every core is chosen."""
     torch_threads = max(2, cpu_cores())
     env = {**os.environ, "OMP_NUM_THREADS": str(torch_threads)}
-    base = busy_cores()  # what else runs on this machine now (0 on a quiet one)
+    base = busy_cores()  # what else runs on the machine (0 on a quiet one)
     out = subprocess.run(
         [sys.executable, "-c", _CHOOSE_AFTER_TORCH], capture_output=True, text=True, env=env
     )
@@ -56,7 +56,7 @@ def test_own_threads_are_not_counted_as_load():
 def test_auto_leaves_the_busy_cores_alone():
     """1 and 2 real busy processes: ``cores - 1`` and ``cores - 2`` threads (at least 1)."""
     cores = cpu_cores()
-    base = busy_cores()  # what else runs on this machine now (0 on a quiet one)
+    base = busy_cores()  # what else runs on the machine (0 on a quiet one)
     for k in (1, 2):
         busy = _spinners(k)
         try:
