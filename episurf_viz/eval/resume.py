@@ -153,7 +153,7 @@ class PartialWriter:
         self._file: TextIO | None = None
 
     def append(self, result: dict[str, Any]) -> None:
-        """One finished set's record (:meth:`SetEvaluator.run`'s result)."""
+        """One finished set's record (:meth:`episurf_viz.eval.sets.SetEvaluator.run`'s result)."""
         if self.path is None:
             return
         if self._file is None:
