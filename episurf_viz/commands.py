@@ -246,12 +246,13 @@ def cmd_scene(args: argparse.Namespace) -> int:
             temp_dir = None  # the printed recording is this command's result: kept
             return 0
 
+        from episurf_viz.scene_actions import scene_actions
         from episurf_viz.viser import ViserDebugger
 
         viewer = serve_recording(rrd, port=args.rerun_port)
         debugger = None
         try:
-            debugger = ViserDebugger(sr, port=args.port or free_port())
+            debugger = ViserDebugger(sr, port=args.port or free_port(), actions=scene_actions(sr))
             print(f"viser debugger:     {debugger.url}")
             print(f"rerun web viewer:   {viewer.url}")
             print("press Ctrl+C to stop")

@@ -18,7 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from core.metrics.symmetry import symmetric_point_distance
 from core.trace import Draw
 from episurf_viz.view import style
 from episurf_viz.view.scene import SceneView
@@ -62,6 +64,11 @@ class DrawView:
         x: (C, K, 3) world mm; ``x_err``: (C, K) mm or None; ``x_colors``: (C, K, 3) uint8
             error colours (the one error scale).
         ray1: (2, 3) world segment of u1's ray; ``rays2``: (C, K, 2, 3) of the u2s' rays.
+        peak: index of the surface sample where p(c | u1) peaks.
+        on_object: whether u1 is on the object by GT (its amodal mask; None without GT).
+        peak_err: symmetry-aware distance of the peak sample from u1's GT surface point, mm
+            (min over the object's symmetries S of ``|peak - S true|``, as core's ``c_err``);
+            None without GT or off the object.
     """
 
     draw: Draw
@@ -84,6 +91,9 @@ class DrawView:
     x_colors: np.ndarray
     ray1: np.ndarray
     rays2: np.ndarray
+    peak: int
+    on_object: bool | None
+    peak_err: float | None
 
     def line_points(self, c: int | None = None) -> tuple[list[int], list[np.ndarray], np.ndarray]:
         """What a viewer draws along the lines: p(u2|u1,c) of drawn c ``c`` (None: the mean
@@ -128,6 +138,23 @@ class DrawView:
             )
         return "  \n".join(out)
 
+    def probe_text(self, diameter: float) -> str:
+        """A probe in markdown: where p(c|u1) peaks, how far that is from the GT surface point
+        at u1 (symmetry-aware), then :meth:`text`."""
+        lines = [
+            f"view {self.view}, u1 = ({int(self.pix[0])}, {int(self.pix[1])}); "
+            f"peak p(c|u1) = {self.p_c[self.peak]:.3g} at surface sample {self.peak}"
+        ]
+        if self.peak_err is not None:
+            lines.append(
+                f"GT surface point here; the peak is {self.peak_err:.1f} mm from it "
+                f"(over the object's symmetries; {100 * self.peak_err / diameter:.1f} % of diam.)"
+            )
+        elif self.on_object is False:
+            lines.append("GT: this pixel is off the object")
+        lines.append(self.text(diameter))
+        return "  \n".join(lines)
+
 
 def normalised_u2(log_p: np.ndarray) -> np.ndarray:
     """(C, L) log weights (-inf allowed) -> each row softmax-normalised to sum 1 (a row that
@@ -148,14 +175,31 @@ def _unit(d: np.ndarray) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-300)
 
 
+def surface_point_error(
+    scene: SceneView, view: int, pix: np.ndarray, point: np.ndarray
+) -> tuple[bool | None, float | None]:
+    """(whether crop pixel ``pix`` (x, y) of ``view`` is on the object by GT, the
+    symmetry-aware distance in mm of the object point ``point`` (3,) from its GT surface
+    point: min over the object's symmetries S of ``|point - S true|``, core's ``c_err``);
+    (None, None) without GT, (False, None) off the object."""
+    cam = scene.cameras[view]
+    if cam.gt_coords is None or cam.gt_mask is None:
+        return None, None
+    x, y = int(pix[0]), int(pix[1])
+    if not cam.gt_mask[y, x]:
+        return False, None
+    dist = symmetric_point_distance(
+        torch.as_tensor(point, dtype=torch.float64),
+        torch.as_tensor(cam.gt_coords[y, x], dtype=torch.float64),
+        torch.as_tensor(scene.symmetries, dtype=torch.float64),
+    )
+    return True, float(dist)
+
+
 def draw_view(scene: SceneView, d: Draw) -> DrawView:
     """The view model of one trace :class:`Draw`."""
     C, K = d.u2_view.shape
-    valid = (
-        np.asarray(d.valid, dtype=bool).reshape(C, K)
-        if d.valid is not None
-        else np.zeros((C, K), bool)
-    )
+    valid = np.asarray(d.valid, dtype=bool).reshape(C, K)
     diam = scene.diameter
     # p(u2 | u1, c): one softmax over all lines per c
     if d.lines:
@@ -191,6 +235,8 @@ def draw_view(scene: SceneView, d: Draw) -> DrawView:
     rays2 = np.stack([o2, o2 + d2 * t2[..., None]], axis=2)
     p_c = np.asarray(d.p_c, dtype=np.float64)
     level = style.heat_levels(p_c)
+    peak = int(np.argmax(p_c))
+    on_object, peak_err = surface_point_error(scene, int(d.view), d.pix, scene.surface[peak])
     return DrawView(
         draw=d,
         index=int(d.index),
@@ -212,4 +258,7 @@ def draw_view(scene: SceneView, d: Draw) -> DrawView:
         x_colors=style.err_colors(d.x_err, diam, C * K).reshape(C, K, 3),
         ray1=np.stack([o1, o1 + t1 * d1]),
         rays2=rays2,
+        peak=peak,
+        on_object=on_object,
+        peak_err=peak_err,
     )

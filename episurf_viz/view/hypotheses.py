@@ -22,7 +22,8 @@ class HypothesesView:
         order: (H,) trace index of each rank; ``best``: core's winner (index).
         poses: (H, 4, 4) by rank; ``total``, ``mask``, ``corr``: (H,) by rank (means over
             views); ``pose_err``: (H,) mm by rank or None.
-        per_view_mask, per_view_corr, per_view_total: (H, V) by rank (or None: older trace).
+        per_view_mask, per_view_corr, per_view_total: (H, V) by rank: the per-view terms
+            ``s_M``, ``s_C`` and their weighted sum.
     """
 
     order: np.ndarray
@@ -32,8 +33,8 @@ class HypothesesView:
     mask: np.ndarray
     corr: np.ndarray
     pose_err: np.ndarray | None
-    per_view_mask: np.ndarray | None
-    per_view_corr: np.ndarray | None
+    per_view_mask: np.ndarray
+    per_view_corr: np.ndarray
     per_view_total: np.ndarray
 
     @property
@@ -59,14 +60,13 @@ class HypothesesView:
             f"**rank {r}** (hypothesis {i}{', the winner' if i == self.best else ''})",
             f"mask {self.mask[r]:.3f} · corr {self.corr[r]:.3f} · total **{self.total[r]:.3f}**",
         ]
-        if self.per_view_mask is not None:
-            md.append("| view | s_M (nats) | s_C (nats) | s_M/log 2 + s_C/log N |")
-            md.append("|---|---|---|---|")
-            for v in range(self.per_view_mask.shape[1]):
-                md.append(
-                    f"| {v} | {self.per_view_mask[r, v]:.3f} | {self.per_view_corr[r, v]:.3f} | "
-                    f"{self.per_view_total[r, v]:.3f} |"
-                )
+        md.append("| view | s_M (nats) | s_C (nats) | s_M/log 2 + s_C/log N |")
+        md.append("|---|---|---|---|")
+        for v in range(self.per_view_mask.shape[1]):
+            md.append(
+                f"| {v} | {self.per_view_mask[r, v]:.3f} | {self.per_view_corr[r, v]:.3f} | "
+                f"{self.per_view_total[r, v]:.3f} |"
+            )
         if self.pose_err is not None:
             e = self.pose_err[r]
             md.append(f"pose error {e:.1f} mm ({100 * e / diameter:.1f} %)")
@@ -78,10 +78,6 @@ def build_hypotheses(hyp: Hypotheses | None) -> HypothesesView | None:
     if hyp is None or len(hyp.total) == 0:
         return None
     o = hypothesis_order(hyp)
-
-    def by_rank(a: np.ndarray | None) -> np.ndarray | None:
-        return None if a is None else np.asarray(a)[o]
-
     return HypothesesView(
         order=o,
         best=int(hyp.best),
@@ -89,8 +85,8 @@ def build_hypotheses(hyp: Hypotheses | None) -> HypothesesView | None:
         total=np.asarray(hyp.total, dtype=np.float64)[o],
         mask=np.asarray(hyp.mask_score, dtype=np.float64)[o],
         corr=np.asarray(hyp.corr_score, dtype=np.float64)[o],
-        pose_err=by_rank(hyp.pose_err),
-        per_view_mask=by_rank(hyp.per_view_mask),
-        per_view_corr=by_rank(hyp.per_view_corr),
+        pose_err=None if hyp.pose_err is None else np.asarray(hyp.pose_err)[o],
+        per_view_mask=np.asarray(hyp.per_view_mask)[o],
+        per_view_corr=np.asarray(hyp.per_view_corr)[o],
         per_view_total=np.asarray(hyp.per_view_total)[o],
     )

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.metrics.symmetry import symmetry_transforms
 from core.trace import Correspondences, Inputs, Masks, MaskSamples
 from episurf_viz.scene_run import SceneRun
 from episurf_viz.view import style
@@ -27,6 +28,9 @@ class CameraView:
         mask_prob: (r, r) mask probabilities in [0, 1] (None without a mask stage).
         u1_pix: (n, 2) int every drawn u1 of this view (x, y).
         distance: camera centre to the object centre, mm.
+        gt_coords: (r, r, 3) float32 GT object coordinates of the first surface hit per
+            pixel, mm, valid where ``gt_mask`` (the GT amodal mask, (r, r) bool); both None
+            without GT.
     """
 
     index: int
@@ -42,6 +46,8 @@ class CameraView:
     mask_prob: np.ndarray | None
     u1_pix: np.ndarray
     distance: float
+    gt_coords: np.ndarray | None
+    gt_mask: np.ndarray | None
 
 
 @dataclass
@@ -54,6 +60,9 @@ class SceneView:
         verts, faces, normals: the object mesh, (Nv, 3) float32 mm object frame, (Nf, 3)
             uint32, (Nv, 3) float32.
         surface: (N, 3) float32 surface samples, object frame (p(c|u1) is shown on them).
+        symmetries: (S, 4, 4) the object's symmetry transforms, identity first
+            (:func:`core.metrics.symmetry.symmetry_transforms`: what every GT distance of a
+            surface point is taken over).
         gt_pose, est_pose: (4, 4) world_T_obj (GT None if unknown); ``ref_pose``: the GT
             pose if known, else the estimate (where p(c|u1) is drawn); ``centre``: (3,)
             world centre of the mesh at ``ref_pose``.
@@ -69,6 +78,7 @@ class SceneView:
     faces: np.ndarray
     normals: np.ndarray
     surface: np.ndarray
+    symmetries: np.ndarray
     gt_pose: np.ndarray | None
     est_pose: np.ndarray
     ref_pose: np.ndarray
@@ -116,6 +126,8 @@ def build_scene(sr: SceneRun) -> SceneView:
                 mask_prob=None if masks is None else np.asarray(masks.probs[i]),
                 u1_pix=np.asarray(pix),
                 distance=float(np.linalg.norm(v.world_T_cam[:3, 3] - centre)),
+                gt_coords=v.obj_coords,
+                gt_mask=v.mask_full,
             )
         )
     corr: Correspondences | None = tr.get(Correspondences)
@@ -134,6 +146,7 @@ def build_scene(sr: SceneRun) -> SceneView:
         faces=np.asarray(mesh.faces, dtype=np.uint32),
         normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
         surface=np.asarray(surface, dtype=np.float32),
+        symmetries=symmetry_transforms(sr.dataset.object(sr.crops.obj_id)),
         gt_pose=None if gt is None else np.asarray(gt, dtype=np.float64),
         est_pose=est,
         ref_pose=ref,

@@ -3,13 +3,14 @@ folder); never overwrites a file."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import viser
+from viser.infra import StateSerializer
 
-if TYPE_CHECKING:
-    from episurf_viz.viser.app import ViserDebugger
+from episurf_viz.viser.context import PanelContext
 
 
 def unique_path(path: Path) -> Path:
@@ -38,36 +39,59 @@ def write_new(path: Path, data: bytes) -> Path:
             continue
 
 
-def build_gui(dbg: ViserDebugger) -> None:
-    gui, g, sr = dbg.server.gui, dbg.gui, dbg.sr
-    with gui.add_folder("Share", expand_by_default=False):
-        stem = f"episurf_scene_{sr.scene_id:06d}_g{sr.group.group_id}_gt{sr.instance.gt_id}"
-        g["save_path"] = gui.add_text("Save to", str(dbg.save_dir / f"{stem}.html"))
-        g["save_format"] = gui.add_dropdown("Format", ("html", "viser"), initial_value="html")
-        g["save_button"] = gui.add_button("Save scene", icon=viser.Icon.DEVICE_FLOPPY)
-        g["save_button"].on_click(lambda _e: save_scene(dbg))
-        g["save_info"] = gui.add_markdown("")
+@dataclass
+class ShareHandles:
+    """The Share folder: target path, format, the save button and what was written."""
+
+    path: viser.GuiTextHandle
+    format: viser.GuiDropdownHandle
+    button: viser.GuiButtonHandle
+    info: viser.GuiMarkdownHandle
 
 
-def save_scene(dbg: ViserDebugger, path: str | Path | None = None, fmt: str | None = None) -> Path:
-    """Save the current 3D scene (not the GUI) as a standalone page or ``.viser`` file.
+class SharePanel:
+    """The Share folder. ``serializer()`` records the scene (``server.get_scene_serializer``).
 
-    Never overwrites: a numeric suffix is added if the file exists. The path written is
-    shown in the Share folder and returned.
+    Attributes:
+        last_saved: path of the last file written (None before the first).
     """
-    with dbg._lock:
-        g = dbg.gui
-        fmt = fmt or g["save_format"].value
-        path = Path(path or g["save_path"].value).expanduser()
-        suffix = ".html" if fmt == "html" else ".viser"
-        if path.suffix != suffix:
-            path = path.with_suffix(suffix)
-        ser = dbg.server.get_scene_serializer()
-        data = ser.as_html().encode("utf-8") if fmt == "html" else ser.serialize()
-    if not path.parent.is_dir():
-        g["save_info"].content = f"folder `{path.parent}` does not exist"
-        raise FileNotFoundError(f"folder {path.parent} does not exist")
-    out = write_new(path, data)
-    dbg.last_saved = out
-    g["save_info"].content = f"saved `{out}` ({len(data) / 1e6:.1f} MB)"
-    return out
+
+    FORMATS = ("html", "viser")
+
+    def __init__(
+        self, ctx: PanelContext, default_path: Path, serializer: Callable[[], StateSerializer]
+    ):
+        self.ctx, self._serializer = ctx, serializer
+        self.last_saved: Path | None = None
+        gui = ctx.gui
+        with gui.add_folder("Share", expand_by_default=False):
+            self.handles = ShareHandles(
+                path=gui.add_text("Save to", str(default_path)),
+                format=gui.add_dropdown("Format", self.FORMATS, initial_value="html"),
+                button=gui.add_button("Save scene", icon=viser.Icon.DEVICE_FLOPPY),
+                info=gui.add_markdown(""),
+            )
+        self.handles.button.on_click(lambda _e: self.save())
+
+    def save(self, path: str | Path | None = None, fmt: str | None = None) -> Path:
+        """Save the current 3D scene (not the GUI) as a standalone page or ``.viser`` file.
+
+        Never overwrites: a numeric suffix is added if the file exists. The path written is
+        shown in the Share folder and returned (FileNotFoundError if its folder is missing).
+        """
+        h = self.handles
+        with self.ctx.guard.held():
+            fmt = fmt or h.format.value
+            path = Path(path or h.path.value).expanduser()
+            suffix = ".html" if fmt == "html" else ".viser"
+            if path.suffix != suffix:
+                path = path.with_suffix(suffix)
+            ser = self._serializer()
+            data = ser.as_html().encode("utf-8") if fmt == "html" else ser.serialize()
+        if not path.parent.is_dir():
+            h.info.content = f"folder `{path.parent}` does not exist"
+            raise FileNotFoundError(f"folder {path.parent} does not exist")
+        out = write_new(path, data)
+        self.last_saved = out
+        h.info.content = f"saved `{out}` ({len(data) / 1e6:.1f} MB)"
+        return out

@@ -1,43 +1,53 @@
-"""viser: the Hypothesis panel (rank slider, score terms) and the hypothesis ghost."""
+"""viser: the Hypothesis panel (rank stepper, score terms) and the hypothesis ghost."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
+
+import viser
 
 from core.trace import SCORE_DEFINITION
-
-if TYPE_CHECKING:
-    from episurf_viz.viser.app import ViserDebugger
-
-
-def definition_md(text: str) -> str:
-    """A definition from core.trace as markdown (its first line bold, the rest as written)."""
-    first, *rest = text.splitlines()
-    return f"**{first}**  \n" + "\n".join(rest)
+from episurf_viz.viser.common import add_ghost, definition_md, set_pose
+from episurf_viz.viser.context import PanelContext, Stepper
 
 
-def build_nodes(dbg: ViserDebugger) -> None:
-    dbg.handles["hyp_ghost"] = dbg.add_ghost("/stage_hypotheses/ghost")
+@dataclass
+class HypothesisHandles:
+    """The ghost at the chosen rank's pose, the rank stepper and the rank's text."""
+
+    ghost: viser.MeshHandle
+    stepper: Stepper
+    info: viser.GuiMarkdownHandle
 
 
-def build_gui(dbg: ViserDebugger) -> None:
-    gui, g, hv = dbg.server.gui, dbg.gui, dbg.vm.hypotheses
-    n = hv.n if hv is not None else None
-    dbg.add_stepper("hyp", "Hypothesis rank", "hypothesis", n, lambda: _on_slider(dbg))
-    g["hyp_info"] = gui.add_markdown("")
-    with gui.add_folder("What the score is", expand_by_default=False):
-        gui.add_markdown(definition_md(SCORE_DEFINITION))
+class HypothesisPanel:
+    """The Hypothesis panel: the scored hypotheses by total score (rank 0: core's winner);
+    stepping enters it."""
 
+    def __init__(self, ctx: PanelContext):
+        self.ctx = ctx
+        gui, hv = ctx.gui, ctx.vm.hypotheses
+        self.handles = HypothesisHandles(
+            ghost=add_ghost(ctx.scene, ctx.vm.scene, "/stage_hypotheses/ghost"),
+            stepper=ctx.stepper(
+                "Hypothesis rank", "hypothesis", None if hv is None else hv.n, self._on_step
+            ),
+            info=gui.add_markdown(""),
+        )
+        with gui.add_folder("What the score is", expand_by_default=False):
+            gui.add_markdown(definition_md(SCORE_DEFINITION))
+        if hv is not None:
+            self.show(0)
 
-def _on_slider(dbg: ViserDebugger) -> None:
-    if dbg.vm.hypotheses is None:
-        return
-    show(dbg, int(dbg.gui["hyp_slider"].value))
-    dbg.enter("hypotheses")
+    def _on_step(self) -> None:
+        if self.ctx.vm.hypotheses is None:
+            return
+        self.show(self.handles.stepper.value)
+        self.ctx.enter("Hypothesis")
 
-
-def show(dbg: ViserDebugger, rank: int) -> None:
-    hv = dbg.vm.hypotheses
-    r = min(max(int(rank), 0), hv.n - 1)
-    dbg.set_pose(dbg.handles["hyp_ghost"], hv.poses[r])
-    dbg.gui["hyp_info"].content = hv.text(r, dbg.diam)
+    def show(self, rank: int) -> None:
+        """Show the hypothesis of rank ``rank``."""
+        hv = self.ctx.vm.hypotheses
+        r = min(max(int(rank), 0), hv.n - 1)
+        set_pose(self.handles.ghost, hv.poses[r])
+        self.handles.info.content = hv.text(r, self.ctx.diameter)

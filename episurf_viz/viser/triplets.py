@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
+import viser
 
 from episurf_viz.view import style
-
-if TYPE_CHECKING:
-    from episurf_viz.viser.app import ViserDebugger
+from episurf_viz.viser.common import POINTS_KW, add_ghost, set_lines, set_points, set_pose
+from episurf_viz.viser.context import PanelContext, Stepper
 
 
 def triangle_segments(p: np.ndarray) -> np.ndarray:
@@ -17,42 +17,56 @@ def triangle_segments(p: np.ndarray) -> np.ndarray:
     return np.stack([p[[0, 1]], p[[1, 2]], p[[2, 0]]]).astype(np.float32)
 
 
-def build_nodes(dbg: ViserDebugger) -> None:
-    sc, h, vs = dbg.server.scene, dbg.handles, dbg.vm.scene
-    z3 = np.zeros((3, 2, 3), np.float32)
-    kw = dict(thickness=3.0, thickness_units="screen")
-    h["tri_world"] = sc.add_line_segments("/stage_triplets/world", z3, style.TRIANGLE_X_COLOR, **kw)
-    h["tri_obj"] = sc.add_line_segments("/stage_triplets/obj", z3, style.TRIANGLE_C_COLOR, **kw)
-    h["tri_x"] = sc.add_point_cloud(
-        "/stage_triplets/x",
-        np.zeros((3, 3), np.float32),
-        style.TRIANGLE_X_COLOR,
-        point_size=vs.diameter / 30.0,
-        point_shape="circle",
-        precision="float32",
-    )
-    h["tri_ghost"] = dbg.add_ghost("/stage_triplets/ghost")
+@dataclass
+class TripletHandles:
+    """The triplets stage's nodes (the world triangle of x's, the object triangle at the
+    triplet's pose, the x's, the pose's ghost) and the panel's stepper and text."""
+
+    world: viser.LineSegmentsHandle
+    obj: viser.LineSegmentsHandle
+    x: viser.PointCloudHandle
+    ghost: viser.MeshHandle
+    stepper: Stepper
+    info: viser.GuiMarkdownHandle
 
 
-def build_gui(dbg: ViserDebugger) -> None:
-    gui, g, tv = dbg.server.gui, dbg.gui, dbg.vm.triplets
-    n = None if tv is None else tv.n
-    dbg.add_stepper("triplet", "Triplet", "triplet", n, lambda: _on_slider(dbg))
-    g["triplet_info"] = gui.add_markdown("")
+class TripletPanel:
+    """The Triplet panel: the traced triplets by rank (best SNR first); stepping enters it."""
 
+    def __init__(self, ctx: PanelContext):
+        self.ctx = ctx
+        sc, tv = ctx.scene, ctx.vm.triplets
+        z3 = np.zeros((3, 2, 3), np.float32)
+        kw = dict(thickness=3.0, thickness_units="screen")
+        self.handles = TripletHandles(
+            world=sc.add_line_segments("/stage_triplets/world", z3, style.TRIANGLE_X_COLOR, **kw),
+            obj=sc.add_line_segments("/stage_triplets/obj", z3, style.TRIANGLE_C_COLOR, **kw),
+            x=sc.add_point_cloud(
+                "/stage_triplets/x",
+                np.zeros((3, 3), np.float32),
+                style.TRIANGLE_X_COLOR,
+                point_size=ctx.diameter / 30.0,
+                **POINTS_KW,
+            ),
+            ghost=add_ghost(sc, ctx.vm.scene, "/stage_triplets/ghost"),
+            stepper=ctx.stepper("Triplet", "triplet", None if tv is None else tv.n, self._on_step),
+            info=ctx.gui.add_markdown(""),
+        )
+        if tv is not None:
+            self.show(0)
 
-def _on_slider(dbg: ViserDebugger) -> None:
-    if dbg.vm.triplets is None:
-        return
-    show(dbg, int(dbg.gui["triplet_slider"].value))
-    dbg.enter("triplets")
+    def _on_step(self) -> None:
+        if self.ctx.vm.triplets is None:
+            return
+        self.show(self.handles.stepper.value)
+        self.ctx.enter("Triplet")
 
-
-def show(dbg: ViserDebugger, rank: int) -> None:
-    tv, h = dbg.vm.triplets, dbg.handles
-    t = tv.at(rank)
-    dbg.set_pose(h["tri_ghost"], t.pose)
-    dbg.set_lines(h["tri_world"], triangle_segments(t.x), style.TRIANGLE_X_COLOR)
-    dbg.set_lines(h["tri_obj"], triangle_segments(t.c_pose), style.TRIANGLE_C_COLOR)
-    dbg.set_points(h["tri_x"], t.x, np.array([style.TRIANGLE_X_COLOR] * 3))
-    dbg.gui["triplet_info"].content = t.text(tv.n, tv.n_drawn, dbg.diam)
+    def show(self, rank: int) -> None:
+        """Show the triplet of rank ``rank``."""
+        tv, h = self.ctx.vm.triplets, self.handles
+        t = tv.at(rank)
+        set_pose(h.ghost, t.pose)
+        set_lines(h.world, triangle_segments(t.x), style.TRIANGLE_X_COLOR)
+        set_lines(h.obj, triangle_segments(t.c_pose), style.TRIANGLE_C_COLOR)
+        set_points(h.x, t.x, np.array([style.TRIANGLE_X_COLOR] * 3))
+        h.info.content = t.text(tv.n, tv.n_drawn, self.ctx.diameter)

@@ -102,6 +102,17 @@ def wait_until(page, wait_for: WaitFor, timeout: float, poll_s: float = 1.0) -> 
         page.wait_for_timeout(poll_s * 1000)
 
 
+def dismiss_notices(page, wait_s: float = 1.0) -> int:
+    """Close every notification the page shows (viser warns of software WebGL, which
+    SwiftShader is); returns how many were closed."""
+    buttons = page.query_selector_all(".mantine-Notification-closeButton")
+    for b in buttons:
+        b.click()
+    if buttons:
+        page.wait_for_timeout(wait_s * 1000)
+    return len(buttons)
+
+
 def page_png(page, timeout: float = 60.0) -> bytes | None:
     """A PNG of the page now, or None if no frame came within ``timeout`` s (busy page)."""
     from playwright.sync_api import TimeoutError as PlaywrightTimeout

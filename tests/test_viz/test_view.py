@@ -6,14 +6,16 @@ tests check that the view model says what core computed."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from core.metrics.symmetry import rotation_about_axis
 from core.trace import Correspondences, Hypotheses, MaskSamples, Refinement, Triplets
 from episurf_viz.view import build_view, style
-from episurf_viz.view.draws import normalised_u2
+from episurf_viz.view.draws import draw_view, normalised_u2, surface_point_error
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +94,65 @@ def test_scene_counts_are_cores(vm, scene_run_fast):
     corr = tr.one(Correspondences)
     assert len(vm.scene.cloud) == int(corr.valid.sum())
     assert f"{len(ms.view)} u1s" in vm.scene.masks_text()
+
+
+def _min_over_symmetries(point: np.ndarray, true: np.ndarray, syms: np.ndarray) -> float:
+    """min over S of |point - S true| by trying every transform (the definition)."""
+    moved = true @ syms[:, :3, :3].transpose(0, 2, 1) + syms[:, :3, 3]
+    return float(np.linalg.norm(moved - point, axis=1).min())
+
+
+def test_gt_distance_is_cores_c_err(vm):
+    """The view model's GT distance of an object point is core's: for every drawn c of the
+    traced draws it equals the draw's c_err (symmetry-aware, computed in core)."""
+    n = 0
+    for dv in vm.traced_views():
+        for c, want in zip(dv.c, dv.draw.c_err, strict=True):
+            on, err = surface_point_error(vm.scene, dv.view, dv.pix, c)
+            assert on is True
+            np.testing.assert_allclose(err, want, rtol=1e-5, atol=1e-3)
+            n += 1
+    assert n >= 10
+
+
+def test_probe_peak_distance_uses_the_symmetries(vm, scene_run_fast):
+    """A probe's GT text: the peak of p(c|u1) against the GT surface point at u1, the minimum
+    over the object's symmetries, and "off the object" where the GT mask is empty.
+
+    Object 1 has no symmetry; the test gives it one (a 180 deg turn about its z axis) and
+    turns the GT coordinates of view 0 by it (the GT up to a symmetry): the distance stays
+    what it was, while the plain distance to the turned point is large."""
+    view = scene_run_fast.crops.views[0]
+    ys, xs = np.nonzero(view.mask_full)
+    pix = (int(np.median(xs)), int(np.median(ys)))
+    draw = scene_run_fast.run.draw(view=0, pix=pix)
+    dv = draw_view(vm.scene, draw)
+    true = view.obj_coords[pix[1], pix[0]].astype(np.float64)
+    peak = vm.scene.surface[int(np.argmax(dv.p_c))].astype(np.float64)
+    assert dv.peak == int(np.argmax(dv.p_c)) and dv.on_object is True
+    assert len(vm.scene.symmetries) == 1
+    np.testing.assert_allclose(dv.peak_err, np.linalg.norm(peak - true), atol=1e-4)
+    assert f"the peak is {dv.peak_err:.1f} mm from it" in dv.probe_text(vm.scene.diameter)
+    turn = np.eye(4)
+    turn[:3, :3] = rotation_about_axis(np.array([0.0, 0.0, 1.0]), np.pi)
+    cams = list(vm.scene.cameras)
+    coords = cams[0].gt_coords.astype(np.float64) @ turn[:3, :3].T
+    cams[0] = dataclasses.replace(cams[0], gt_coords=coords.astype(np.float32))
+    syms = np.stack([np.eye(4), turn])
+    turned = dataclasses.replace(vm.scene, cameras=cams, symmetries=syms)
+    dv2 = draw_view(turned, draw)
+    plain = float(np.linalg.norm(peak - coords[pix[1], pix[0]]))
+    assert plain > 10.0
+    np.testing.assert_allclose(dv2.peak_err, dv.peak_err, atol=1e-3)
+    np.testing.assert_allclose(
+        dv2.peak_err, _min_over_symmetries(peak, coords[pix[1], pix[0]], syms), atol=1e-4
+    )
+    no_sym = dataclasses.replace(turned, symmetries=np.eye(4)[None])
+    np.testing.assert_allclose(draw_view(no_sym, draw).peak_err, plain, atol=1e-3)
+    off = np.argwhere(~view.mask_full)[0]
+    dv_off = vm.probe(0, (int(off[1]), int(off[0])))
+    assert dv_off.on_object is False and dv_off.peak_err is None
+    assert "off the object" in dv_off.probe_text(vm.scene.diameter)
 
 
 def test_one_error_scale():

@@ -3,9 +3,11 @@ and a real browser renders the scene (slow)."""
 
 from __future__ import annotations
 
+import ast
 import random
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -15,10 +17,11 @@ import torch
 
 from core.metrics.symmetry import symmetric_point_distance, symmetry_transforms
 from core.trace import Correspondences, Hypotheses, Refinement, Triplets
+from episurf_viz.scene_actions import scene_actions
 from episurf_viz.view import style
 from episurf_viz.view.summary import result_markdown
-from episurf_viz.viser import PANELS, ViserDebugger, pose_of_handle, unique_path
-from episurf_viz.viser.geom import ViewGeom
+from episurf_viz.viser import LAYERS, PANELS, ViserDebugger, pose_of_handle, unique_path
+from episurf_viz.viser.geom import ViewGeom, camera_basis, occluded_share
 
 torch.set_num_threads(1)
 
@@ -92,33 +95,43 @@ def _check_heat(colors: np.ndarray, p: np.ndarray) -> None:
         assert np.abs(colors[mid] - (30, 150, 140)).max() <= 3
 
 
+def _draw_slider(dbg):
+    return dbg.draw_panel.handles.stepper.slider
+
+
 def test_draw_slider_moves_u1_and_heat(dbg):
-    draws = dbg.draws
+    draws = dbg.vm.traced
     assert len(draws) >= 2
-    s = dbg.gui["draw_slider"]
+    s = _draw_slider(dbg)
+    nodes = dbg.draw_stage.nodes
     s.value = 1
     s.value = 0
     assert dbg.stage == "draws"
-    assert dbg.handles["stage_draws"].visible and not dbg.handles["stage_hypotheses"].visible
-    pos0 = np.array(dbg.handles["u1"].position)
-    heat0 = np.array(dbg.handles["heat"].colors)
+    frames = dbg.nodes.stage_frames
+    assert frames["draws"].visible and not frames["hypotheses"].visible
+    pos0 = np.array(nodes.u1.position)
+    heat0 = np.array(nodes.heat.colors)
     s.value = 1
-    pos1 = np.array(dbg.handles["u1"].position)
-    heat1 = np.array(dbg.handles["heat"].colors)
+    pos1 = np.array(nodes.u1.position)
+    heat1 = np.array(nodes.heat.colors)
     assert np.linalg.norm(pos1 - pos0) > 1.0
     assert (heat0 != heat1).any()
     d = draws[1]
-    assert dbg.current_draw is d
+    assert dbg.current.draw is d
     np.testing.assert_allclose(pos1, dbg.geoms[d.view].plane_points(d.pix[None])[0], atol=1e-4)
     _check_heat(heat1, d.p_c)
     # the u1 marker lies on the ray of u1
     r = pos1 - d.ray1_origin
     assert np.linalg.norm(np.cross(r / np.linalg.norm(r), d.ray1_dir)) < 1e-5
-    # the next / previous buttons step (and wrap)
-    dbg.gui["draw_next"].value = True
-    assert int(s.value) == 2 and dbg.current_draw is draws[2]
-    dbg.gui["draw_prev"].value = True
-    dbg.gui["draw_prev"].value = True
+    # the next / previous buttons step (and wrap); the shown camera is highlighted
+    stepper = dbg.draw_panel.handles.stepper
+    stepper.next.value = True
+    assert int(s.value) == 2 and dbg.current.draw is draws[2]
+    cols = [tuple(int(c) for c in fr.color) for fr in dbg.nodes.frustums]
+    assert cols[draws[2].view] == style.U1_COLOR
+    assert cols.count(style.FRUSTUM_COLOR) == len(cols) - 1
+    stepper.prev.value = True
+    stepper.prev.value = True
     assert int(s.value) == 0
 
 
@@ -126,61 +139,65 @@ def test_draw_slider_covers_every_draw_of_the_run(dbg, scene_run_fast):
     """Beyond the traced draws, the slider recomputes draws exactly from the run."""
     from core.trace import MaskSamples
 
-    s = dbg.gui["draw_slider"]
+    s = _draw_slider(dbg)
     n = scene_run_fast.config.n_mask_samples
-    assert dbg.n_draws == n and int(s.max) == n - 1
-    traced = dbg.draws[1]
+    assert dbg.vm.n_draws == n and int(s.max) == n - 1
+    traced = dbg.vm.traced[1]
     again = scene_run_fast.run.draw(index=traced.index)
     np.testing.assert_allclose(again.p_c, traced.p_c, rtol=1e-5, atol=1e-8)
     np.testing.assert_array_equal(again.u2_pix, traced.u2_pix)
     k = n - 7
-    assert k not in {d.index for d in dbg.draws}
+    assert k not in {d.index for d in dbg.vm.traced}
     s.value = k
-    d = dbg.current_draw
+    d = dbg.current.draw
     assert d.index == k and dbg.stage == "draws"
     ms = scene_run_fast.trace.one(MaskSamples)
     assert d.view == ms.view[k] and tuple(d.pix) == tuple(ms.pix[k])
-    pos = np.array(dbg.handles["u1"].position)
+    pos = np.array(dbg.draw_stage.nodes.u1.position)
     np.testing.assert_allclose(pos, dbg.geoms[d.view].plane_points(d.pix[None])[0], atol=1e-4)
-    dbg.gui["draw_next"].value = True
-    assert dbg.current_draw.index == k + 1
+    dbg.draw_panel.handles.stepper.next.value = True
+    assert dbg.current.draw.index == k + 1
     s.value = 0
 
 
 def test_draw_nodes_show_the_view_model(dbg):
     """Contract: what the draws stage shows is the view model's DrawView, node by node."""
+    h = dbg.draw_stage.nodes
     for k in (0, 1, 2):
-        dbg.gui["draw_slider"].value = k
+        _draw_slider(dbg).value = k
         dv = dbg.current
         assert dv.index == k and dv.draw is dbg.vm.draw_artifact(k)
         ok = dv.valid
         assert ok.any()
-        h = dbg.handles
-        np.testing.assert_allclose(np.asarray(h["x"].points), dv.x[ok], atol=1e-3)
-        np.testing.assert_array_equal(np.asarray(h["x"].colors), dv.x_colors[ok])
-        np.testing.assert_array_equal(np.asarray(h["u2"].colors), dv.x_colors[ok])
-        rays = np.asarray(h["rays2"].points)
-        np.testing.assert_allclose(rays, dv.rays2[ok], atol=1e-2)
-        np.testing.assert_allclose(np.asarray(h["ray1"].points)[0], dv.ray1, atol=1e-2)
-        np.testing.assert_array_equal(np.asarray(h["heat"].colors), dv.p_c_colors)
-        np.testing.assert_array_equal(np.asarray(h["c"].colors), dv.c_colors)
+        np.testing.assert_allclose(np.asarray(h.x.points), dv.x[ok], atol=1e-3)
+        np.testing.assert_array_equal(np.asarray(h.x.colors), dv.x_colors[ok])
+        np.testing.assert_array_equal(np.asarray(h.u2.colors), dv.x_colors[ok])
+        np.testing.assert_allclose(np.asarray(h.rays2.points), dv.rays2[ok], atol=1e-2)
+        np.testing.assert_allclose(np.asarray(h.ray1.points)[0], dv.ray1, atol=1e-2)
+        np.testing.assert_array_equal(np.asarray(h.heat.colors), dv.p_c_colors)
+        np.testing.assert_array_equal(np.asarray(h.c.colors), dv.c_colors)
         _, _, cols = dv.line_points(None)
-        np.testing.assert_array_equal(np.asarray(h["u2_density"].colors), cols)
-    # one c's distribution instead of the mean over c
-    dbg.gui["draw_c"].value = "c1"
+        np.testing.assert_array_equal(np.asarray(h.u2_density.colors), cols)
+        assert dbg.draw_panel.handles.info.content == dv.text(dbg.vm.scene.diameter)
+    # one c's distribution instead of the mean over c: the label maps to its c
+    choice = dbg.draw_panel.handles.c_choice
+    assert choice.options[0] == "all c" and len(choice.options) == dv.c.shape[0] + 1
+    choice.value = choice.options[2]
+    assert dbg.draw_stage.c_choice == 1
     _, _, cols = dbg.current.line_points(1)
-    np.testing.assert_array_equal(np.asarray(dbg.handles["u2_density"].colors), cols)
-    dbg.gui["draw_c"].value = "all c"
+    np.testing.assert_array_equal(np.asarray(h.u2_density.colors), cols)
+    choice.value = "all c"
+    assert dbg.draw_stage.c_choice is None
 
 
 def test_result_colours_use_the_one_error_scale(dbg, scene_run_fast):
     """The x cloud: core's valid correspondences, coloured on the shared error scale."""
     corr = scene_run_fast.trace.one(Correspondences)
-    cloud = dbg.handles["cloud"]
+    cloud = dbg.nodes.cloud
     np.testing.assert_allclose(np.asarray(cloud.points), corr.x[corr.valid], atol=1e-3)
-    want = style.err_colors(corr.x_err[corr.valid], dbg.diam)
+    want = style.err_colors(corr.x_err[corr.valid], dbg.vm.scene.diameter)
     np.testing.assert_array_equal(np.asarray(cloud.colors), want)
-    at5 = np.abs(corr.x_err[corr.valid] / dbg.diam - 0.05) < 1e-3
+    at5 = np.abs(corr.x_err[corr.valid] / dbg.vm.scene.diameter - 0.05) < 1e-3
     assert at5.any()
     assert (
         np.abs(np.asarray(cloud.colors)[at5].astype(int) - (255, 220, 0)).max(axis=1) <= 6
@@ -189,15 +206,15 @@ def test_result_colours_use_the_one_error_scale(dbg, scene_run_fast):
 
 def test_play_toggle_advances_draws(dbg):
     dbg.play_interval = 0.05
-    s = dbg.gui["draw_slider"]
+    s = _draw_slider(dbg)
     start = int(s.value)
-    dbg.gui["draw_play"].value = True
+    dbg.draw_panel.handles.play.value = True
     try:
         end = time.monotonic() + 10
         while int(s.value) == start and time.monotonic() < end:
             time.sleep(0.05)
     finally:
-        dbg.gui["draw_play"].value = False
+        dbg.draw_panel.handles.play.value = False
     assert int(s.value) != start
 
 
@@ -205,86 +222,89 @@ def test_hypothesis_ghost_follows_rank(dbg, scene_run_fast):
     hyps = scene_run_fast.trace.one(Hypotheses)
     order = np.argsort(-hyps.total, kind="stable")
     assert order[0] == hyps.best
+    h = dbg.hypothesis_panel.handles
     for rank in (3, 0, len(order) - 1):
-        dbg.gui["hyp_slider"].value = rank
+        h.stepper.slider.value = rank
         assert dbg.stage == "hypotheses"
-        np.testing.assert_allclose(
-            _pose(dbg.handles["hyp_ghost"]), hyps.poses[order[rank]], atol=1e-6
-        )
-        info = dbg.gui["hyp_info"].content
+        np.testing.assert_allclose(_pose(h.ghost), hyps.poses[order[rank]], atol=1e-6)
+        info = h.info.content
         assert f"rank {rank}" in info
         # the per-view terms shown are core's s_M, s_C and view totals, row by row
         rows = [ln for ln in info.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
         shown = np.array([[float(c) for c in ln.strip("| ").split(" | ")[1:]] for ln in rows])
-        h = order[rank]
+        i = order[rank]
         want = np.stack(
-            [hyps.per_view_mask[h], hyps.per_view_corr[h], hyps.per_view_total[h]], axis=1
+            [hyps.per_view_mask[i], hyps.per_view_corr[i], hyps.per_view_total[i]], axis=1
         )
         np.testing.assert_allclose(shown, want, atol=6e-4)
-    assert dbg.handles["stage_hypotheses"].visible
+    assert dbg.nodes.stage_frames["hypotheses"].visible
 
 
 def test_triplet_stepper(dbg, scene_run_fast):
     tp = scene_run_fast.trace.one(Triplets)
     co = scene_run_fast.trace.one(Correspondences)
-    dbg.gui["triplet_slider"].value = 4
+    h = dbg.triplet_panel.handles
+    h.stepper.slider.value = 4
     assert dbg.stage == "triplets"
-    np.testing.assert_allclose(_pose(dbg.handles["tri_ghost"]), tp.poses[4], atol=1e-6)
-    seg = np.asarray(dbg.handles["tri_world"].points)
+    np.testing.assert_allclose(_pose(h.ghost), tp.poses[4], atol=1e-6)
+    seg = np.asarray(h.world.points)
     np.testing.assert_allclose(seg[:, 0], co.x[tp.idx[4]], atol=1e-3)
     obj = co.c[tp.idx[4]] @ tp.poses[4][:3, :3].T + tp.poses[4][:3, 3]
-    np.testing.assert_allclose(np.asarray(dbg.handles["tri_obj"].points)[:, 0], obj, atol=1e-3)
-    assert "SNR" in dbg.gui["triplet_info"].content
+    np.testing.assert_allclose(np.asarray(h.obj.points)[:, 0], obj, atol=1e-3)
+    assert "SNR" in h.info.content
 
 
 def test_refinement_slider_moves_estimate(dbg, scene_run_fast):
     ref = scene_run_fast.trace.one(Refinement)
+    slider, est = dbg.refinement_panel.handles.slider, dbg.nodes.est_mesh
     for i in (0, len(ref.poses) // 2, len(ref.poses) - 1):
-        dbg.gui["refine_slider"].value = i
+        slider.value = i
         assert dbg.stage == "refinement"
-        np.testing.assert_allclose(_pose(dbg.handles["est_mesh"]), ref.poses[i], atol=1e-6)
-    dbg.gui["refine_slider"].value = 0
-    dbg.gui["stage"].value = "Result"  # leaving refinement puts the estimate back
-    np.testing.assert_allclose(
-        _pose(dbg.handles["est_mesh"]), scene_run_fast.run.result.world_T_obj, atol=1e-6
-    )
-    assert dbg.handles["cloud"].visible and dbg.handles["est_mesh"].visible
+        np.testing.assert_allclose(_pose(est), ref.poses[i], atol=1e-6)
+    slider.value = 0
+    dbg.controls.stage.value = "Result"  # leaving refinement puts the estimate back
+    np.testing.assert_allclose(_pose(est), scene_run_fast.run.result.world_T_obj, atol=1e-6)
+    assert est.visible and tuple(int(c) for c in est.color) == style.EST_COLOR
 
 
 def test_one_stage_control(dbg):
     """The Stage buttons are the one control: choosing a panel shows its panel only and its
     3D stage; a panel's own slider enters that stage and the buttons follow."""
-    want = {
-        "Masks": "masks",
-        "Draw": "draws",
-        "Probe": "draws",
-        "Triplet": "triplets",
-        "Hypothesis": "hypotheses",
-        "Refinement": "refinement",
-        "Result": "result",
-    }
-    assert dict(PANELS) == want
-    for label, stage in want.items():
-        dbg.gui["stage"].value = label  # a click on the button
+    assert tuple(dbg.controls.stage.options) == tuple(PANELS)
+    for label, stage in PANELS.items():
+        dbg.controls.stage.value = label  # a click on the button
         assert dbg.stage == stage and dbg.panel == label
-        assert [k for k, f in dbg.panels.items() if f.visible] == [label]
-        for st in ("masks", "draws", "triplets", "hypotheses"):
-            assert dbg.handles[f"stage_{st}"].visible == (st == stage)
-    dbg.gui["hyp_slider"].value = 2
-    assert dbg.stage == "hypotheses" and dbg.gui["stage"].value == "Hypothesis"
-    assert dbg.panels["Hypothesis"].visible and not dbg.panels["Result"].visible
+        assert [k for k, f in dbg.folders.items() if f.visible] == [label]
+        for st, frame in dbg.nodes.stage_frames.items():
+            assert frame.visible == (st == stage)
+    dbg.hypothesis_panel.handles.stepper.slider.value = 2
+    assert dbg.stage == "hypotheses" and dbg.controls.stage.value == "Hypothesis"
+    assert dbg.folders["Hypothesis"].visible and not dbg.folders["Result"].visible
 
 
 def test_stage_buttons_and_layers(dbg):
-    dbg.gui["stage"].value = "Masks"
-    assert dbg.handles["stage_masks"].visible and not dbg.handles["stage_draws"].visible
-    assert "1500 u1s" in dbg.gui["stage_info"].content
-    dbg.gui["stage"].value = "Result"
-    dbg.gui["show_gt_mesh"].value = False
-    assert not dbg.handles["gt_mesh"].visible
-    dbg.gui["show_gt_mesh"].value = True
-    assert dbg.handles["gt_mesh"].visible
-    md = dbg.gui["errors"].content
+    """Layers: each node shows where a ticked layer of it belongs to the stage; the x cloud
+    starts on in Draw and off in Result (where the meshes are what matters)."""
+    boxes = dbg.layers.handles.checkboxes
+    assert set(boxes) == set(LAYERS)
+    dbg.controls.stage.value = "Masks"
+    frames = dbg.nodes.stage_frames
+    assert frames["masks"].visible and not frames["draws"].visible
+    assert "1500 u1s" in dbg.controls.info.content
+    dbg.controls.stage.value = "Draw"
+    assert dbg.nodes.cloud.visible and not dbg.nodes.est_mesh.visible
+    dbg.controls.stage.value = "Result"
+    assert not dbg.nodes.cloud.visible
+    assert dbg.nodes.gt_mesh.visible and dbg.nodes.est_mesh.visible
+    boxes["cloud_result"].value = True
+    assert dbg.nodes.cloud.visible
+    boxes["cloud_result"].value = False
+    assert not dbg.nodes.cloud.visible
+    boxes["gt_mesh"].value = False
+    assert not dbg.nodes.gt_mesh.visible
+    boxes["gt_mesh"].value = True
+    assert dbg.nodes.gt_mesh.visible
+    md = dbg.result_panel.handles.errors.content
     assert md == result_markdown(dbg.sr)  # the table the recording's summary holds
     for key in ("MSSD", "% of diam", "MSPD", "rotation", "translation", "total"):
         assert key in md
@@ -303,51 +323,59 @@ def test_probe_peaks_at_true_surface_point(dbg, scene_run_fast):
     sr = scene_run_fast
     v0 = sr.crops.views[0]
     x, y = _inner_pixel(v0)
-    g = dbg.gui
-    g["probe_view"].value = g["probe_view"].options[1]
-    g["probe_x"].value = x
-    g["probe_view"].value = g["probe_view"].options[0]
-    g["probe_y"].value = y
-    d = dbg.current_draw
+    h = dbg.probe_panel.handles
+    h.view.value = h.view.options[1]
+    h.x.value = x
+    h.view.value = h.view.options[0]
+    h.y.value = y
+    d = dbg.current.draw
     assert d.index == -1 and d.view == 0 and tuple(int(t) for t in d.pix) == (x, y)
     assert dbg.stage == "draws" and dbg.panel == "Probe"
-    _check_heat(np.asarray(dbg.handles["heat"].colors), d.p_c)
+    _check_heat(np.asarray(dbg.draw_stage.nodes.heat.colors), d.p_c)
     syms = torch.tensor(symmetry_transforms(sr.dataset.object(sr.crops.obj_id)))
-    peak = torch.tensor(dbg.surface[int(np.argmax(d.p_c))], dtype=torch.float64)
+    peak = torch.tensor(dbg.vm.scene.surface[int(np.argmax(d.p_c))], dtype=torch.float64)
     true = torch.tensor(v0.obj_coords[y, x], dtype=torch.float64)
-    assert float(symmetric_point_distance(peak, true, syms)) < 3.0
+    dist = float(symmetric_point_distance(peak, true, syms))
+    assert dist < 3.0
     # the probe equals a direct call of the estimator's probe
     ref = sr.run.draw(view=0, pix=(x, y))
     np.testing.assert_allclose(d.p_c, ref.p_c, atol=1e-6)
-    assert "peak p(c|u1)" in g["probe_info"].content
+    # the panel's text is the view model's, with the symmetry-aware GT distance
+    dv = dbg.current
+    assert h.info.content == dv.probe_text(dbg.vm.scene.diameter)
+    np.testing.assert_allclose(dv.peak_err, dist, atol=1e-4)
+    assert f"the peak is {dist:.1f} mm from it" in h.info.content
 
 
 def test_click_on_frustum_probes_that_pixel(dbg):
     view, pix = 2, (60, 150)
     geom = dbg.geoms[view]
-    o = dbg.views[view].world_T_cam[:3, 3]
+    o = dbg.vm.scene.cameras[view].world_T_cam[:3, 3]
     q = geom.plane_points(np.array([pix], float), lift=1.0)[0]
     event = SimpleNamespace(
         ray_origin=tuple(o), ray_direction=tuple((q - o) / np.linalg.norm(q - o))
     )
-    dbg.frustum_click_cb(view)(event)
-    d = dbg.current_draw
+    dbg.probe_panel.click_callback(view)(event)
+    d = dbg.current.draw
     assert d.view == view and tuple(int(t) for t in d.pix) == pix
-    assert int(dbg.gui["probe_x"].value) == pix[0] and int(dbg.gui["probe_y"].value) == pix[1]
+    h = dbg.probe_panel.handles
+    assert int(h.x.value) == pix[0] and int(h.y.value) == pix[1]
+    assert h.view.value == h.view.options[view]
 
 
 def test_callbacks_thread_safe(dbg):
     """Probes and rank changes from several threads leave one consistent state: the nodes
     show the draw the debugger says it shows, the ghost the rank its slider says."""
     errors: list[BaseException] = []
+    hyp = dbg.hypothesis_panel.handles
 
     def worker(k: int) -> None:
         try:
             for i in range(3):
                 if k % 2:
-                    dbg.probe(k % len(dbg.views), (100 + i, 110))
+                    dbg.probe(k % len(dbg.geoms), (100 + i, 110))
                 else:
-                    dbg.gui["hyp_slider"].value = (k + i) % 5
+                    hyp.stepper.slider.value = (k + i) % 5
         except BaseException as e:  # noqa: BLE001
             errors.append(e)
 
@@ -360,27 +388,26 @@ def test_callbacks_thread_safe(dbg):
     dv = dbg.current
     assert dv.index == -1 and tuple(int(t) for t in dv.pix) == (102, 110)
     ok = dv.valid
-    np.testing.assert_allclose(np.asarray(dbg.handles["x"].points), dv.x[ok], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(dbg.draw_stage.nodes.x.points), dv.x[ok], atol=1e-3)
     pos = dbg.geoms[dv.view].plane_points(dv.pix[None])[0]
-    np.testing.assert_allclose(np.asarray(dbg.handles["u1"].position), pos, atol=1e-4)
-    rank = int(dbg.gui["hyp_slider"].value)
-    np.testing.assert_allclose(
-        _pose(dbg.handles["hyp_ghost"]), dbg.vm.hypotheses.poses[rank], atol=1e-6
-    )
+    np.testing.assert_allclose(np.asarray(dbg.draw_stage.nodes.u1.position), pos, atol=1e-4)
+    rank = int(hyp.stepper.slider.value)
+    np.testing.assert_allclose(_pose(hyp.ghost), dbg.vm.hypotheses.poses[rank], atol=1e-6)
 
 
 def test_save_scene_never_overwrites(dbg, tmp_path):
     target = tmp_path / "scene.html"
-    dbg.gui["save_path"].value = str(target)
-    dbg.gui["save_format"].value = "html"
-    dbg.gui["save_button"].value = True  # clicking the button from Python
-    first = dbg.last_saved
+    h = dbg.share.handles
+    h.path.value = str(target)
+    h.format.value = "html"
+    h.button.value = True  # clicking the button from Python
+    first = dbg.share.last_saved
     assert first == target and target.stat().st_size > 10_000
     before = target.read_bytes()
     second = dbg.save_scene()
     assert second == tmp_path / "scene_1.html" and second.exists()
     assert target.read_bytes() == before
-    assert str(second) in dbg.gui["save_info"].content
+    assert str(second) in h.info.content
     v = dbg.save_scene(tmp_path / "scene", fmt="viser")
     assert v.suffix == ".viser" and v.stat().st_size > 1000
     assert unique_path(target) == tmp_path / "scene_2.html"
@@ -388,7 +415,7 @@ def test_save_scene_never_overwrites(dbg, tmp_path):
 
 def test_time_step(dbg):
     """The latency measurement really steps the draw slider and probes (n of each)."""
-    s = dbg.gui["draw_slider"]
+    s = _draw_slider(dbg)
     s.value = 0
     t = dbg.time_step(n=3)
     assert int(s.value) == 3  # three steps taken
@@ -398,21 +425,135 @@ def test_time_step(dbg):
     assert t["step_max_ms"] >= t["step_ms"] and t["probe_max_ms"] >= t["probe_ms"]
 
 
+def _first_view_numbers(cam_pos, look_at, fov, aspect, dbg) -> dict[str, float]:
+    """Where the object and the images land on a page seen by a camera at ``cam_pos`` looking
+    at ``look_at`` (vertical ``fov``, ``aspect``), in normalised page coordinates (-1..1)."""
+    vs = dbg.vm.scene
+    d = np.asarray(cam_pos, float) - np.asarray(look_at, float)
+    d /= np.linalg.norm(d)
+    r, u = camera_basis(d, np.array([0.0, 0.0, 1.0]))
+    t = np.tan(fov / 2)
+
+    def ndc(p: np.ndarray) -> np.ndarray:
+        o = p - cam_pos
+        z = o @ -d
+        return np.stack([(o @ r) / z / (t * aspect), (o @ u) / z / t], axis=1)
+
+    gt = vs.verts.astype(np.float64) @ vs.gt_pose[:3, :3].T + vs.gt_pose[:3, 3]
+    obj = ndc(gt)
+    mids = ndc(np.stack([g.plane_corners().mean(axis=0) for g in dbg.geoms]))
+    quads = np.stack([g.plane_corners() for g in dbg.geoms])
+    return {
+        "object_height": float(obj[:, 1].max() - obj[:, 1].min()) / 2,  # share of the page
+        "object_centre": float(np.abs(obj.mean(axis=0)).max()),
+        "images_in": float(
+            np.all((mids[:, 0] > -1) & (mids[:, 0] < 0.45) & (np.abs(mids[:, 1]) < 1))
+        ),
+        "hidden": occluded_share(np.asarray(cam_pos, float), gt[::20], quads),
+    }
+
+
+def test_first_view_frames_object_and_cameras(dbg):
+    """The browser opens on the Result stage looking at the object from near the cameras'
+    mean direction: the object about a fifth of the page height, in the middle, no image in
+    front of it, every image's centre on the page; the x cloud off, both meshes on."""
+    ic = dbg.server.initial_camera
+    vs = dbg.vm.scene
+    np.testing.assert_allclose(ic.look_at, vs.centre)
+    first = dbg.camera_view("first")
+    np.testing.assert_allclose(ic.position, first.position)
+    n = _first_view_numbers(np.asarray(ic.position), np.asarray(ic.look_at), ic.fov, 1.5, dbg)
+    assert n["object_height"] > 0.17 and n["object_centre"] < 0.1, n
+    assert n["images_in"] == 1.0 and n["hidden"] == 0.0, n
+    cams = np.array([c.world_T_cam[:3, 3] for c in vs.cameras]) - vs.centre
+    toward = cams.mean(axis=0) / np.linalg.norm(cams.mean(axis=0))
+    d = (ic.position - vs.centre) / np.linalg.norm(ic.position - vs.centre)
+    assert d @ toward > np.cos(np.radians(31))
+    # the view the first browser sees is the Result stage, meshes above no cloud
+    fresh = ViserDebugger(dbg.sr, port=_port())
+    try:
+        assert fresh.panel == "Result" and fresh.stage == "result"
+        assert fresh.nodes.est_mesh.visible and fresh.nodes.gt_mesh.visible
+        assert not fresh.nodes.cloud.visible
+    finally:
+        fresh.stop()
+
+
+def test_rerun_choices_map_labels_to_values(scene_run_fast):
+    """The Re-run folder's dropdowns come from the command's actions and map their labels
+    to scene, group and GT index without parsing; without actions there is no re-run."""
+    actions = scene_actions(scene_run_fast)
+    d = ViserDebugger(scene_run_fast, port=_port(), actions=actions)
+    try:
+        h = d.rerun_panel.handles
+        assert tuple(h.scene.options) == tuple(f"{s:06d}" for s in actions.scene_ids)
+        req = d.rerun_panel.request()
+        sr = scene_run_fast
+        assert (req.scene_id, req.group, req.instance) == (1, sr.group.group_id, sr.instance.gt_id)
+        assert (req.seed, req.n_mask_samples) == (sr.config.seed, sr.config.n_mask_samples)
+        insts = actions.instances(1, sr.group.group_id)
+        assert len(h.instance.options) == len(insts) > 1
+        h.instance.value = h.instance.options[1]
+        assert d.rerun_panel.request().instance == insts[1].gt_id
+        h.scene.value = h.scene.options[2]
+        req = d.rerun_panel.request()
+        assert req.scene_id == actions.scene_ids[2]
+        assert req.group == actions.groups(req.scene_id)[0]
+        assert req.instance == actions.instances(req.scene_id, req.group)[0].gt_id
+    finally:
+        d.stop()
+    bare = ViserDebugger(scene_run_fast, port=_port())
+    try:
+        assert bare.rerun_panel is None
+        with pytest.raises(RuntimeError):
+            bare.rerun()
+    finally:
+        bare.stop()
+
+
+def test_panels_have_a_narrow_context():
+    """No viser module but app.py imports app, imports inside a function, touches another
+    object's private attribute or reaches core beyond core.trace (types and definitions)."""
+    folder = Path(__file__).parents[2] / "episurf_viz" / "viser"
+    for path in folder.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        mods = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
+        mods += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+        assert not [m for m in mods if m.startswith("core") and m != "core.trace"], path
+        if path.name not in ("app.py", "__init__.py"):
+            assert "episurf_viz.viser.app" not in mods, path
+        top = {id(n) for n in tree.body}
+        nested = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+        assert all(id(n) in top for n in nested), f"{path}: import inside a function"
+        private = [
+            n.attr
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Attribute)
+            and n.attr.startswith("_")
+            and not n.attr.startswith("__")
+            and not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls"))
+        ]
+        assert not private, f"{path}: {private}"
+
+
 @pytest.mark.slow
 def test_rerun_rebuilds_scene(scene_run_fast):
-    d = ViserDebugger(scene_run_fast, port=_port())
+    d = ViserDebugger(scene_run_fast, port=_port(), actions=scene_actions(scene_run_fast))
     try:
-        d.gui["rerun_seed"].value = 5
-        d.gui["rerun_masks"].value = 300
+        h = d.rerun_panel.handles
+        h.seed.value = 5
+        h.masks.value = 300
         d.rerun(wait=True)
-        assert "re-ran" in d.gui["rerun_status"].content
+        assert "re-ran" in d.rerun_panel.handles.status.content
         assert d.sr is not scene_run_fast and d.sr.config.seed == 5
         assert d.sr.config.n_mask_samples == 300
-        assert "seed 5" in d.gui["title"].content
-        d.gui["hyp_slider"].value = 1
+        assert "seed 5" in d.controls.title.content
+        d.hypothesis_panel.handles.stepper.slider.value = 1
         hyps = d.sr.trace.one(Hypotheses)
         np.testing.assert_allclose(
-            _pose(d.handles["hyp_ghost"]), hyps.poses[np.argsort(-hyps.total)[1]], atol=1e-6
+            _pose(d.hypothesis_panel.handles.ghost),
+            hyps.poses[np.argsort(-hyps.total)[1]],
+            atol=1e-6,
         )
     finally:
         d.stop()
@@ -431,9 +572,13 @@ def _browser():
 
 @pytest.mark.slow
 @pytest.mark.skipif(_browser() is None, reason="needs /usr/bin/chromium and playwright")
-def test_browser_renders_scene(scene_run_fast):
+def test_browser_first_view(scene_run_learned):
+    """What a newcomer sees first, in a real browser (the shipped model, 1200 x 800): the
+    camera the page reports frames the object (about a fifth of the page height, centred,
+    not hidden) and every image's centre left of the GUI panel; the page shows the meshes
+    (blue pixels) and not the red x cloud; every Stage button is there."""
     browser = _browser()
-    d = ViserDebugger(scene_run_fast, port=_port())
+    d = ViserDebugger(scene_run_learned, port=_port())
     try:
 
         def loaded(page) -> bool:
@@ -441,26 +586,34 @@ def test_browser_renders_scene(scene_run_fast):
             if "Hypothesis" not in text or not page.query_selector("canvas"):
                 return False
             png = browser.page_png(page, timeout=30)
-            return png is not None and not browser.is_blank(png, region=(0, 0, 1200, 1000))
+            return png is not None and not browser.is_blank(png, region=(0, 0, 800, 800))
 
-        with browser.open_page(d.url, wait_for=loaded, timeout=120, wait_s=3) as page:
-            d.look("planes")
-            page.wait_for_timeout(3000)
+        page_kw = dict(width=1200, height=800, wait_for=loaded, timeout=180, wait_s=3)
+        with browser.open_page(d.url, **page_kw) as page:
+            browser.dismiss_notices(page)
             png = page.screenshot(timeout=60_000)
             text = page.inner_text("body")
-        with open("/tmp/viser_screenshot.png", "wb") as f:
-            f.write(png)
-        assert not browser.is_blank(png, region=(0, 0, 1200, 1000), min_colors=200)
-        for word in (
-            "Stage",
-            "Draw",
-            "Probe",
-            "Triplet",
-            "Hypothesis",
-            "Refinement",
-            "Result",
-            "MSSD",
-        ):
+            (client,) = d.server.get_clients().values()
+            cam = client.camera
+            pos, at, fov, aspect = (
+                np.asarray(cam.position),
+                np.asarray(cam.look_at),
+                cam.fov,
+                cam.aspect,
+            )
+        assert not browser.is_blank(png, region=(0, 0, 800, 800), min_colors=200)
+        for word in ("Stage", "Draw", "Probe", "Triplet", "Hypothesis", "Refinement", "Result"):
             assert word in text, word
+        assert "MSSD" in text
+        np.testing.assert_allclose(pos, d.server.initial_camera.position, atol=1e-3)
+        np.testing.assert_allclose(fov, d.server.initial_camera.fov, atol=1e-6)
+        assert abs(aspect - 1.5) < 0.01
+        n = _first_view_numbers(pos, at, fov, aspect, d)
+        assert n["object_height"] > 0.17 and n["object_centre"] < 0.1, n
+        assert n["images_in"] == 1.0 and n["hidden"] == 0.0, n
+        img = browser.png_array(png)[:, 100:860].astype(int)  # left of the panel and gizmo
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        assert ((b > r + 40) & (b > 150)).mean() > 0.015  # the meshes
+        assert ((r > 180) & (g < 90) & (b < 90)).mean() < 0.003  # the x cloud
     finally:
         d.stop()

@@ -1,0 +1,92 @@
+"""What the ``scene`` command hands the viser debugger's Re-run folder: the dataset's scenes,
+groups and instances to choose from, and the re-run itself (``run_scene`` with the shown
+run's dataset, model, device and config, seed and mask samples replaced).
+
+The debugger never opens the dataset or runs the estimator itself; it calls these::
+
+    actions = scene_actions(sr)
+    ViserDebugger(sr, actions=actions)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from core.data.groups import linked_instances, scene_groups
+from episurf_viz.scene_run import SceneRun, run_scene
+from episurf_viz.threads import reapply
+
+
+class InstanceChoice(NamedTuple):
+    """A linked instance of a group: its GT index, object id and number of views."""
+
+    gt_id: int
+    obj_id: int
+    n_views: int
+
+
+@dataclass(frozen=True)
+class RerunRequest:
+    """What to re-run: an instance (``instance``: its GT index; None: the group's first) and
+    the seed and number of mask samples (u1 draws)."""
+
+    scene_id: int
+    group: int
+    instance: int | None
+    seed: int
+    n_mask_samples: int
+
+
+@dataclass(frozen=True)
+class SceneActions:
+    """The Re-run folder's choices and its action.
+
+    Attributes:
+        scene_ids: the dataset's scenes.
+        groups: ``groups(scene_id)``: that scene's multi-view group ids.
+        instances: ``instances(scene_id, group_id)``: the group's linked instances.
+        rerun: ``rerun(request, progress)``: a new traced run (``progress(stage)`` is called
+            at each estimator stage, from the calling thread).
+    """
+
+    scene_ids: tuple[int, ...]
+    groups: Callable[[int], list[int]]
+    instances: Callable[[int, int], list[InstanceChoice]]
+    rerun: Callable[[RerunRequest, Callable[[str], None]], SceneRun]
+
+
+def scene_actions(sr: SceneRun) -> SceneActions:
+    """The actions for a debugger that shows ``sr``: re-runs use its dataset, split, model,
+    device, number of traced draws and config (the request's seed and mask samples
+    replaced), and the torch threads idle at the re-run's start (``--threads auto``)."""
+    ds = sr.dataset
+
+    def groups(scene_id: int) -> list[int]:
+        return [g.group_id for g in scene_groups(ds, int(scene_id))]
+
+    def instances(scene_id: int, group_id: int) -> list[InstanceChoice]:
+        grp = next(g for g in scene_groups(ds, int(scene_id)) if g.group_id == int(group_id))
+        return [InstanceChoice(i.gt_id, i.obj_id, len(i.im_ids)) for i in linked_instances(ds, grp)]
+
+    def rerun(req: RerunRequest, progress: Callable[[str], None]) -> SceneRun:
+        reapply()
+        cfg = dataclasses.replace(sr.config, seed=req.seed, n_mask_samples=req.n_mask_samples)
+        return run_scene(
+            req.scene_id,
+            dataset=ds.root,
+            split=ds.split_path.name,
+            group=req.group,
+            instance=req.instance,
+            model=sr.model_spec,
+            seed=req.seed,
+            device=str(sr.run.problem.device),
+            draws=max(len(sr.trace.draws), 1),
+            config=cfg,
+            progress=progress,
+            command=f"{sr.command.split(' (re-run')[0]} (re-run from the viser GUI)",
+        )
+
+    return SceneActions(tuple(int(s) for s in ds.scene_ids), groups, instances, rerun)
