@@ -1,5 +1,5 @@
 """The view model: everything both viewers display, computed once from a scene run (numpy
-arrays; GT distances by core's symmetry-aware metrics; no rerun or viser import).
+only; no rerun or viser import).
 
 One module per stage: :mod:`.scene` (cameras, masks, meshes, poses, the x cloud),
 :mod:`.draws` (stages 1-3 of one u1), :mod:`.triplets` (stage 4), :mod:`.hypotheses`

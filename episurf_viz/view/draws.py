@@ -18,9 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from core.metrics.symmetry import symmetric_point_distance
 from core.trace import Draw
 from episurf_viz.view import style
 from episurf_viz.view.scene import SceneView
@@ -180,20 +178,22 @@ def surface_point_error(
 ) -> tuple[bool | None, float | None]:
     """(whether crop pixel ``pix`` (x, y) of ``view`` is on the object by GT, the
     symmetry-aware distance in mm of the object point ``point`` (3,) from its GT surface
-    point: min over the object's symmetries S of ``|point - S true|``, core's ``c_err``);
-    (None, None) without GT, (False, None) off the object."""
+    point ``true``: min over the object's symmetries S of ``|point - S true|``, core's
+    ``c_err``); (None, None) without GT, (False, None) off the object.
+
+    Every transform is tried: for one point that is ~0.25 ms with object 6's 630 transforms,
+    where core's batched ``symmetric_point_distance`` takes ~30 ms (it analyses the set's
+    structure on each call), too slow for a live probe."""
     cam = scene.cameras[view]
     if cam.gt_coords is None or cam.gt_mask is None:
         return None, None
     x, y = int(pix[0]), int(pix[1])
     if not cam.gt_mask[y, x]:
         return False, None
-    dist = symmetric_point_distance(
-        torch.as_tensor(point, dtype=torch.float64),
-        torch.as_tensor(cam.gt_coords[y, x], dtype=torch.float64),
-        torch.as_tensor(scene.symmetries, dtype=torch.float64),
-    )
-    return True, float(dist)
+    S = scene.symmetries
+    true = np.asarray(cam.gt_coords[y, x], dtype=np.float64)
+    moved = S[:, :3, :3] @ true + S[:, :3, 3]  # (S, 3)
+    return True, float(np.linalg.norm(moved - np.asarray(point, np.float64), axis=1).min())
 
 
 def draw_view(scene: SceneView, d: Draw) -> DrawView:

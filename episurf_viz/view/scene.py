@@ -146,7 +146,9 @@ def build_scene(sr: SceneRun) -> SceneView:
         faces=np.asarray(mesh.faces, dtype=np.uint32),
         normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
         surface=np.asarray(surface, dtype=np.float32),
-        symmetries=symmetry_transforms(sr.dataset.object(sr.crops.obj_id)),
+        symmetries=np.asarray(
+            symmetry_transforms(sr.dataset.object(sr.crops.obj_id)), dtype=np.float64
+        ),
         gt_pose=None if gt is None else np.asarray(gt, dtype=np.float64),
         est_pose=est,
         ref_pose=ref,

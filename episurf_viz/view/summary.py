@@ -81,12 +81,12 @@ def result_markdown(sr: SceneRun) -> str:
 
 STAGE_TEXT = {
     "draws": "A u1 draw or a probe: its ray, p(c|u1) on the surface, the epipolar lines with "
-    "p(u2|u1,c), the valid u2s, their rays and x's (" + style.err_legend() + "); small "
-    "points: every valid x of the run.",
+    "p(u2|u1,c), the valid u2s, their rays and x's (" + style.err_legend() + "); Layers > "
+    "'Triangulated points (all x)' adds every valid x of the run.",
     "triplets": "Cyan: world triangle (x); pink: object triangle (pose @ c); orange ghost: "
     "the triplet's Kabsch pose.",
     "hypotheses": "Orange ghost: the hypothesis at the chosen rank by total score.",
     "refinement": "Purple mesh: the estimate at the chosen refinement iterate.",
-    "result": "Blue: estimate; green: GT. Layers > 'Triangulated points (all x) in Result' "
-    "adds every valid triangulated x (" + style.err_legend() + ").",
+    "result": "Blue: estimate; green: GT. Layers > 'Triangulated points (all x)' adds every "
+    "valid triangulated x (" + style.err_legend() + ").",
 }

@@ -44,27 +44,24 @@ NODE_STAGES = STAGES[:4]
 
 @dataclass(frozen=True)
 class Layer:
-    """A Layers checkbox: ``label``; the scene node it shows (``node``: a key of
-    :meth:`episurf_viz.viser.scene.SceneNodes.layer_nodes`), in which ``stages``, and
-    whether it starts ticked (``on``). A node is shown where any of its layers is."""
+    """A Layers checkbox: ``label``, the stages whose view shows its node, and whether it
+    starts ticked (``on``)."""
 
     label: str
-    node: str
     stages: tuple[str, ...]
     on: bool = True
 
 
-#: the Layers checkboxes by key. The x cloud starts on in Draw (every x beside the draw's own)
-#: and off in Result, where it would hide the GT and estimate meshes.
+#: the Layers checkboxes, by the node they show (a key of
+#: :meth:`episurf_viz.viser.scene.SceneNodes.layer_nodes`). The x cloud starts off: in
+#: Result it would hide the GT and estimate meshes, in Draw it lies on the object's surface
+#: where p(c|u1) is drawn, in colours like the heat map's.
 LAYERS = {
-    "gt_mesh": Layer(
-        "GT mesh", "gt_mesh", ("masks", "triplets", "hypotheses", "refinement", "result")
-    ),
-    "est_mesh": Layer("Estimate mesh", "est_mesh", ("masks", "refinement", "result")),
-    "cloud_draws": Layer("Triangulated points (all x) in Draw", "cloud", ("draws",)),
-    "cloud_result": Layer("Triangulated points (all x) in Result", "cloud", ("result",), False),
-    "grid": Layer("Table grid", "grid", STAGES),
-    "world": Layer("World frame", "world", STAGES),
+    "gt_mesh": Layer("GT mesh", ("masks", "triplets", "hypotheses", "refinement", "result")),
+    "est_mesh": Layer("Estimate mesh", ("masks", "refinement", "result")),
+    "cloud": Layer("Triangulated points (all x)", ("draws", "result"), on=False),
+    "grid": Layer("Table grid", STAGES),
+    "world": Layer("World frame", STAGES),
 }
 
 #: point clouds are sent as float32 (viser's float16 default rounds mm coordinates).

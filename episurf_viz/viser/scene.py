@@ -50,7 +50,7 @@ class SceneNodes:
     images: str = "rgb"
 
     def layer_nodes(self) -> dict[str, Any]:
-        """The nodes a :data:`LAYERS` entry can show, by its ``node`` key (None: absent)."""
+        """The nodes the Layers checkboxes show, by :data:`LAYERS` key (None: absent)."""
         return {
             "gt_mesh": self.gt_mesh,
             "est_mesh": self.est_mesh,
@@ -209,8 +209,8 @@ def camera_view(vs: SceneView, geoms: list[ViewGeom], which: str = "first") -> B
 
 @dataclass
 class LayersHandles:
-    """The Layers folder: one checkbox per :data:`LAYERS` entry (by key) and the camera view
-    buttons (by view name)."""
+    """The Layers folder: one checkbox per :data:`LAYERS` node (by its key) and the camera
+    view buttons (by view name)."""
 
     checkboxes: dict[str, viser.GuiCheckboxHandle]
     views: dict[str, viser.GuiButtonHandle]
@@ -234,22 +234,20 @@ class LayersPanel:
         gui = ctx.gui
         boxes, views = {}, {}
         with gui.add_folder("Layers", expand_by_default=False):
-            for key, layer in LAYERS.items():
-                box = gui.add_checkbox(layer.label, layer.on, disabled=present[layer.node] is None)
+            for name, layer in LAYERS.items():
+                box = gui.add_checkbox(layer.label, layer.on, disabled=present[name] is None)
                 box.on_update(ctx.guard.locked(lambda: self.apply(self.stage)))
-                boxes[key] = box
+                boxes[name] = box
             for which, label, icon in self._VIEWS:
                 views[which] = gui.add_button(label, icon=icon)
                 views[which].on_click(ctx.guard.locked(lambda w=which: look(w)))
         self.handles = LayersHandles(boxes, views)
 
     def apply(self, stage: str) -> None:
-        """Show each node where one of its layers is ticked and belongs to ``stage``."""
+        """Show each node where its layer is ticked and belongs to ``stage``."""
         self.stage = stage
-        shown: dict[str, bool] = {}
-        for key, layer in LAYERS.items():
-            on = bool(self.handles.checkboxes[key].value) and stage in layer.stages
-            shown[layer.node] = shown.get(layer.node, False) or on
         for name, node in self.nodes.layer_nodes().items():
             if node is not None:
-                node.visible = shown.get(name, True)
+                node.visible = bool(self.handles.checkboxes[name].value) and (
+                    stage in LAYERS[name].stages
+                )

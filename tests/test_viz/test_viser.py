@@ -283,22 +283,27 @@ def test_one_stage_control(dbg):
 
 
 def test_stage_buttons_and_layers(dbg):
-    """Layers: each node shows where a ticked layer of it belongs to the stage; the x cloud
-    starts on in Draw and off in Result (where the meshes are what matters)."""
+    """Layers: each node shows where its layer is ticked and belongs to the stage; the x
+    cloud starts off (Draw and Result show it once ticked)."""
     boxes = dbg.layers.handles.checkboxes
     assert set(boxes) == set(LAYERS)
     dbg.controls.stage.value = "Masks"
     frames = dbg.nodes.stage_frames
     assert frames["masks"].visible and not frames["draws"].visible
     assert "1500 u1s" in dbg.controls.info.content
-    dbg.controls.stage.value = "Draw"
-    assert dbg.nodes.cloud.visible and not dbg.nodes.est_mesh.visible
     dbg.controls.stage.value = "Result"
     assert not dbg.nodes.cloud.visible
     assert dbg.nodes.gt_mesh.visible and dbg.nodes.est_mesh.visible
-    boxes["cloud_result"].value = True
+    boxes["cloud"].value = True
     assert dbg.nodes.cloud.visible
-    boxes["cloud_result"].value = False
+    dbg.controls.stage.value = "Draw"
+    assert dbg.nodes.cloud.visible and not dbg.nodes.est_mesh.visible
+    dbg.controls.stage.value = "Hypothesis"
+    assert not dbg.nodes.cloud.visible
+    boxes["cloud"].value = False
+    dbg.controls.stage.value = "Draw"
+    assert not dbg.nodes.cloud.visible
+    dbg.controls.stage.value = "Result"
     assert not dbg.nodes.cloud.visible
     boxes["gt_mesh"].value = False
     assert not dbg.nodes.gt_mesh.visible

@@ -66,11 +66,13 @@ def stages(out: Path) -> None:
 def first_view(path: Path) -> None:
     """The view ``episurf-viz scene 000001`` opens with, as a PNG at ``path``."""
     from core.config import preset_config
+    from episurf_viz.scene_actions import scene_actions
     from episurf_viz.scene_run import run_scene
     from episurf_viz.viser import ViserDebugger
 
     sr = run_scene(1, config=preset_config("reference"), command="episurf-viz scene 000001")
-    with ViserDebugger(sr, port=random.randint(20_000, 60_000)) as dbg:
+    port = random.randint(20_000, 60_000)
+    with ViserDebugger(sr, port=port, actions=scene_actions(sr)) as dbg:
         page_kw = dict(width=1200, height=800, wait_for=_loaded, timeout=180, wait_s=3)
         with browser.open_page(dbg.url, **page_kw) as page:
             browser.dismiss_notices(page)
