@@ -64,12 +64,17 @@ def stages(out: Path) -> None:
 
 
 def first_view(path: Path) -> None:
-    """The view ``episurf-viz scene 000001`` opens with, as a PNG at ``path``."""
+    """The view ``episurf-viz scene 000001`` opens with, as a PNG at ``path`` (the run as
+    the command makes it: freed memory kept, the idle cores' threads)."""
     from core.config import preset_config
+    from core.kernels.allocator import keep_freed_memory
     from episurf_viz.scene_actions import scene_actions
     from episurf_viz.scene_run import run_scene
+    from episurf_viz.threads import apply_threads
     from episurf_viz.viser import ViserDebugger
 
+    keep_freed_memory()
+    print(apply_threads("auto"))
     sr = run_scene(1, config=preset_config("reference"), command="episurf-viz scene 000001")
     port = random.randint(20_000, 60_000)
     with ViserDebugger(sr, port=port, actions=scene_actions(sr)) as dbg:
