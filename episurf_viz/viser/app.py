@@ -20,9 +20,10 @@ import io
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import viser
 
@@ -51,6 +52,8 @@ from episurf_viz.viser.scene import (
     set_initial_camera,
 )
 from episurf_viz.viser.triplets import TripletPanel
+
+P = TypeVar("P")
 
 
 @dataclass
@@ -206,7 +209,7 @@ class ViserDebugger:
         stage.on_click(self.guard.locked(lambda: self.select(stage.value)))
         return StageControls(title, stage, gui.add_markdown(""))
 
-    def _in_folder(self, label: str, build: Any) -> Any:
+    def _in_folder(self, label: str, build: Callable[[], P]) -> P:
         """``build()`` inside the Stage button ``label``'s folder (kept in ``folders``)."""
         with self.server.gui.add_folder(label) as folder:
             panel = build()
