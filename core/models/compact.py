@@ -8,7 +8,7 @@ Same interface as SurfEmb (:class:`core.models.base.CorrespondenceModel`):
   (``widths``, at 1/2 .. 1/16 of ``res``; the far bottleneck cells see about 90 px), a
   decoder of three stages back to 1/2 with skip connections (any number of stages:
   ``dec_widths`` has one entry fewer than ``widths``; e.g. a fifth stage at 1/32 sees
-  about 190 px, the whole crop; DEVELOPERS.md, "Model levers", has its effect), FiLM
+  about 190 px, the whole crop; docs/model.md, "The levers", has its effect), FiLM
   conditioning of the bottleneck and every decoder stage on the object (learned
   per-object scale and shift), and a per-object 1x1 output head with ``1 + emb_dim``
   channels (channel 0 = mask logits, 1..E = queries; optionally 3 more that regress
