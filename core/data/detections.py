@@ -494,7 +494,7 @@ def gt_detections(
     """
     from pycocotools import mask as mask_utils
 
-    from core.data.crops import outline_points, project_points
+    from core.data.projection import outline_points, project_points
 
     scene = dataset.scene(scene_id)
     counts = target_counts(dataset)

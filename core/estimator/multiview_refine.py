@@ -34,7 +34,8 @@ import torch
 
 from core.config import EstimatorConfig
 from core.data.bop import BopDataset
-from core.data.crops import CropSet, make_crop_view, outline_points, project_points, square_around
+from core.data.crops import CropSet, make_crop_view, square_around
+from core.data.projection import outline_points, project_points
 from core.data.surface import KeysCache, sample_surface, surface_keys
 from core.estimator.problem import prepare_problem
 from core.estimator.refine import refine_pose

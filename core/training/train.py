@@ -355,7 +355,8 @@ class TrainingRenderer:
         """The crop square ``(x0, y0, side)`` px of the target's convex hull (``pad`` jittered
         in size, the corner by 2.5 % of the side); None when the hull comes within 50 mm of
         the camera."""
-        from core.data.crops import crop_box, project_points
+        from core.data.crops import crop_box
+        from core.data.projection import project_points
 
         uv, depth = project_points(self.hulls[t], cam_T_obj, K)
         if np.any(depth <= 50.0):

@@ -38,11 +38,10 @@ from core.data.crops import (
     crop_affine,
     crop_box,
     make_crop_view,
-    outline_points,
-    project_points,
     reference_crop_box,
 )
 from core.data.groups import linked_instances, scene_groups
+from core.data.projection import outline_points, project_points
 from core.geometry import rasterize_lines
 
 # ------------------------------------------------------------------ transcriptions
