@@ -51,25 +51,22 @@ import torch
 import torch.nn.functional as Fnn
 
 from core.config import EstimatorConfig
-from core.data.crops import CropSet
 from core.estimator.p3p import p3p
 from core.estimator.problem import KEY_TILE, Normalisers, Problem, bounded_rows, max_norm
 from core.estimator.sampling import sample_inverse_cdf
 from core.estimator.scoring import pooled_queries
 from core.estimator.stages import (
-    GroundTruth,
-    Progress,
-    make_result,
+    StageContext,
     refine_stage,
+    result_stage,
     score_stage,
-    timed,
     to_np,
 )
 from core.geometry import scale_intrinsics
 from core.kernels.blas import matmul
 from core.kernels.draw import two_level_draws
 from core.kernels.numerics import EXP_FLOOR, logsumexp
-from core.trace import MaskSamples, Result, Trace
+from core.trace import MaskSamples, Result
 
 ROOT_CHOICES = ("random", "fourth_point")
 
@@ -213,10 +210,30 @@ def sample_rows_two_level(
         (D,) int64 key indices.
     """
     N = keys.shape[0]
-    U = q.shape[0]
     block = min(block, N)
+    m, cb = _block_cumsums(q, keys, scale, block, shift)
+    nb = cb.shape[1]
+    # the keys as nb blocks of `block` (the last one zero-padded): a draw's block is one row
+    kblocks = torch.cat([keys, keys.new_zeros(nb * block - N, keys.shape[1])])
+    if compiled is None:
+        compiled = keys.device.type == "cpu"
+    if compiled:
+        kb = kblocks.reshape(nb, block, -1).transpose(1, 2).contiguous()  # (nb, E, block)
+        out_np = np.empty(row.shape[0], dtype=np.int64)
+        args = (q.float().contiguous(), kb, m, cb, row.long(), u.double())
+        two_level_draws(*(a.numpy() for a in args), scale, N, EXP_FLOOR, out_np)
+        return torch.from_numpy(out_np)
+    return _two_level_torch(q, kblocks.reshape(nb, -1), m, cb, row, u, scale, N, block, chunk)
+
+
+def _block_cumsums(
+    q: torch.Tensor, keys: torch.Tensor, scale: float, block: int, shift: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first level of :func:`sample_rows_two_level`: per row its shift m (U,) float32
+    and the cumulative sums (U, nb) float64 of ``exp(scale q · k - m)`` over the key blocks
+    (``block`` keys each, the last one partial)."""
+    N, U, dev = keys.shape[0], q.shape[0], keys.device
     nb = -(-N // block)
-    dev = keys.device
     m = torch.empty(U, device=dev)
     cb = torch.empty(U, nb, dtype=torch.float64, device=dev)
     # blocks of rows meet the keys a tile (a multiple of `block` keys) at a time, twice: for
@@ -251,17 +268,29 @@ def sample_rows_two_level(
                 sums.append(p[:, n_full:].sum(-1, keepdim=True))
         m[sl] = mx[:, 0]
         cb[sl] = torch.cumsum(torch.cat(sums, 1).double(), dim=-1)
-    # the keys as nb blocks of `block` (the last one zero-padded): a draw's block is one row
-    kblocks = torch.cat([keys, keys.new_zeros(nb * block - N, keys.shape[1])])
-    if compiled is None:
-        compiled = dev.type == "cpu"
-    if compiled:
-        kb = kblocks.reshape(nb, block, -1).transpose(1, 2).contiguous()  # (nb, E, block)
-        out_np = np.empty(row.shape[0], dtype=np.int64)
-        args = (q.float().contiguous(), kb, m, cb, row.long(), u.double())
-        two_level_draws(*(a.numpy() for a in args), scale, N, EXP_FLOOR, out_np)
-        return torch.from_numpy(out_np)
-    kblocks = kblocks.reshape(nb, block * keys.shape[1])
+    return m, cb
+
+
+def _two_level_torch(
+    q: torch.Tensor,
+    kblocks: torch.Tensor,
+    m: torch.Tensor,
+    cb: torch.Tensor,
+    row: torch.Tensor,
+    u: torch.Tensor,
+    scale: float,
+    N: int,
+    block: int,
+    chunk: int,
+) -> torch.Tensor:
+    """The second level of :func:`sample_rows_two_level` in torch passes (CUDA): each
+    draw's block from the block cumsums ``cb`` (U, nb), then its key from the block's
+    entries, recomputed from ``kblocks`` (nb, block * E) (zero-padded keys).
+
+    Returns:
+        (D,) int64 key indices.
+    """
+    nb, dev = cb.shape[1], kblocks.device
     out = torch.empty(row.shape[0], dtype=torch.int64, device=dev)
     ar = torch.arange(block, device=dev)
     cb_flat, c_last = cb.reshape(-1), cb[:, -1]
@@ -484,56 +513,31 @@ def single_view_hypotheses(
 
 
 def estimate_single_view(
-    problem: Problem,
-    crops: CropSet,
-    cfg: EstimatorConfig,
-    trace: Trace,
-    gt: GroundTruth | None,
-    timings: dict[str, float],
-    gen: torch.Generator,
-    say: Progress,
-    syms: np.ndarray,
-    vertices: np.ndarray,
-    sv_cfg: SingleViewConfig | None = None,
+    ctx: StageContext, problem: Problem, sv_cfg: SingleViewConfig | None = None
 ) -> Result:
     """SurfEmb's single-view method on a one-crop set: hypotheses, scoring, refinement.
 
     Args:
-        problem: the prepared one-view problem; crops: its crop set (for the result's errors).
-        cfg: estimator parameters (scoring, refinement; ``sv_*`` fields, see
-            :meth:`SingleViewConfig.from_estimator`).
-        sv_cfg: the fallback's parameters (default: from ``cfg``).
-        syms: (S, 4, 4) symmetry transforms; vertices: (P, 3) mesh vertices, mm (errors).
+        ctx: the estimate's context (``ctx.config``: scoring, refinement and the ``sv_*``
+            fields, see :meth:`SingleViewConfig.from_estimator`).
+        problem: the prepared one-view problem.
+        sv_cfg: the fallback's parameters (default: from ``ctx.config``).
 
     Returns:
         the :class:`~core.trace.Result` (``world_T_obj`` mm, method ``"single_view"``); the
         trace gets the drawn pixels (crop coordinates of the low-res pixel centres, all 4 of
         every draw) as :class:`~core.trace.MaskSamples`, then the stages' artifacts.
     """
-    sv = sv_cfg or SingleViewConfig.from_estimator(cfg)
-    say("single-view hypotheses")
-    with timed(timings, "pnp_hypotheses", problem.device):
-        draws = single_view_hypotheses(problem, sv, gen)
+    sv = sv_cfg or SingleViewConfig.from_estimator(ctx.config)
+    ctx.progress("single-view hypotheses")
+    with ctx.timed("pnp_hypotheses"):
+        draws = single_view_hypotheses(problem, sv, ctx.generator)
     if len(draws.scored) == 0:
         raise RuntimeError("single view: no P3P hypothesis survived (check the mask and model)")
-    if trace.active:
+    if ctx.trace.active:
         crop_pix = draws.pix.reshape(-1, 2) * sv.downsample + (sv.downsample - 1) // 2
-        trace.emit(MaskSamples(view=np.zeros(len(crop_pix), dtype=np.int64), pix=to_np(crop_pix)))
-    poses, total, best, maps = score_stage(
-        problem, draws.world_T_obj, cfg, trace, gt, timings, gen, say, sort=True
-    )
-    world_T_obj = refine_stage(problem, poses[best], maps, cfg, trace, gt, timings, gen, say)
-    result = make_result(
-        problem,
-        crops,
-        world_T_obj,
-        poses[best],
-        float(total[best]),
-        timings,
-        "single_view",
-        syms,
-        vertices,
-    )
-    if trace.active:
-        trace.emit(result)
-    return result
+        pix = to_np(crop_pix)
+        ctx.trace.emit(MaskSamples(view=np.zeros(len(pix), dtype=np.int64), pix=pix))
+    poses, total, best, maps = score_stage(ctx, problem, draws.world_T_obj, sort=True)
+    world_T_obj = refine_stage(ctx, problem, poses[best], maps)
+    return result_stage(ctx, problem, world_T_obj, poses[best], float(total[best]), "single_view")
