@@ -381,58 +381,88 @@ def rasterize_lines(
         raise ValueError(f"extent must be one of {', '.join(RASTER_EXTENTS)}, got {extent!r}")
     L = max(width, height) if num_samples is None else num_samples
     rounded = extent == "rounded"
-    p0, p1, ok = clip_lines_to_image(lines, width, height, margin=0.5 if rounded else 0.0)
+    walk = _LineWalk.of(lines, width, height, rounded)
     margin = math.inf if rounded else 0.0  # the minor coordinate's clamp beyond the centres
-    ln = _normalise_lines(lines)
-    a, b, c = ln.unbind(-1)
-    x_major = b.abs() >= a.abs()  # direction (-b, a) mostly along x
-    m0 = torch.where(x_major, p0[..., 0], p0[..., 1])
-    m1 = torch.where(x_major, p1[..., 0], p1[..., 1])
-    tol = 1e-6 if lines.dtype == torch.float64 else 1e-3
-    start = torch.ceil(torch.minimum(m0, m1) - tol)
-    stop = torch.floor(torch.maximum(m0, m1) + tol)
-    size_major = torch.where(
-        x_major, torch.full_like(m0, width - 1), torch.full_like(m0, height - 1)
-    )
-    size_minor = torch.where(
-        x_major, torch.full_like(m0, height - 1), torch.full_like(m0, width - 1)
-    )
-    start = start.clamp_min(0)
-    stop = torch.minimum(stop, size_major)
-    num_coef = torch.where(x_major, a, b)
-    den = torch.where(x_major, b, a)
-    den = torch.where(den.abs() > 0, den, torch.ones_like(den))
     if compiled is None:
         compiled = lines.device.type == "cpu" and lines.dtype == torch.float64
     if compiled:
-        shape = x_major.shape
-        per_line = (x_major, start, stop, ok, num_coef, c, den, size_minor)
+        shape = walk.x_major.shape
         uv = torch.empty(*shape, L, 2, dtype=torch.float64)
         pix = torch.empty(*shape, L, 2, dtype=torch.int64)
         flat = torch.empty(*shape, L, dtype=torch.int64)
         valid = torch.empty(*shape, L, dtype=torch.bool)
         out = (t.view(-1, *t.shape[len(shape) :]).numpy() for t in (uv, pix, flat, valid))
-        line_samples(*(t.reshape(-1).contiguous().numpy() for t in per_line), width, margin, *out)
+        line_samples(*(t.reshape(-1).contiguous().numpy() for t in walk), width, margin, *out)
         return LineRaster(uv=uv, pix=pix, flat=flat, valid=valid)
-    k = torch.arange(L, dtype=lines.dtype, device=lines.device)
-    major = start[..., None] + k  # (..., N, L)
-    valid = ok[..., None] & (major <= stop[..., None])
-    # minor coordinate on the line: x-major: y = -(a x + c) / b ; y-major: x = -(b y + c) / a
-    minor = -(num_coef[..., None] * major + c[..., None]) / den[..., None]
-    minor = torch.minimum(
-        minor.clamp_min(-margin if rounded else 0.0), size_minor[..., None] + margin
-    )
-    rmin = torch.round(minor)  # what the reference keeps: the rounded pixel inside
-    valid = valid & (rmin >= 0) & (rmin <= size_minor[..., None])
-    major = torch.where(valid, major, torch.zeros_like(major))
-    minor = torch.where(valid, minor, torch.zeros_like(minor))
-    xm = x_major[..., None]
-    x = torch.where(xm, major, minor)
-    y = torch.where(xm, minor, major)
-    uv = torch.stack([x, y], dim=-1)
-    pix = torch.round(uv).to(torch.int64)
-    flat = pix[..., 1] * width + pix[..., 0]
-    return LineRaster(uv=uv, pix=pix, flat=flat, valid=valid)
+    return walk.samples(L, width, margin, rounded)
+
+
+class _LineWalk(NamedTuple):
+    """Per line (shape (..., N)) what :func:`rasterize_lines` walks along: the major axis
+    (``x_major``: x, else y), its first and last integer coordinate ``start``, ``stop`` in
+    the image, ``ok`` (the line meets the image), the line's minor coordinate as
+    ``-(num_coef * major + c) / den`` and the last minor pixel ``size_minor``. The fields'
+    order is the argument order of :func:`core.kernels.raster.line_samples`."""
+
+    x_major: torch.Tensor
+    start: torch.Tensor
+    stop: torch.Tensor
+    ok: torch.Tensor
+    num_coef: torch.Tensor
+    c: torch.Tensor
+    den: torch.Tensor
+    size_minor: torch.Tensor
+
+    @staticmethod
+    def of(lines: torch.Tensor, width: int, height: int, rounded: bool) -> _LineWalk:
+        """The walks of lines (..., N, 3) in a W x H image, clipped to the pixel-centre box
+        (widened by half a pixel when ``rounded``)."""
+        p0, p1, ok = clip_lines_to_image(lines, width, height, margin=0.5 if rounded else 0.0)
+        a, b, c = _normalise_lines(lines).unbind(-1)
+        x_major = b.abs() >= a.abs()  # direction (-b, a) mostly along x
+        m0 = torch.where(x_major, p0[..., 0], p0[..., 1])
+        m1 = torch.where(x_major, p1[..., 0], p1[..., 1])
+        tol = 1e-6 if lines.dtype == torch.float64 else 1e-3
+        start = torch.ceil(torch.minimum(m0, m1) - tol)
+        stop = torch.floor(torch.maximum(m0, m1) + tol)
+        size_major = torch.where(
+            x_major, torch.full_like(m0, width - 1), torch.full_like(m0, height - 1)
+        )
+        size_minor = torch.where(
+            x_major, torch.full_like(m0, height - 1), torch.full_like(m0, width - 1)
+        )
+        den = torch.where(x_major, b, a)
+        return _LineWalk(
+            x_major=x_major,
+            start=start.clamp_min(0),
+            stop=torch.minimum(stop, size_major),
+            ok=ok,
+            num_coef=torch.where(x_major, a, b),
+            c=c,
+            den=torch.where(den.abs() > 0, den, torch.ones_like(den)),
+            size_minor=size_minor,
+        )
+
+    def samples(self, L: int, width: int, margin: float, rounded: bool) -> LineRaster:
+        """The walks' first L samples in torch passes (what ``line_samples`` computes)."""
+        k = torch.arange(L, dtype=self.start.dtype, device=self.start.device)
+        major = self.start[..., None] + k  # (..., N, L)
+        valid = self.ok[..., None] & (major <= self.stop[..., None])
+        # minor coordinate on the line: x-major: y = -(a x + c) / b ; y-major: x = -(b y + c) / a
+        minor = -(self.num_coef[..., None] * major + self.c[..., None]) / self.den[..., None]
+        size_minor = self.size_minor[..., None]
+        minor = torch.minimum(minor.clamp_min(-margin if rounded else 0.0), size_minor + margin)
+        rmin = torch.round(minor)  # what the reference keeps: the rounded pixel inside
+        valid = valid & (rmin >= 0) & (rmin <= size_minor)
+        major = torch.where(valid, major, torch.zeros_like(major))
+        minor = torch.where(valid, minor, torch.zeros_like(minor))
+        xm = self.x_major[..., None]
+        x = torch.where(xm, major, minor)
+        y = torch.where(xm, minor, major)
+        uv = torch.stack([x, y], dim=-1)
+        pix = torch.round(uv).to(torch.int64)
+        flat = pix[..., 1] * width + pix[..., 0]
+        return LineRaster(uv=uv, pix=pix, flat=flat, valid=valid)
 
 
 # --------------------------------------------------------------------------------------------
