@@ -96,37 +96,6 @@ def _stage_bar(desc: str):
     return bar, say
 
 
-def _check_scene_inputs(args: argparse.Namespace) -> None:
-    """What ``scene`` reads, checked before the estimate (and the dataset before torch is
-    imported): the dataset's files for the chosen instance (cameras, GT, models info, mesh)
-    and the model file (read weights-only). DataError (one line) on the first problem."""
-    from core.data.bop import BopDataset
-    from core.data.crops import select_instance
-
-    ds = BopDataset(args.dataset or sample_scenes_path(), split=args.split)
-    _, inst = select_instance(
-        ds, int(args.scene_id), group=args.group, obj_id=args.obj_id, instance=args.instance
-    )
-    scene = ds.scene(inst.scene_id)
-    for im_id in inst.im_ids:
-        scene.camera(im_id)
-        scene.gt(im_id)
-    ds.mesh(inst.obj_id)
-    if args.model is not None and args.model != "oracle":
-        path = Path(args.model)
-        if path.is_dir():
-            raise DataError(f"--model {args.model} is a folder; expected a model file or 'oracle'")
-        if not path.is_file():
-            raise DataError(f"--model {args.model}: no such file (use 'oracle' or a checkpoint)")
-    from episurf_viz.scene_run import resolve_model_spec
-
-    spec = resolve_model_spec(args.model, ds)
-    if spec != "oracle":  # a model file is read (weights only) before the crops are built
-        from core.models.checkpoint import load_model_file
-
-        load_model_file(spec, ds, device=args.device)
-
-
 def _check_ports_free(*ports_options: tuple[int, str]) -> None:
     """DataError if a chosen (non-zero) port is taken or two options name the same port."""
     from episurf_viz.rerun import port_free
@@ -176,25 +145,52 @@ def _seconds_since_process_start() -> float:
 
 def cmd_scene(args: argparse.Namespace) -> int:
     """Run the estimator on one instance and record / serve every stage."""
-    import tempfile
-
     prof = _Profile() if args.profile else None
+    _check_scene_outputs(args)
+    from episurf_viz.scene_run import prepare_scene
+
+    inputs = prepare_scene(
+        args.scene_id,
+        dataset=args.dataset,
+        split=args.split,
+        group=args.group,
+        obj_id=args.obj_id,
+        instance=args.instance,
+        model=args.model,
+        seed=args.seed,
+        device=args.device,
+        preset=args.preset,
+    )
+    if prof is not None:
+        prof.mark("input checks")
+    sr = _estimate_scene(args, inputs, prof)
+    from episurf_viz.view.summary import summary_lines
+
+    for line in summary_lines(sr):
+        print(line)
+    return _record_and_serve(args, sr, prof)
+
+
+def _check_scene_outputs(args: argparse.Namespace) -> None:
+    """``scene``'s outputs, checked before its inputs are read: the ``--save`` file and,
+    when serving, the ports. DataError (one line) on the first problem."""
     if args.save is not None:
         if args.save.suffix != ".rrd":
             raise DataError(f"--save {args.save}: the recording file must end in .rrd")
         checks.check_output_file(args.save, "--save", force=args.force)
     if not args.no_serve:
         _check_ports_free((args.port, "--port"), (args.rerun_port, "--rerun-port"))
-    _check_scene_inputs(args)
 
-    from core.config import preset_config
-    from episurf_viz.scene_run import run_scene
+
+def _estimate_scene(args: argparse.Namespace, inputs, prof: _Profile | None):
+    """The traced estimate of prepared inputs (:class:`episurf_viz.scene_run.SceneInputs`)
+    on ``--threads``, with a progress bar of its stages (and each stage's time in ``prof``)."""
+    from episurf_viz.scene_run import estimate_scene
     from episurf_viz.threads import apply_threads
 
     print(apply_threads(args.threads))
     bar, say = _stage_bar("estimating")
     if prof is not None:
-        prof.mark("input checks")
         show = say
 
         def say(stage: str) -> None:  # the time up to a stage's start goes to the one before
@@ -204,28 +200,19 @@ def cmd_scene(args: argparse.Namespace) -> int:
 
         prof_stage = ["run set-up"]
     try:
-        sr = run_scene(
-            args.scene_id,
-            dataset=args.dataset,
-            split=args.split,
-            group=args.group,
-            obj_id=args.obj_id,
-            instance=args.instance,
-            model=args.model,
-            seed=args.seed,
-            device=args.device,
-            draws=args.draws,
-            config=preset_config(args.preset, seed=args.seed),
-            progress=say,
-        )
+        sr = estimate_scene(inputs, draws=args.draws, progress=say)
     finally:
         bar.close()
     if prof is not None:
         prof.mark(prof_stage[0])  # the last stage, with the result and its GT diagnostics
-    from episurf_viz.view.summary import summary_lines
+    return sr
 
-    for line in summary_lines(sr):
-        print(line)
+
+def _record_and_serve(args: argparse.Namespace, sr, prof: _Profile | None) -> int:
+    """Write the recording of a scene run (``--save``, else a temporary file) and, unless
+    ``--no-serve``, serve it in the rerun web viewer beside the viser debugger until Ctrl+C;
+    a temporary recording is removed at the end."""
+    import tempfile
 
     from episurf_viz.rerun import free_port, serve_recording, write_recording
 

@@ -1,8 +1,12 @@
-"""One debugger session's data: the selected instance's crops, the model, and a traced run.
+"""What a debugger shows of one instance: its inputs, read and checked, and a traced run.
 
 Data flows one way: dataset -> crops -> model -> estimator stages -> trace -> sinks
-(the rerun recording, the viser scene). Sinks read a :class:`SceneRun` and never
-call back into the estimator except for on-demand probes (``run.draw``).
+(the rerun recording, the viser scene). :func:`prepare_scene` reads and checks everything a
+run needs (the dataset's files of the instance, the model, the crops: a one-line
+:class:`~core.errors.DataError` on bad input, before any long work, and the dataset before
+torch is imported); :func:`estimate_scene` runs the estimator on it; :func:`run_scene` does
+both. Sinks read a :class:`SceneRun` and never call back into the estimator except for
+on-demand probes (``run.draw``).
 """
 
 from __future__ import annotations
@@ -12,20 +16,21 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from core import __version__
-from core.config import EstimatorConfig, preset_name
 from core.data.bop import BopDataset
 from core.data.crops import CropSet, make_crop_set, select_instance
 from core.data.groups import LinkedInstance, ViewGroup
 from core.errors import DataError
-from core.estimator.estimate import Run, estimate_pose
-from core.models.base import CorrespondenceModel
 from core.trace import MemoryTrace
 from episurf_viz.paths import sample_scenes_path
 from episurf_viz.versions import dependency_versions
+
+if TYPE_CHECKING:  # torch and the estimator are imported once the inputs are checked
+    from core.config import EstimatorConfig
+    from core.estimator.estimate import Run
+    from core.models.base import CorrespondenceModel
 
 
 @dataclass
@@ -61,6 +66,8 @@ class SceneRun:
     def preset(self) -> str:
         """The preset whose parameters ``config`` has (``reference``, ``best``, ``fast``), or
         ``custom`` (:func:`core.config.preset_name`)."""
+        from core.config import preset_name
+
         return preset_name(self.config)
 
     @property
@@ -96,11 +103,132 @@ def load_model(
 
         return OracleModel(dataset, OracleConfig(seed=seed))
     path = Path(spec)
+    if path.is_dir():
+        raise DataError(f"--model {spec} is a folder; expected a model file or 'oracle'")
     if not path.is_file():
         raise DataError(f"--model {spec}: no such file (use 'oracle' or a checkpoint path)")
     from core.models.checkpoint import load_model_file
 
     return load_model_file(path, dataset, device=device)
+
+
+@dataclass
+class SceneInputs:
+    """One instance's inputs, read and checked by :func:`prepare_scene`.
+
+    Attributes:
+        dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
+        crops: its linked crops; ``model``: the correspondence model, loaded on ``device``;
+        ``model_spec``: the resolved ``--model`` value it came from; ``config``: the
+        estimator's parameters.
+    """
+
+    dataset: BopDataset
+    scene_id: int
+    group: ViewGroup
+    instance: LinkedInstance
+    crops: CropSet
+    model: CorrespondenceModel
+    model_spec: str
+    config: EstimatorConfig
+    device: str
+
+
+def prepare_scene(
+    scene_id: int | str,
+    dataset: str | Path | None = None,
+    split: str | None = None,
+    group: int | None = None,
+    obj_id: int | None = None,
+    instance: int | None = None,
+    model: str | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    config: EstimatorConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+    preset: str = "reference",
+) -> SceneInputs:
+    """Open the dataset, select an instance, read its files, load the model, build the crops.
+
+    DataError (one line) on the first problem, in that order: the dataset and the
+    instance's files (cameras, GT, mesh) before torch is imported, then the device and the
+    model (a file is read weights-only), then the crops. ``model``: ``oracle``, a checkpoint
+    path, or None for the dataset's default (:func:`resolve_model_spec`); ``split``: the
+    dataset's split folder (default: ``test``, ``test_primesense``); ``config``: default
+    the preset named ``preset`` with ``seed`` (:func:`core.config.preset_config`);
+    ``progress`` is called with ``select instance`` and ``crops``.
+    """
+    say = progress or (lambda _s: None)
+    ds = BopDataset(dataset or sample_scenes_path(), split=split)
+    say("select instance")
+    grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
+    scene = ds.scene(inst.scene_id)
+    for im_id in inst.im_ids:
+        scene.camera(im_id)
+        scene.gt(im_id)
+    ds.mesh(inst.obj_id)
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise DataError(f"--device {device}: CUDA is not available on this machine")
+    spec = resolve_model_spec(model, ds)
+    mdl = load_model(spec, ds, seed=seed, device=device)
+    say("crops")
+    if config is None:
+        from core.config import preset_config
+
+        config = preset_config(preset, seed=seed)
+    crops = make_crop_set(ds, inst, **config.crop_options())
+    return SceneInputs(
+        dataset=ds,
+        scene_id=int(scene_id),
+        group=grp,
+        instance=inst,
+        crops=crops,
+        model=mdl,
+        model_spec=spec,
+        config=config,
+        device=device,
+    )
+
+
+def estimate_scene(
+    inputs: SceneInputs,
+    draws: int = 8,
+    progress: Callable[[str], None] | None = None,
+    command: str | None = None,
+) -> SceneRun:
+    """Run the estimator on prepared inputs with a full trace (``draws`` draws in full).
+
+    ``progress`` is called with each stage's name; ``command``: the command line recorded
+    (default: this process's ``episurf-viz`` arguments)."""
+    from core.estimator.estimate import estimate_pose
+
+    trace = MemoryTrace(draws_wanted=draws)
+    run = estimate_pose(
+        inputs.crops,
+        inputs.model,
+        inputs.dataset,
+        config=inputs.config,
+        trace=trace,
+        device=inputs.device,
+        progress=progress,
+    )
+    cmd = command or " ".join(shlex.quote(a) for a in ["episurf-viz", *sys.argv[1:]])
+    return SceneRun(
+        dataset=inputs.dataset,
+        scene_id=inputs.scene_id,
+        group=inputs.group,
+        instance=inputs.instance,
+        crops=inputs.crops,
+        model=inputs.model,
+        model_spec=inputs.model_spec,
+        config=inputs.config,
+        run=run,
+        trace=trace,
+        command=cmd,
+    )
 
 
 def run_scene(
@@ -118,35 +246,18 @@ def run_scene(
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
 ) -> SceneRun:
-    """Select an instance, build its crops, run the estimator with a full trace.
-
-    ``model``: ``oracle``, a checkpoint path, or None for the dataset's default
-    (:func:`resolve_model_spec`); ``split``: the dataset's split folder (default: ``test``,
-    ``test_primesense``)."""
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise DataError(f"--device {device}: CUDA is not available on this machine")
-    say = progress or (lambda _s: None)
-    ds = BopDataset(dataset or sample_scenes_path(), split=split)
-    say("select instance")
-    grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
-    say("crops")
-    cfg = config or EstimatorConfig(seed=seed)
-    crops = make_crop_set(ds, inst, **cfg.crop_options())
-    spec = resolve_model_spec(model, ds)
-    mdl = load_model(spec, ds, seed=seed, device=device)
-    trace = MemoryTrace(draws_wanted=draws)
-    run = estimate_pose(crops, mdl, ds, config=cfg, trace=trace, device=device, progress=say)
-    cmd = command or " ".join(shlex.quote(a) for a in ["episurf-viz", *sys.argv[1:]])
-    return SceneRun(
-        dataset=ds,
-        scene_id=int(scene_id),
-        group=grp,
-        instance=inst,
-        crops=crops,
-        model=mdl,
-        model_spec=spec,
-        config=cfg,
-        run=run,
-        trace=trace,
-        command=cmd,
+    """:func:`prepare_scene`, then :func:`estimate_scene` (the same arguments)."""
+    inputs = prepare_scene(
+        scene_id,
+        dataset=dataset,
+        split=split,
+        group=group,
+        obj_id=obj_id,
+        instance=instance,
+        model=model,
+        seed=seed,
+        device=device,
+        config=config,
+        progress=progress,
     )
+    return estimate_scene(inputs, draws=draws, progress=progress, command=command)
