@@ -92,7 +92,9 @@ def one_thread() -> Iterator[None]:
 
 def eval_numbers() -> list[dict[str, Any]]:
     """The records of the first :data:`EVAL_SETS` sets, serial, one torch thread."""
-    from episurf_viz.evaluate import EvalSettings, plan_eval, run_eval
+    from episurf_viz.eval.resume import plan_eval
+    from episurf_viz.eval.runners import run_eval
+    from episurf_viz.eval.settings import EvalSettings
     from episurf_viz.paths import sample_scenes_path
 
     root = sample_scenes_path()
