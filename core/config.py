@@ -2,7 +2,7 @@
 
 Presets (``--preset`` on every command; :data:`PRESETS`, :func:`preset_config`):
 
-- ``reference`` (the default, ``EstimatorConfig()``; ``paper`` is accepted as its old name):
+- ``reference`` (the default, ``EstimatorConfig()``; ``paper`` is an alias):
   every stage as the authors' public code computes it, except where that code has a plain
   bug (its no-op ``-inf`` write for out-of-crop line samples: fixed here, with no option).
 - ``best``: the reference with every deviation that measurably helps (:data:`BEST_OVERRIDES`).
@@ -26,7 +26,7 @@ class EstimatorConfig(PlainConfig):
     Every field that departs from it says what the reference does; :func:`best_config`
     collects the improvements, :func:`fast_config` adds the speed trade-offs.
 
-    Differences without a field (always on; README, "Fidelity to the reference"): out-of-crop
+    Differences without a field (always on; docs/fidelity.md): out-of-crop
     line samples are excluded from p(u2 | u1, c) (the reference's ``line_data[~mask][..., -1]
     = -inf`` writes to a copy, so they are drawn with pixel (0, 0)'s values: a bug, fixed
     here); exact epipolar lines through u1 with u2 on the line (the reference indexes a line
@@ -176,8 +176,7 @@ class EstimatorConfig(PlainConfig):
         return {"interpolation": self.crop_interpolation, "geometry": self.crop_geometry}
 
 
-#: The deviations of ``--preset best`` from the reference, each measured to help (README,
-#: "Fidelity to the reference").
+#: The deviations of ``--preset best`` from the reference, each measured to help (docs/fidelity.md).
 BEST_OVERRIDES: dict[str, object] = {
     "mask_floor": 0.01,
     "refine_float64": True,
@@ -209,7 +208,7 @@ def fast_config(**overrides) -> EstimatorConfig:
 #: ``--preset`` choices, in the order ``--help`` lists them.
 PRESETS = {"reference": EstimatorConfig, "best": best_config, "fast": fast_config}
 
-#: Old preset names still accepted (recordings' command lines say ``--preset paper``).
+#: Aliases of preset names (``paper`` = ``reference``).
 PRESET_ALIASES = {"paper": "reference"}
 
 

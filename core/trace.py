@@ -91,8 +91,8 @@ class Draw:
         c_err: (C,) symmetry-aware distance of c to the GT surface point of u1, mm (or None).
         x_err: (C, K) distance of x to the GT 3D point of u1, mm (or None).
         valid: (C, K) bool, core's validity of each (u2, x) (``DrawBatch.valid``: a u2 could
-            be drawn and its triangulation is finite and in front of both cameras); None in
-            traces written before it was carried (viewers then treat every x as invalid).
+            be drawn and its triangulation is finite and in front of both cameras); None when
+            the trace does not carry it (viewers then treat every x as invalid).
     """
 
     index: int
@@ -164,7 +164,7 @@ class Hypotheses:
         pose_err: (H,) symmetric max surface error against GT, mm (or None).
         per_view_mask, per_view_corr: (H, V) the reference's per-view terms ``s_M`` and
             ``s_C`` in nats per pixel (:data:`SCORE_DEFINITION`; ``s_C`` is -inf in a view
-            where the hypothesis renders nothing), or None in older traces.
+            where the hypothesis renders nothing), or None when the trace does not carry them.
     """
 
     poses: np.ndarray

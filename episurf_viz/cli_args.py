@@ -60,7 +60,7 @@ def threads_arg(p: argparse.ArgumentParser, what: str = "") -> None:
 
 
 def _preset(value: str) -> str:
-    """``--preset``'s value, old names mapped to the shown one (``paper`` -> ``reference``)."""
+    """``--preset``'s value, aliases mapped to the preset's name (``paper`` -> ``reference``)."""
     from core.config import PRESET_ALIASES
 
     return PRESET_ALIASES.get(value, value)
@@ -74,7 +74,7 @@ def preset_arg(p: argparse.ArgumentParser) -> None:
         choices=("reference", "best", "fast"),
         default="reference",
         help="estimator parameters: reference (default: what the authors' public code "
-        "computes; 'paper' is its old name), best (the reference with the deviations that "
+        "computes; 'paper' is an alias), best (the reference with the deviations that "
         "measurably help: a 1%% mask floor for u2, float64 refinement, bilinear crops) or "
         "fast (best with 20,000 surface samples, an estimated score normaliser, back-face "
         "culling, at most 40 BFGS iterations on 2,000 points per view); see README",

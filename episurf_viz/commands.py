@@ -1,5 +1,5 @@
 """What each ``episurf-viz`` subcommand does (``cli.py`` parses the options and dispatches
-here; ``eval`` and ``train`` live in ``eval_command.py`` and ``train.py``)."""
+here; ``eval`` and ``train`` live in ``eval/command.py`` and ``train.py``)."""
 
 from __future__ import annotations
 
@@ -275,7 +275,10 @@ def cmd_open(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    """Time the estimator's stages on sample scene 000001 (paper defaults, null trace)."""
+    """Time the estimator's stages on sample scene 000001.
+
+    A preset's parameters (reference by default) and a null trace.
+    """
     if args.json is not None:
         checks.check_output_file(args.json, "--json", force=args.force)
     from episurf_viz.bench import format_report, run_bench, write_json

@@ -40,7 +40,8 @@ which CUDA and float32 still use). The two agree to float64 rounding
 (relative 1e-13, tested); BFGS amplifies that difference along the way (iterates differ by
 up to ~1 mm mid-run) and the refined poses agree to 1e-5 - 2e-3 mm (the multi-view rows of 54
 held-out sets), or anywhere along a flat valley of the objective (a symmetric object's
-rotation); from a wrong start the objective can be chaotic (README, "Evaluation"). The
+rotation); from a wrong start the objective can be chaotic (docs/performance.md, "Rounding
+and BFGS"). The
 region of ``D`` an evaluation needs is filled lazily: the torch path marks a separable 4-wide
 dilation of the hit pixels, the compiled pass the same window around each point whenever a
 read finds ``D`` missing. The torch path's lookup and key products have a hand-written

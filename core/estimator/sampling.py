@@ -2,7 +2,7 @@
 
 All draws use inverse-CDF sampling with uniforms drawn up front (``Uniforms``), so
 one draw can be recomputed on demand, alone, with exactly the run's results
-(:func:`compute_draw`).
+(:meth:`core.estimator.estimate.Run.draw`).
 """
 
 from __future__ import annotations

@@ -25,13 +25,12 @@ single-view sampling and other estimates of the same crop read it again); ``P(u,
 evaluated per rendered pixel u (:func:`corr_scores`): the 9 neighbours' augmented queries
 ``[q_u', -lse_u']`` of u are multiplied, in one batched matmul per block of pixels, with the
 augmented keys ``[k_c, 1]`` of the samples the hypotheses show at u, and the per-hypothesis
-sums are accumulated in float64. Same numbers (to float32
-rounding: the per-pair loop :func:`corr_log_p`, summed in float32 as before, was further from
-a float64 evaluation, 9e-5 against 1e-5 nats per pixel on sample scene 1), a fraction of the
-work. On the CPU the rendering and the pooled sums are compiled loops
-(:mod:`core.kernels.score`: a z-buffer per hypothesis that stays in L1, one vectorised
-projection pass; the 9 neighbour products per rendered pixel), and the normaliser meets the
-keys in 4,096-key tiles
+sums are accumulated in float64. The same numbers as the per-pair loop :func:`corr_log_p` to
+float32 rounding (nearer a float64 evaluation than that loop summed in float32: 1e-5 against
+9e-5 nats per pixel on sample scene 1), for a fraction of the work. On the CPU the rendering
+and the pooled sums are compiled loops (:mod:`core.kernels.score`: a z-buffer per hypothesis
+that stays in L1, one vectorised projection pass; the 9 neighbour products per rendered pixel),
+and the normaliser meets the keys in 4,096-key tiles
 (:func:`~core.estimator.problem.logsumexp_subset`); the torch paths remain for
 CUDA. Measured (1 thread, one single-view estimate of 5,000 hypotheses x 70,000 samples at
 74 x 74): splatting 2.0 s as tensor passes -> 0.68 s compiled, pooled sums 0.69 -> 0.50 s;

@@ -4,7 +4,7 @@ glibc serves every block above a threshold (dynamic, at most 32 MiB) with its ow
 returns it to the system on free, so each new tensor of that size is backed by fresh pages, and
 the first write to every 4 KiB page is a page fault that also zeroes it. The estimator's
 batched stages allocate and drop many such tensors (a batch of 500 correspondence
-distributions over 20,000 surface samples is 40 MB), and on this 2-core CPU those faults were
+distributions over 20,000 surface samples is 40 MB), and on a 2-core CPU those faults were
 a third of stages 2-3 (sampling 0.78 s -> 0.50 s with the settings below).
 
 :func:`keep_freed_memory` makes malloc take big blocks from the heap and keep freed memory for
