@@ -17,7 +17,11 @@ Two detections are **candidates** when they are of the same object, in different
   world positions of the object's symmetry-invariant centre are at most
   :attr:`LinkingConfig.position_threshold` diameters apart, **and** each box centre lies
   within :attr:`LinkingConfig.epipolar_px` pixels of the epipolar line of the other's box
-  centre (the larger of the two distances counts).
+  centre (the larger of the two distances counts); or
+- their box centres agree (so that a wrong single-view depth still links): the box centres
+  are within :attr:`LinkingConfig.epipolar_px` of each other's epipolar lines and the point
+  where their viewing rays meet (the midpoint of the rays' closest points) lies within
+  :attr:`LinkingConfig.ray_threshold` diameters of either estimated centre.
 
 Sets are grown greedily from the highest-scoring detection not yet in a set: the set takes,
 one at a time, the highest-scoring free detection that is a candidate of any member and lies
@@ -58,6 +62,9 @@ class LinkingConfig:
             single-view RGB estimates, larger than their lateral ones).
         epipolar_px: largest distance, in pixels, of one box centre from the epipolar line of
             the other's, for a pair linked by position (the larger of the two directions).
+        ray_threshold: largest distance between the box centres' rays' meeting point and the
+            nearer of the two estimated world centres, in diameters, for a pair linked by
+            its rays (0: the rule is off).
         pose_from: the set's ``world_T_obj``: ``"medoid"``, the member whose summed pose
             distance to the other members is least (ties: the higher score), or ``"best"``,
             the highest-scoring member's.
@@ -69,11 +76,12 @@ class LinkingConfig:
     pose_threshold: float = 0.2
     position_threshold: float = 0.5
     epipolar_px: float = 20.0
+    ray_threshold: float = 0.25
     pose_from: str = "medoid"
     min_box_in_image: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("pose_threshold", "position_threshold", "epipolar_px"):
+        for name in ("pose_threshold", "position_threshold", "epipolar_px", "ray_threshold"):
             if not getattr(self, name) >= 0:
                 raise DataError(f"linking {name} must be >= 0, got {getattr(self, name)!r}")
         if self.pose_from not in POSE_SOURCES:
@@ -181,7 +189,9 @@ class PairTable:
     Attributes:
         i, j: (E,) detection indices. pose_distance, position_distance: (E,) in diameters.
         epipolar_px: (E,) the larger of the two box centres' distances to the other's line.
-        by_pose, by_position: (E,) bool, which rule makes the pair a candidate.
+        ray_distance: (E,) the rays' meeting point's distance to the nearer estimated centre,
+            in diameters (inf where the rays meet behind a camera).
+        by_pose, by_position, by_ray: (E,) bool, which rule makes the pair a candidate.
     """
 
     i: np.ndarray
@@ -189,13 +199,15 @@ class PairTable:
     pose_distance: np.ndarray
     position_distance: np.ndarray
     epipolar_px: np.ndarray
+    ray_distance: np.ndarray
     by_pose: np.ndarray
     by_position: np.ndarray
+    by_ray: np.ndarray
 
     @property
     def linked(self) -> np.ndarray:
-        """(E,) bool: the pair is a candidate (by pose or by position)."""
-        return self.by_pose | self.by_position
+        """(E,) bool: the pair is a candidate (by pose, position or rays)."""
+        return self.by_pose | self.by_position | self.by_ray
 
 
 @dataclass(frozen=True)
@@ -205,12 +217,12 @@ class Unlinked:
     Attributes:
         nearest: the detection nearest to linking with it (-1: no detection of its object in
             another view); nearest_im_id its view (-1).
-        pose_distance, position_distance (diameters), epipolar_px: that pair's distances
-            (nan without a nearest).
+        pose_distance, position_distance, ray_distance (diameters), epipolar_px: that
+            pair's distances (nan without a nearest).
         candidate: the pair was a candidate, but ``nearest``'s set already had
             ``held_by`` in this detection's view (a conflict lost on score).
         held_by: that member (-1 unless ``candidate``).
-        thresholds: the config's (pose, position, epipolar px).
+        thresholds: the config's (pose, position, epipolar px, ray).
     """
 
     nearest: int
@@ -218,16 +230,17 @@ class Unlinked:
     pose_distance: float
     position_distance: float
     epipolar_px: float
+    ray_distance: float
     candidate: bool
     held_by: int
-    thresholds: tuple[float, float, float]
+    thresholds: tuple[float, float, float, float]
 
     @property
     def message(self) -> str:
         """One line for the viewers."""
         if self.nearest < 0:
             return "no detection of its object in another view"
-        pose_th, pos_th, epi_th = self.thresholds
+        pose_th, pos_th, epi_th, ray_th = self.thresholds
         where = f"nearest candidate: detection {self.nearest} (image {self.nearest_im_id})"
         if self.candidate:
             return (
@@ -236,7 +249,8 @@ class Unlinked:
             )
         return (
             f"{where}: pose {self.pose_distance:.3f} > {pose_th:g} d; position "
-            f"{self.position_distance:.3f} (max {pos_th:g} d), epipolar "
+            f"{self.position_distance:.3f} (max {pos_th:g} d), rays "
+            f"{self.ray_distance:.3f} (max {ray_th:g} d), epipolar "
             f"{self.epipolar_px:.1f} px (max {epi_th:g} px)"
         )
 
@@ -357,6 +371,44 @@ def pose_distances(world_T_a: np.ndarray, world_T_b: np.ndarray, obj: LinkObject
     return dist.numpy() / obj.diameter
 
 
+def ray_distances(
+    views: Sequence[LinkView],
+    world_T_obj: np.ndarray,
+    objects: Mapping[int, LinkObject],
+    obj: np.ndarray,
+    view_of: np.ndarray,
+    centres: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
+) -> np.ndarray:
+    """(E,) for pairs ``i, j`` (E,): the distance, in diameters, from the point where the
+    box centres' viewing rays meet (the midpoint of their closest points; ``centres`` (N, 2)
+    pixels) to the nearer of the two estimated world centres; inf where they meet behind a
+    camera or are parallel. ``obj`` (N,) object ids, ``view_of`` (N,) view indices."""
+    if len(i) == 0:
+        return np.zeros(0)
+    world_T_cam = np.linalg.inv(np.stack([np.asarray(v.cam_T_world, float) for v in views]))
+    Kinv = np.linalg.inv(np.stack([np.asarray(v.K, float) for v in views]))
+    pix = np.concatenate([centres, np.ones((len(centres), 1))], axis=1)
+    d = np.einsum("nij,nj->ni", world_T_cam[view_of, :3, :3] @ Kinv[view_of], pix)  # (N, 3)
+    o = world_T_cam[view_of, :3, 3]  # camera centres (N, 3)
+    da, db, w = d[i], d[j], o[i] - o[j]
+    a, b, c = (da * da).sum(1), (da * db).sum(1), (db * db).sum(1)
+    e, f = (da * w).sum(1), (db * w).sum(1)
+    den = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, t = (b * f - c * e) / den, (a * f - b * e) / den  # along da and db (depths, mm)
+    X = (o[i] + s[:, None] * da + o[j] + t[:, None] * db) / 2
+    diam = np.array([objects[int(k)].diameter for k in obj[i]]).reshape(-1)
+    cen = np.stack([objects[int(k)].centre for k in obj]).reshape(-1, 3)
+    c_world = np.einsum("nij,nj->ni", world_T_obj[:, :3, :3], cen) + world_T_obj[:, :3, 3]
+    near = np.minimum(
+        np.linalg.norm(X - c_world[i], axis=1), np.linalg.norm(X - c_world[j], axis=1)
+    )
+    ok = (s > 0) & (t > 0) & np.isfinite(s) & np.isfinite(t)
+    return np.where(ok, near / np.where(diam > 0, diam, 1.0), np.inf)
+
+
 def pair_table(
     views: Sequence[LinkView],
     detections: Sequence[LinkDetection],
@@ -384,8 +436,11 @@ def pair_table(
     F = fundamental_matrices(views)
     epi = epipolar_distances(F, view_of[i], view_of[j], centres[i], centres[j])
     by_pose = pose <= config.pose_threshold
-    by_position = (position <= config.position_threshold) & (epi <= config.epipolar_px)
-    return PairTable(i, j, pose, position, epi, by_pose, by_position)
+    ray = ray_distances(views, world_T_obj, objects, obj, view_of, centres, i, j)
+    epi_ok = epi <= config.epipolar_px
+    by_position = (position <= config.position_threshold) & epi_ok
+    by_ray = (ray <= config.ray_threshold) & epi_ok & (config.ray_threshold > 0)
+    return PairTable(i, j, pose, position, epi, ray, by_pose, by_position, by_ray)
 
 
 # --------------------------------------------------------------------------- sets
@@ -473,16 +528,21 @@ def unlinked_reason(
     config: LinkingConfig,
 ) -> Unlinked:
     """Why detection ``det`` stayed alone: its pair nearest to linking, by the margin
-    ``min(pose / pose_threshold, max(position / position_threshold, epipolar /
-    epipolar_px))`` (<= 1: a candidate, then its set's member in ``det``'s view)."""
-    th = (config.pose_threshold, config.position_threshold, config.epipolar_px)
+    ``min(pose / pose_threshold, max(min(position / position_threshold, rays /
+    ray_threshold), epipolar / epipolar_px))`` (linked pairs first; then the member of the
+    nearest's set in ``det``'s view)."""
+    th = (
+        config.pose_threshold,
+        config.position_threshold,
+        config.epipolar_px,
+        config.ray_threshold,
+    )
     mine = np.flatnonzero((pairs.i == det) | (pairs.j == det))
     if len(mine) == 0:
-        return Unlinked(-1, -1, np.nan, np.nan, np.nan, False, -1, th)
+        return Unlinked(-1, -1, np.nan, np.nan, np.nan, np.nan, False, -1, th)
     with np.errstate(divide="ignore", invalid="ignore"):
-        pos_margin = np.maximum(
-            pairs.position_distance[mine] / th[1], pairs.epipolar_px[mine] / th[2]
-        )
+        near = np.minimum(pairs.position_distance[mine] / th[1], pairs.ray_distance[mine] / th[3])
+        pos_margin = np.maximum(near, pairs.epipolar_px[mine] / th[2])
         margin = np.minimum(pairs.pose_distance[mine] / th[0], np.nan_to_num(pos_margin))
     margin = np.where(pairs.linked[mine], -1.0, np.nan_to_num(margin, nan=np.inf))
     e = int(mine[np.argmin(margin)])
@@ -497,6 +557,7 @@ def unlinked_reason(
         pose_distance=float(pairs.pose_distance[e]),
         position_distance=float(pairs.position_distance[e]),
         epipolar_px=float(pairs.epipolar_px[e]),
+        ray_distance=float(pairs.ray_distance[e]),
         candidate=bool(pairs.linked[e]),
         held_by=held_by,
         thresholds=th,

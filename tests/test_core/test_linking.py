@@ -342,3 +342,23 @@ def test_link_quality_by_hand():
     assert (q.split, q.merged, q.instances) == (2, 1, 2)
     perfect = link_quality([[0, 3, 5], [2, 4], [1], [6], [7]], det_gt)
     assert (perfect.precision, perfect.recall, perfect.split, perfect.merged) == (1, 1, 0, 0)
+
+
+def test_wrong_depth_links_by_the_box_centres_rays():
+    views, objects, dets, notes = _scene()
+    k = notes["obj1_view3"]
+    d = dets[k]
+    far = d.cam_T_obj.copy()
+    far[:3, 3] *= 1.3  # the estimate slid along its viewing ray, 30 % deeper (~1.8 d)
+    dets[k] = LinkDetection(d.im_id, d.obj_id, d.score, d.bbox, far)
+    linking = link_detections(views, dets, objects)
+    pairs = linking.pairs
+    e = np.flatnonzero((pairs.i == notes["obj1_view0"]) & (pairs.j == k))[0]
+    assert not pairs.by_pose[e] and not pairs.by_position[e] and pairs.position_distance[e] > 1
+    assert pairs.by_ray[e] and pairs.ray_distance[e] < 0.1
+    assert ["obj1_view0", "obj1_view1", "obj1_view3"] in _members(linking, notes)
+    # without the rays' rule it stays alone, its nearest candidate named
+    off = link_detections(views, dets, objects, LinkingConfig(ray_threshold=0))
+    (alone,) = [s for s in off.sets if list(s.members.values()) == [k]]
+    assert alone.unlinked.nearest in (notes["obj1_view0"], notes["obj1_view1"])
+    assert not alone.unlinked.candidate

@@ -1,0 +1,112 @@
+"""Cross-view linking on a BOP dataset's view groups: the group's cameras and detections put
+into :func:`core.estimator.linking.link_detections`, and the linking quality against GT
+(:mod:`core.metrics.linking`) over many groups."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.data.bop import BopDataset
+from core.data.detections import Detection, image_size
+from core.data.groups import ViewGroup
+from core.errors import DataError
+from core.estimator.linking import (
+    LinkDetection,
+    Linking,
+    LinkingConfig,
+    LinkObject,
+    LinkView,
+    link_detections,
+)
+from core.metrics.linking import LinkQuality, gt_boxes, link_quality, match_detections
+
+
+def group_views(dataset: BopDataset, group: ViewGroup) -> list[LinkView]:
+    """The :class:`LinkView` of each image of ``group`` (K, extrinsics, image size);
+    DataError for a view without extrinsics (linking needs them)."""
+    scene = dataset.scene(group.scene_id)
+    out = []
+    for im_id in group.im_ids:
+        cam = scene.camera(im_id)
+        if cam.cam_T_world is None:
+            raise DataError(
+                f"{scene.path / 'scene_camera.json'}: image {im_id} has no cam_R_w2c, cam_t_w2c "
+                "(linking across views needs every view's extrinsics)"
+            )
+        size = image_size(dataset, group.scene_id, im_id)
+        out.append(LinkView(im_id, cam.K, cam.cam_T_world, size))
+    return out
+
+
+def group_detection_indices(detections: Sequence[Detection], group: ViewGroup) -> np.ndarray:
+    """(M,) indices of the detections of ``group``'s images, in list order."""
+    ims = set(group.im_ids)
+    return np.array(
+        [n for n, d in enumerate(detections) if d.scene_id == group.scene_id and d.im_id in ims],
+        dtype=np.int64,
+    )
+
+
+def link_group(
+    dataset: BopDataset,
+    group: ViewGroup,
+    detections: Sequence[Detection],
+    cam_T_obj: np.ndarray,
+    objects: Mapping[int, LinkObject],
+    config: LinkingConfig | None = None,
+    scores: np.ndarray | None = None,
+) -> Linking:
+    """Link the detections of one view group (``detections``: the group's only; ``cam_T_obj``
+    (N, 4, 4) their single-view estimates, mm; ``scores`` (N,) the order of the sets,
+    default the detections' scores)."""
+    scores = np.array([d.score for d in detections]) if scores is None else scores
+    dets = [
+        LinkDetection(d.im_id, d.obj_id, float(s), d.bbox, T)
+        for d, s, T in zip(detections, scores, cam_T_obj, strict=True)
+    ]
+    return link_detections(group_views(dataset, group), dets, objects, config)
+
+
+@dataclass(frozen=True)
+class GroupLinking:
+    """One group's linking: ``indices`` (M,) its detections in the full list, ``det_gt``
+    (M,) their GT instances (-1: none), the :class:`Linking` and its quality."""
+
+    group: ViewGroup
+    indices: np.ndarray
+    det_gt: np.ndarray
+    linking: Linking
+    quality: LinkQuality
+
+
+def link_and_measure(
+    dataset: BopDataset,
+    groups: Sequence[ViewGroup],
+    detections: Sequence[Detection],
+    cam_T_obj: np.ndarray,
+    objects: Mapping[int, LinkObject],
+    config: LinkingConfig | None = None,
+    min_iou: float = 0.5,
+) -> list[GroupLinking]:
+    """Link every group's detections (``cam_T_obj`` (N, 4, 4) of all ``detections``) and
+    measure each against GT (detections matched by box IoU >= ``min_iou``)."""
+    out = []
+    for group in groups:
+        idx = group_detection_indices(detections, group)
+        dets = [detections[k] for k in idx]
+        gt = gt_boxes(dataset, group.scene_id, group.im_ids)
+        det_gt = match_detections(
+            np.array([d.im_id for d in dets], dtype=np.int64),
+            np.array([d.obj_id for d in dets], dtype=np.int64),
+            np.array([d.bbox for d in dets]).reshape(-1, 4),
+            np.array([d.score for d in dets]),
+            gt,
+            min_iou,
+        )
+        linking = link_group(dataset, group, dets, cam_T_obj[idx], objects, config)
+        quality = link_quality([list(s.members.values()) for s in linking.sets], det_gt)
+        out.append(GroupLinking(group, idx, det_gt, linking, quality))
+    return out
