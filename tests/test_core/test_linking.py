@@ -3,6 +3,7 @@ the linking metrics (core/metrics/linking.py) on hand-computed cases."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -362,3 +363,61 @@ def test_wrong_depth_links_by_the_box_centres_rays():
     (alone,) = [s for s in off.sets if list(s.members.values()) == [k]]
     assert alone.unlinked.nearest in (notes["obj1_view0"], notes["obj1_view1"])
     assert not alone.unlinked.candidate
+
+
+# --------------------------------------------------------------------------- on a dataset
+
+
+def test_simulated_estimates_follow_their_error_model(sample_dataset):
+    from core.data.detections import gt_detections
+    from core.synth.estimates import EstimateErrorModel, simulated_estimates
+
+    dets = gt_detections(sample_dataset, 1, masks=False)[:6]
+    objects = link_objects(sample_dataset, {d.obj_id for d in dets}, n_points=64)
+    det_gt = np.array([d.gt_id for d in dets])
+    exact = EstimateErrorModel(0.0, 0.0, 0.0, 0.0, 0.0)
+    poses = simulated_estimates(sample_dataset, dets, det_gt, objects, model=exact)
+    scene = sample_dataset.scene(1)
+    for d, T in zip(dets, poses, strict=True):
+        (g,) = [g for g in scene.gt(d.im_id) if g.gt_id == d.gt_id]
+        assert np.allclose(T, g.cam_T_obj, atol=1e-9)
+    # wrong rotations only: the centre stays, the rotation does not
+    wrong = dataclasses.replace(exact, p_wrong_rotation=1.0)
+    poses = simulated_estimates(sample_dataset, dets, det_gt, objects, seed=3, model=wrong)
+    for d, T in zip(dets, poses, strict=True):
+        (g,) = [g for g in scene.gt(d.im_id) if g.gt_id == d.gt_id]
+        c = objects[d.obj_id].centre
+        assert np.allclose(T[:3, :3] @ c + T[:3, 3], g.cam_T_obj[:3, :3] @ c + g.cam_T_obj[:3, 3])
+        assert not np.allclose(T[:3, :3], g.cam_T_obj[:3, :3], atol=1e-3)
+    # a false positive: on its box centre's ray, at the depth of its box's size
+    fp = simulated_estimates(sample_dataset, dets[:1], np.array([-1]), objects, model=exact)[0]
+    K = scene.camera(dets[0].im_id).K
+    o = objects[dets[0].obj_id]
+    centre = fp[:3, :3] @ o.centre + fp[:3, 3]
+    left, top, right, bottom = dets[0].bbox
+    assert centre[2] == pytest.approx(K[0, 0] * o.diameter / max(right - left, bottom - top))
+    uv = (K @ centre)[:2] / centre[2]
+    assert np.allclose(uv, [(left + right) / 2, (top + bottom) / 2])
+
+
+def test_gt_poses_link_every_group_of_a_sample_scene_exactly(sample_dataset):
+    from core.data.detections import gt_detections
+    from core.data.groups import scene_groups
+    from core.estimator.link_groups import link_and_measure
+
+    dets = gt_detections(sample_dataset, 2, masks=False)
+    scene = sample_dataset.scene(2)
+    poses = np.stack(
+        [next(g.cam_T_obj for g in scene.gt(d.im_id) if g.gt_id == d.gt_id) for d in dets]
+    )
+    dets = [dataclasses.replace(d, score=1.0 - 0.001 * n) for n, d in enumerate(dets)]
+    objects = link_objects(sample_dataset, {d.obj_id for d in dets}, n_points=64)
+    groups = scene_groups(sample_dataset, 2)
+    results = link_and_measure(sample_dataset, groups, dets, poses, objects)
+    for r in results:
+        q = r.quality
+        assert q.correct == q.predicted == q.true and q.split == 0 and q.merged == 0
+        # each set is exactly one GT instance's detections
+        for s in r.linking.sets:
+            assert len({dets[r.indices[m]].gt_id for m in s.members.values()}) == 1
+    assert sum(r.quality.true for r in results) > 20
