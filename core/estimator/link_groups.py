@@ -1,6 +1,7 @@
 """Cross-view linking on a BOP dataset's view groups: the group's cameras and detections put
 into :func:`core.estimator.linking.link_detections`, and the linking quality against GT
-(:mod:`core.metrics.linking`) over many groups."""
+(:mod:`core.metrics.linking`) over many groups; a set's projected boxes as detections to
+crop."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from core.data.detections import Detection, image_size
 from core.data.groups import ViewGroup
 from core.errors import DataError
 from core.estimator.linking import (
+    InstanceSet,
     LinkDetection,
     Linking,
     LinkingConfig,
@@ -110,3 +112,20 @@ def link_and_measure(
         quality = link_quality([list(s.members.values()) for s in linking.sets], det_gt)
         out.append(GroupLinking(group, idx, det_gt, linking, quality))
     return out
+
+
+def projected_detections(linked: InstanceSet, scene_id: int) -> list[Detection]:
+    """The set's projected boxes (its views without a member) as detections of its object,
+    so that they crop like the members (:func:`core.data.crops.detection_crop_view`): score
+    0, ``source`` saying where the box comes from, ``index`` and ``gt_id`` -1."""
+    return [
+        Detection(
+            scene_id=scene_id,
+            im_id=im_id,
+            obj_id=linked.obj_id,
+            score=0.0,
+            bbox=np.asarray(box, dtype=np.float64).copy(),
+            source=f"projection of detection {linked.pose_from}'s estimate",
+        )
+        for im_id, box in sorted(linked.projected_boxes.items())
+    ]

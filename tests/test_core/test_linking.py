@@ -421,3 +421,33 @@ def test_gt_poses_link_every_group_of_a_sample_scene_exactly(sample_dataset):
         for s in r.linking.sets:
             assert len({dets[r.indices[m]].gt_id for m in s.members.values()}) == 1
     assert sum(r.quality.true for r in results) > 20
+
+
+def test_a_missed_view_crops_from_the_projected_box(sample_dataset):
+    from core.data.crops import detection_crop_view
+    from core.data.detections import gt_detections
+    from core.data.groups import scene_groups
+    from core.estimator.link_groups import link_group, projected_detections
+    from core.metrics.linking import gt_boxes
+
+    group = scene_groups(sample_dataset, 1)[0]
+    scene = sample_dataset.scene(1)
+    dets = [d for d in gt_detections(sample_dataset, 1, masks=False) if d.im_id in group.im_ids]
+    first = dets[0]
+    kept = [d for d in dets if not (d.gt_id == first.gt_id and d.im_id == group.im_ids[-1])]
+    assert len(kept) == len(dets) - 1  # the instance is missed in the group's last view
+    poses = np.stack(
+        [next(g.cam_T_obj for g in scene.gt(d.im_id) if g.gt_id == d.gt_id) for d in kept]
+    )
+    objects = link_objects(sample_dataset, {d.obj_id for d in kept}, n_points=64)
+    linking = link_group(sample_dataset, group, kept, poses, objects)
+    (s,) = [s for s in linking.sets if kept.index(first) in s.members.values()]
+    (proj,) = projected_detections(s, 1)
+    assert proj.im_id == group.im_ids[-1] and proj.obj_id == first.obj_id
+    (g,) = [b for b in gt_boxes(sample_dataset, 1, [proj.im_id]) if b.instance == first.gt_id]
+    full = next(x for x in scene.gt(proj.im_id) if x.gt_id == first.gt_id).bbox_obj
+    amodal = np.array([full[0], full[1], full[0] + full[2], full[1] + full[3]], float)
+    assert box_ious(proj.bbox, amodal)[0, 0] > 0.9  # the GT pose's projection: the amodal box
+    assert box_ious(proj.bbox, g.bbox)[0, 0] > 0.0
+    view = detection_crop_view(scene, proj)
+    assert view.rgb.shape == (224, 224, 3)
