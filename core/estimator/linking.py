@@ -543,7 +543,9 @@ def unlinked_reason(
     with np.errstate(divide="ignore", invalid="ignore"):
         near = np.minimum(pairs.position_distance[mine] / th[1], pairs.ray_distance[mine] / th[3])
         pos_margin = np.maximum(near, pairs.epipolar_px[mine] / th[2])
-        margin = np.minimum(pairs.pose_distance[mine] / th[0], np.nan_to_num(pos_margin))
+        margin = np.minimum(
+            pairs.pose_distance[mine] / th[0], np.nan_to_num(pos_margin, nan=np.inf)
+        )
     margin = np.where(pairs.linked[mine], -1.0, np.nan_to_num(margin, nan=np.inf))
     e = int(mine[np.argmin(margin)])
     other = int(pairs.j[e] if pairs.i[e] == det else pairs.i[e])
