@@ -363,10 +363,9 @@ def pose_distances(world_T_a: np.ndarray, world_T_b: np.ndarray, obj: LinkObject
         return np.zeros(0)
     rel = np.linalg.inv(world_T_b) @ world_T_a  # (E, 4, 4) a's pose in b's object frame
     p = obj.points
-    est = torch.from_numpy(np.einsum("eij,pj->epi", rel[:, :3, :3], p) + rel[:, None, :3, 3])
-    gt = torch.from_numpy(
-        np.einsum("sij,pj->spi", obj.symmetries[:, :3, :3], p) + obj.symmetries[:, None, :3, 3]
-    )
+    est = torch.from_numpy(p @ np.swapaxes(rel[:, :3, :3], 1, 2) + rel[:, None, :3, 3])
+    syms = obj.symmetries
+    gt = torch.from_numpy(p @ np.swapaxes(syms[:, :3, :3], 1, 2) + syms[:, None, :3, 3])
     dist, _ = min_max_distance(est, gt)
     return dist.numpy() / obj.diameter
 
