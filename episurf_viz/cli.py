@@ -14,9 +14,10 @@ from pathlib import Path
 
 from core.errors import DataError
 from core.kernels.allocator import keep_freed_memory
-from episurf_viz import checks
+from episurf_viz import checks, detections_command
 from episurf_viz.cli_args import (
     dataset_arg,
+    detections_arg,
     model_arg,
     port_arg,
     preset_arg,
@@ -80,6 +81,12 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
         "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
     )
     views_arg(p)
+    detections_arg(
+        p,
+        "also list, per scene (only SCENE's if given) and image, the detections by object with "
+        "their indices and scores, which GT instance each matches (box IoU >= 0.5), the false "
+        "positives and the missed targets",
+    )
 
 
 def add_scene_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,6 +102,20 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     )
     who.add_argument(
         "--instance", type=checks.index, default=None, help="instance by GT index (>= 0)"
+    )
+    detections_arg(
+        p,
+        "estimate the pose from the crop of one detection of the scene instead (one view, "
+        "the single-view method; GT of the instance it matches, box IoU >= 0.5, for the "
+        "errors), in place of --group, --obj-id and --instance",
+    )
+    p.add_argument(
+        "--detection",
+        type=checks.index,
+        default=None,
+        metavar="K",
+        help="with --detections: the detection's index among the scene's detections in the "
+        "file, >= 0 (default: the highest-scoring one; 'info --detections' lists them)",
     )
     model_arg(p)
     preset_arg(p)
@@ -187,6 +208,12 @@ def build_parser() -> argparse.ArgumentParser:
             "generate a procedural T-LESS-like BOP dataset",
             add_make_scenes_arguments,
             cmd_make_scenes,
+        ),
+        (
+            "make-detections",
+            "write a SIMULATED detector's BOP detections file from a dataset's GT",
+            detections_command.add_arguments,
+            detections_command.run,
         ),
         (
             "info",

@@ -20,6 +20,19 @@ def dataset_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default=None, help="split folder (default: test, test_primesense)")
 
 
+def detections_arg(p: argparse.ArgumentParser, what: str) -> None:
+    """``--detections FILE``: a detector's output; ``what`` ends its help."""
+    p.add_argument(
+        "--detections",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="detections: a BOP detections JSON file ([{scene_id, image_id, category_id, score, "
+        "bbox: [x, y, w, h], segmentation (optional COCO RLE)}, ...]) or the reference's "
+        "detection folder (bboxes.npy, obj_ids.npy, scene_ids.npy, view_ids.npy); " + what,
+    )
+
+
 def seed_arg(p: argparse.ArgumentParser) -> None:
     """``--seed``: the seed of every random draw of an estimate (default 0)."""
     p.add_argument(

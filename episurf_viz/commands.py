@@ -60,6 +60,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         groups = scene_groups(ds, sid, n_views=args.views)
         for g in groups:
             linked_instances(ds, g)
+    detections = None
+    if args.detections is not None:
+        detections = _detection_lines(ds, args.detections, [int(s) for s in scenes])
     print(f"dataset {ds.root}  (models: {ds.models_path.name}, split: {ds.split_path.name})")
     print(f"{len(objects)} objects:")
     for o in objects.values():
@@ -80,7 +83,23 @@ def cmd_info(args: argparse.Namespace) -> int:
                 print(
                     f"    GT {inst.gt_id:2d}  obj {inst.obj_id:3d}  visible in {list(inst.im_ids)}"
                 )
+    for line in detections or []:
+        print(line)
     return 0
+
+
+def _detection_lines(ds, path: Path, scenes: list[int]) -> list[str]:
+    """``info --detections``' lines (:func:`episurf_viz.detections_command.detection_lines`)
+    for ``scenes``, or for every scene of the file when empty; the file read and checked
+    whole first (a one-line DataError)."""
+    from core.data.detections import read_detections
+    from episurf_viz.detections_command import detection_lines
+
+    dets = read_detections(path, ds, check_masks=True)
+    if scenes and not any(d.scene_id == scenes[0] for d in dets):
+        raise DataError(f"--detections {path} has no detections of scene {scenes[0]:06d}")
+    shown = scenes or sorted({d.scene_id for d in dets})
+    return detection_lines(ds, dets, path, shown)
 
 
 def _stage_bar(desc: str):
@@ -146,6 +165,7 @@ def _seconds_since_process_start() -> float:
 def cmd_scene(args: argparse.Namespace) -> int:
     """Run the estimator on one instance and record / serve every stage."""
     prof = _Profile() if args.profile else None
+    _check_detection_options(args)
     _check_scene_outputs(args)
     from episurf_viz.scene_run import prepare_scene
 
@@ -160,15 +180,49 @@ def cmd_scene(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         preset=args.preset,
+        detections=args.detections,
+        detection=args.detection,
     )
     if prof is not None:
         prof.mark("input checks")
     sr = _estimate_scene(args, inputs, prof)
     from episurf_viz.view.summary import summary_lines
 
+    if sr.detection is not None:
+        from episurf_viz.detections_command import detection_summary
+
+        print(detection_summary(sr.detection, args.detections))
     for line in summary_lines(sr):
         print(line)
     return _record_and_serve(args, sr, prof)
+
+
+def _check_detection_options(args: argparse.Namespace) -> None:
+    """``scene``'s ``--detection`` needs ``--detections``, which replaces the GT instance's
+    choice (``--group``, ``--obj-id``, ``--instance``). DataError (one line) otherwise."""
+    if args.detections is None:
+        if args.detection is not None:
+            raise DataError("--detection K picks a detection of --detections FILE; pass both")
+        return
+    given = [o for o in ("group", "obj_id", "instance") if getattr(args, o) is not None]
+    if given:
+        option = "--" + given[0].replace("_", "-")
+        raise DataError(
+            f"{option} chooses a GT instance, --detections a detection; pass one of them"
+        )
+
+
+def _scene_command(args: argparse.Namespace, inputs) -> str:
+    """The command line recorded with a scene run: this process's ``episurf-viz`` arguments,
+    with the detection chosen by default named (``--detection K``), so that the recording's
+    command replays the same run."""
+    import shlex
+    import sys
+
+    argv = ["episurf-viz", *sys.argv[1:]]
+    if inputs.detection is not None and args.detection is None:
+        argv += ["--detection", str(inputs.detection.index)]
+    return " ".join(shlex.quote(a) for a in argv)
 
 
 def _check_scene_outputs(args: argparse.Namespace) -> None:
@@ -200,7 +254,9 @@ def _estimate_scene(args: argparse.Namespace, inputs, prof: _Profile | None):
 
         prof_stage = ["run set-up"]
     try:
-        sr = estimate_scene(inputs, draws=args.draws, progress=say)
+        sr = estimate_scene(
+            inputs, draws=args.draws, progress=say, command=_scene_command(args, inputs)
+        )
     finally:
         bar.close()
     if prof is not None:
@@ -239,7 +295,9 @@ def _record_and_serve(args: argparse.Namespace, sr, prof: _Profile | None) -> in
         viewer = serve_recording(rrd, port=args.rerun_port)
         debugger = None
         try:
-            debugger = ViserDebugger(sr, port=args.port or free_port(), actions=scene_actions(sr))
+            # the Re-run folder re-runs GT instances; a detection's run has none
+            actions = scene_actions(sr) if sr.detection is None else None
+            debugger = ViserDebugger(sr, port=args.port or free_port(), actions=actions)
             print(f"viser debugger:     {debugger.url}")
             print(f"rerun web viewer:   {viewer.url}")
             print("press Ctrl+C to stop")

@@ -7,6 +7,11 @@ run needs (the dataset's files of the instance, the model, the crops: a one-line
 torch is imported); :func:`estimate_scene` runs the estimator on it; :func:`run_scene` does
 both. Sinks read a :class:`SceneRun` and never call back into the estimator except for
 on-demand probes (``run.draw``).
+
+A run may also start from one detection of a detections file (``detections``, ``detection``):
+its crop (:func:`core.data.crops.detection_crop_view`) as a one-view crop set, estimated by the
+single-view method, with the GT of the instance it matches (box IoU >= 0.5) for the errors and
+the diagnostics, or without GT when it matches none.
 """
 
 from __future__ import annotations
@@ -18,10 +23,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from core import __version__
-from core.data.bop import BopDataset
-from core.data.crops import CropSet, make_crop_set, select_instance
-from core.data.groups import LinkedInstance, ViewGroup
+from core.data.bop import BopDataset, Scene
+from core.data.crops import (
+    CropSet,
+    CropView,
+    detection_crop_affine,
+    detection_crop_view,
+    make_crop_set,
+    ray_cast_coords,
+    select_instance,
+)
+from core.data.groups import LinkedInstance, ViewGroup, scene_groups
 from core.errors import DataError
 from core.trace import MemoryTrace
 from episurf_viz.paths import sample_scenes_path
@@ -31,6 +46,7 @@ if TYPE_CHECKING:  # torch and the estimator are imported once the inputs are ch
     from core.config import EstimatorConfig
     from core.estimator.estimate import Run
     from core.models.base import CorrespondenceModel
+    from episurf_viz.detections_command import MatchedDetection
 
 
 @dataclass
@@ -46,6 +62,8 @@ class SceneRun:
         command: the command line that reproduces this run; ``version``: package version;
         ``versions``: the installed versions of the packages that shape a run
         (:func:`episurf_viz.versions.dependency_versions`), stored in every recording.
+        detection: the detection whose crop the run estimated, with the GT instance it
+        matches (``gt_id`` -1: none, and the crops have no GT), or None for a GT-crop run.
     """
 
     dataset: BopDataset
@@ -61,6 +79,7 @@ class SceneRun:
     command: str
     version: str = __version__
     versions: dict[str, str] = field(default_factory=dependency_versions)
+    detection: MatchedDetection | None = None
 
     @property
     def preset(self) -> str:
@@ -120,7 +139,7 @@ class SceneInputs:
         dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
         crops: its linked crops; ``model``: the correspondence model, loaded on ``device``;
         ``model_spec``: the resolved ``--model`` value it came from; ``config``: the
-        estimator's parameters.
+        estimator's parameters; ``detection``: see :class:`SceneRun`.
     """
 
     dataset: BopDataset
@@ -132,6 +151,7 @@ class SceneInputs:
     model_spec: str
     config: EstimatorConfig
     device: str
+    detection: MatchedDetection | None = None
 
 
 def prepare_scene(
@@ -147,21 +167,34 @@ def prepare_scene(
     config: EstimatorConfig | None = None,
     progress: Callable[[str], None] | None = None,
     preset: str = "reference",
+    detections: str | Path | None = None,
+    detection: int | None = None,
 ) -> SceneInputs:
     """Open the dataset, select an instance, read its files, load the model, build the crops.
 
-    DataError (one line) on the first problem, in that order: the dataset and the
-    instance's files (cameras, GT, mesh) before torch is imported, then the device and the
-    model (a file is read weights-only), then the crops. ``model``: ``oracle``, a checkpoint
-    path, or None for the dataset's default (:func:`resolve_model_spec`); ``split``: the
-    dataset's split folder (default: ``test``, ``test_primesense``); ``config``: default
-    the preset named ``preset`` with ``seed`` (:func:`core.config.preset_config`);
-    ``progress`` is called with ``select instance`` and ``crops``.
+    DataError (one line) on the first problem, in that order: the dataset, the detections
+    file, and the instance's files (cameras, GT, mesh) before torch is imported, then the
+    device and the model (a file is read weights-only), then the crops. ``model``:
+    ``oracle``, a checkpoint path, or None for the dataset's default
+    (:func:`resolve_model_spec`); ``split``: the dataset's split folder (default: ``test``,
+    ``test_primesense``); ``config``: default the preset named ``preset`` with ``seed``
+    (:func:`core.config.preset_config`); ``progress`` is called with ``select instance`` and
+    ``crops``. ``detections``: a detections file (or the reference's folder); then the run
+    is of detection ``detection`` (its index among the scene's detections in the file;
+    default the highest-scoring one, the first of equals) instead of a GT instance
+    (``group``, ``obj_id`` and ``instance`` unused; :func:`choose_detection`).
     """
     say = progress or (lambda _s: None)
     ds = BopDataset(dataset or sample_scenes_path(), split=split)
     say("select instance")
-    grp, inst = select_instance(ds, int(scene_id), group=group, obj_id=obj_id, instance=instance)
+    match = None
+    if detections is not None:
+        match = choose_detection(ds, int(scene_id), Path(detections), detection)
+        grp, inst = _detection_instance(ds, match)
+    else:
+        grp, inst = select_instance(
+            ds, int(scene_id), group=group, obj_id=obj_id, instance=instance
+        )
     scene = ds.scene(inst.scene_id)
     for im_id in inst.im_ids:
         scene.camera(im_id)
@@ -173,13 +206,21 @@ def prepare_scene(
         if not torch.cuda.is_available():
             raise DataError(f"--device {device}: CUDA is not available on this machine")
     spec = resolve_model_spec(model, ds)
+    if spec == "oracle" and match is not None and match.gt_id < 0:
+        raise DataError(
+            f"--detection {match.index} of scene {int(scene_id):06d} matches no GT instance "
+            "(a false positive) and the oracle model needs one; pass a learned --model"
+        )
     mdl = load_model(spec, ds, seed=seed, device=device)
     say("crops")
     if config is None:
         from core.config import preset_config
 
         config = preset_config(preset, seed=seed)
-    crops = make_crop_set(ds, inst, **config.crop_options())
+    if match is None:
+        crops = make_crop_set(ds, inst, **config.crop_options())
+    else:
+        crops = detection_crop_set(ds, match, grp.group_id)
     return SceneInputs(
         dataset=ds,
         scene_id=int(scene_id),
@@ -190,7 +231,92 @@ def prepare_scene(
         model_spec=spec,
         config=config,
         device=device,
+        detection=match,
     )
+
+
+def choose_detection(
+    dataset: BopDataset, scene_id: int, path: Path, index: int | None
+) -> MatchedDetection:
+    """Detection ``index`` of scene ``scene_id`` in the detections file ``path`` (its index
+    among the scene's detections, file order; None: the highest-scoring one, the first of
+    equals), matched to its image's GT (:func:`episurf_viz.detections_command.match_image`).
+
+    The whole file is read and checked first (RLE masks included); DataError (one line) for
+    a bad file, a scene with no detections in it, or an index out of range."""
+    from core.data.detections import read_detections, target_counts
+    from episurf_viz.detections_command import match_image, scene_detections
+
+    dataset.scene(scene_id)  # a clear error for a scene the dataset does not have
+    mine = scene_detections(read_detections(path, dataset, check_masks=True), scene_id)
+    if not mine:
+        raise DataError(f"--detections {path} has no detections of scene {scene_id:06d}")
+    if index is None:
+        index = max(range(len(mine)), key=lambda k: (mine[k].score, -k))
+    elif not 0 <= index < len(mine):
+        raise DataError(
+            f"--detection {index}: scene {scene_id:06d} has {len(mine)} detections in "
+            f"{path}, 0 to {len(mine) - 1} (see 'episurf-viz info --detections')"
+        )
+    im_id = mine[index].im_id
+    same_image = [(k, d) for k, d in enumerate(mine) if d.im_id == im_id]
+    matches = match_image(dataset.scene(scene_id), im_id, same_image, target_counts(dataset))
+    return next(m for m in matches.detections if m.index == index)
+
+
+def _detection_instance(
+    dataset: BopDataset, match: MatchedDetection
+) -> tuple[ViewGroup, LinkedInstance]:
+    """The view group holding a detection's image, and the detection as a one-view instance
+    (GT index the instance it matches, -1 for none)."""
+    d = match.detection
+    groups = scene_groups(dataset, d.scene_id)
+    grp = next((g for g in groups if d.im_id in g.im_ids), groups[0])
+    inst = LinkedInstance(d.scene_id, grp.group_id, match.gt_id, d.obj_id, (d.im_id,))
+    return grp, inst
+
+
+def detection_crop_set(dataset: BopDataset, match: MatchedDetection, group_id: int) -> CropSet:
+    """A detection's crop (:func:`core.data.crops.detection_crop_view`: the reference's
+    detection crop, 224 px, bilinear) as a one-view crop set; with the GT of the instance it
+    matches (:func:`add_crop_gt`), else without GT (``world_T_obj`` None)."""
+    d = match.detection
+    scene = dataset.scene(d.scene_id)
+    view = detection_crop_view(scene, d)
+    world_T_obj = None
+    if match.gt_id >= 0:
+        add_crop_gt(view, scene, match.gt_id)
+        world_T_obj = view.world_T_cam @ view.cam_T_obj
+    return CropSet(
+        scene_id=d.scene_id,
+        group_id=group_id,
+        gt_id=match.gt_id,
+        obj_id=d.obj_id,
+        views=[view],
+        world_T_obj=world_T_obj,
+    )
+
+
+def add_crop_gt(view: CropView, scene: Scene, gt_id: int) -> None:
+    """Fill a detection crop's GT fields from GT instance ``gt_id`` of its image, as
+    :func:`core.data.crops.make_crop_view` computes them for a GT crop: the pose, the amodal
+    mask and object coordinates by ray casting through the crop's pixel centres (``K_crop``),
+    and the dataset's visible mask resampled (nearest) by the crop's map, limited to the
+    amodal mask."""
+    import cv2
+
+    gt = scene.gt(view.im_id)[gt_id]
+    res = view.res
+    view.gt_id = gt_id
+    view.cam_T_obj = gt.cam_T_obj
+    mesh = scene.dataset.mesh(gt.obj_id)
+    view.mask_full, view.obj_coords = ray_cast_coords(mesh, gt.cam_T_obj, view.K_crop, res, res)
+    A = detection_crop_affine(view.detection.bbox, res)
+    visib = scene.mask_visib(view.im_id, gt_id).astype(np.uint8)
+    warped = cv2.warpAffine(
+        visib, A[:2], (res, res), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+    )
+    view.mask_visib = (warped > 0) & view.mask_full
 
 
 def estimate_scene(
@@ -228,6 +354,7 @@ def estimate_scene(
         run=run,
         trace=trace,
         command=cmd,
+        detection=inputs.detection,
     )
 
 
