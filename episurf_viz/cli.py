@@ -83,9 +83,10 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
     views_arg(p)
     detections_arg(
         p,
-        "also list, per scene (only SCENE's if given) and image, the detections by object with "
-        "their indices and scores, which GT instance each matches (box IoU >= 0.5), the false "
-        "positives and the missed targets",
+        "also summarise the file (objects, score range) and, per scene (only SCENE's if given) "
+        "and image, how many detections match a GT instance of their object (box IoU >= 0.5), "
+        "are false positives, and how many targets no detection matches; with SCENE each "
+        "detection too, with its index (for 'scene --detection'), score and match",
     )
 
 
@@ -105,9 +106,10 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     )
     detections_arg(
         p,
-        "estimate the pose from the crop of one detection of the scene instead (one view, "
-        "the single-view method; GT of the instance it matches, box IoU >= 0.5, for the "
-        "errors), in place of --group, --obj-id and --instance",
+        "estimate the pose from the crop of one detection of the scene instead: a one-view "
+        "run of EpiSurfEmb's single-view branch with --preset's parameters, recorded and "
+        "served as any run; errors against the GT instance it matches (same object, box IoU "
+        ">= 0.5), none for a false positive; in place of --group, --obj-id and --instance",
     )
     p.add_argument(
         "--detection",

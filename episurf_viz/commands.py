@@ -90,8 +90,8 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def _detection_lines(ds, path: Path, scenes: list[int]) -> list[str]:
     """``info --detections``' lines (:func:`episurf_viz.detections_command.detection_lines`)
-    for ``scenes``, or for every scene of the file when empty; the file read and checked
-    whole first (a one-line DataError)."""
+    for ``scenes`` with each detection listed, or for every scene of the file when empty
+    (counts only); the file read and checked whole first (a one-line DataError)."""
     from core.data.detections import read_detections
     from episurf_viz.detections_command import detection_lines
 
@@ -99,7 +99,7 @@ def _detection_lines(ds, path: Path, scenes: list[int]) -> list[str]:
     if scenes and not any(d.scene_id == scenes[0] for d in dets):
         raise DataError(f"--detections {path} has no detections of scene {scenes[0]:06d}")
     shown = scenes or sorted({d.scene_id for d in dets})
-    return detection_lines(ds, dets, path, shown)
+    return detection_lines(ds, dets, path, shown, by_object=bool(scenes))
 
 
 def _stage_bar(desc: str):

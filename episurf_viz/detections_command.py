@@ -191,40 +191,70 @@ def match_scene(dataset: BopDataset, scene_id: int, detections: list[Detection])
 # --------------------------------------------------------------------------- info --detections
 
 
+def _scores_and_objects(detections: list[Detection]) -> str:
+    """``objects 1, 2, scores 0.075 to 0.985`` of some detections (``no detections`` if none)."""
+    if not detections:
+        return "no detections"
+    scores = [d.score for d in detections]
+    objects = ", ".join(str(o) for o in sorted({d.obj_id for d in detections}))
+    return f"objects {objects}, scores {min(scores):.3f} to {max(scores):.3f}"
+
+
+def _image_lines(im: ImageMatches, by_object: bool) -> list[str]:
+    """One image's count line and, with ``by_object``, its detections by object
+    (``#index score`` and the GT instance each matches or ``false positive``) and its missed
+    targets."""
+    out = [
+        f"  image {im.im_id}: {len(im.detections)} detections, {im.n_matched} match, "
+        f"{im.n_false} false positives, {len(im.missed)} targets missed"
+    ]
+    if not by_object:
+        return out
+    for obj_id in sorted({m.detection.obj_id for m in im.detections}):
+        each = [
+            f"#{m.index} {m.detection.score:.3f} "
+            + (f"(GT {m.gt_id}, IoU {m.iou:.2f})" if m.gt_id >= 0 else "(false positive)")
+            for m in im.detections
+            if m.detection.obj_id == obj_id
+        ]
+        out.append(f"    obj {obj_id:3d}: " + ", ".join(each))
+    if im.missed:
+        out.append("    missed: " + ", ".join(f"GT {g} (obj {o})" for g, o in im.missed))
+    return out
+
+
 def detection_lines(
-    dataset: BopDataset, detections: list[Detection], source: Path, scene_ids: list[int]
+    dataset: BopDataset,
+    detections: list[Detection],
+    source: Path,
+    scene_ids: list[int],
+    by_object: bool = False,
 ) -> list[str]:
-    """What ``info --detections`` prints after the dataset's summary: per scene, its counts
-    and, per image, the detections by object (``#index score``, the GT instance each matches
-    or ``false positive``) and the missed targets."""
-    out = [f"detections {source}: {len(detections)} in the file"]
+    """What ``info --detections`` prints after the dataset's summary: the file's counts, its
+    objects and score range; per scene of ``scene_ids`` the same and how many detections
+    match a GT instance (:func:`match_image`), are false positives, and how many targets no
+    detection matches; per image with any of them, those counts (:func:`_image_lines`, with
+    ``by_object`` each detection's index, score and match)."""
+    images = {(d.scene_id, d.im_id) for d in detections}
+    scenes = {d.scene_id for d in detections}
+    out = [
+        f"detections {source}: {len(detections)} in {len(images)} images of {len(scenes)} "
+        f"scenes, {_scores_and_objects(detections)}"
+    ]
     for sid in scene_ids:
-        images = match_scene(dataset, sid, detections)
-        n = sum(len(im.detections) for im in images)
-        matched = sum(im.n_matched for im in images)
-        missed = sum(len(im.missed) for im in images)
+        matches = match_scene(dataset, sid, detections)
+        n = sum(len(im.detections) for im in matches)
+        matched = sum(im.n_matched for im in matches)
+        missed = sum(len(im.missed) for im in matches)
         out.append(
-            f"scene {sid:06d}: {n} detections, {matched} match a GT instance (box IoU >= "
-            f"{MATCH_IOU:g}), {n - matched} false positives, {missed} targets missed"
+            f"scene {sid:06d}: {n} detections, "
+            f"{_scores_and_objects(scene_detections(detections, sid))}; {matched} match a GT "
+            f"instance (box IoU >= {MATCH_IOU:g}), {n - matched} false positives, {missed} "
+            "targets missed"
         )
-        for im in images:
-            if not im.detections and not im.missed:
-                continue
-            out.append(
-                f"  image {im.im_id}: {len(im.detections)} detections, {im.n_matched} match, "
-                f"{im.n_false} false positives, {len(im.missed)} targets missed"
-            )
-            for obj_id in sorted({m.detection.obj_id for m in im.detections}):
-                each = [
-                    f"#{m.index} {m.detection.score:.3f} "
-                    + (f"(GT {m.gt_id}, IoU {m.iou:.2f})" if m.gt_id >= 0 else "(false positive)")
-                    for m in im.detections
-                    if m.detection.obj_id == obj_id
-                ]
-                out.append(f"    obj {obj_id:3d}: " + ", ".join(each))
-            if im.missed:
-                gone = ", ".join(f"GT {g} (obj {o})" for g, o in im.missed)
-                out.append(f"    missed: {gone}")
+        for im in matches:
+            if im.detections or im.missed:
+                out += _image_lines(im, by_object)
     return out
 
 

@@ -372,6 +372,8 @@ def run_scene(
     config: EstimatorConfig | None = None,
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
+    detections: str | Path | None = None,
+    detection: int | None = None,
 ) -> SceneRun:
     """:func:`prepare_scene`, then :func:`estimate_scene` (the same arguments)."""
     inputs = prepare_scene(
@@ -386,5 +388,7 @@ def run_scene(
         device=device,
         config=config,
         progress=progress,
+        detections=detections,
+        detection=detection,
     )
     return estimate_scene(inputs, draws=draws, progress=progress, command=command)

@@ -13,8 +13,9 @@ def summary_lines(sr: SceneRun) -> list[str]:
     """What the run found, in a few lines (printed by ``scene``, shown by both viewers)."""
     res = sr.run.result
     c = sr.crops
+    gt = f"GT {c.gt_id}" if c.gt_id >= 0 else "no GT instance"
     lines = [
-        f"scene {sr.scene_id:06d} group {sr.group.group_id}: object {c.obj_id} (GT {c.gt_id}) "
+        f"scene {sr.scene_id:06d} group {sr.group.group_id}: object {c.obj_id} ({gt}) "
         f"in {len(c)} views {list(sr.instance.im_ids)}; {res.method}",
         f"model: {sr.model.name} ({sr.model_spec})",
     ]

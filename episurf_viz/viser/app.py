@@ -56,6 +56,13 @@ from episurf_viz.viser.triplets import TripletPanel
 P = TypeVar("P")
 
 
+def _instance_label(sr: SceneRun) -> str:
+    """What the title calls the run's instance: ``GT 3``, or for a detection's run
+    ``detection #5 (GT 3)`` / ``detection #5 (no GT instance)``."""
+    gt = f"GT {sr.instance.gt_id}" if sr.instance.gt_id >= 0 else "no GT instance"
+    return gt if sr.detection is None else f"detection #{sr.detection.index} ({gt})"
+
+
 @dataclass
 class StageControls:
     """The top of the GUI: the run's title, the Stage buttons, the shown stage's legend."""
@@ -202,7 +209,7 @@ class ViserDebugger:
         inst = sr.instance
         title = gui.add_markdown(
             f"**EpiSurfEmb debugger** — scene {sr.scene_id:06d}, group {sr.group.group_id}, "
-            f"GT {inst.gt_id} (obj {inst.obj_id}), {len(self.geoms)} views, "
+            f"{_instance_label(sr)} (obj {inst.obj_id}), {len(self.geoms)} views, "
             f"seed {sr.config.seed}  \n`{sr.command}`"
         )
         stage = gui.add_button_group("Stage", tuple(PANELS))
