@@ -486,7 +486,145 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         ["train", "--out", "{u}/fresh.pt", "--dataset", "{d}", "--resume"],
         ("fresh.pt.ckpt", "training checkpoint without"),
     ),
+    # detections files (issue 31): the file, the entry's index and the field
+    "detections not JSON": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_not_json.json"],
+        ("dets_not_json.json", "not JSON"),
+    ),
+    "detections not a list": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_dict.json"],
+        ("dets_dict.json", "list"),
+    ),
+    "detection without a score": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_no_score.json"],
+        ("dets_no_score.json", "entry 1", "'score'"),
+    ),
+    "detection score as text": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_score_text.json"]
+        + ["--no-serve", "--save", "{u}/o.rrd"],
+        ("dets_score_text.json", "entry 0", "'score'", "'high'"),
+    ),
+    "detection bbox of 3 numbers": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_bbox_3.json"],
+        ("dets_bbox_3.json", "entry 0", "'bbox'", "[x, y, w, h]"),
+    ),
+    "detection bbox outside the image": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_bbox_outside.json"]
+        + ["--no-serve", "--save", "{u}/o.rrd"],
+        ("dets_bbox_outside.json", "entry 1", "'bbox'", "outside the 720 x 540 image"),
+    ),
+    "detection bbox of width 0": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_bbox_w0.json"],
+        ("dets_bbox_w0.json", "entry 0", "'bbox'", "w > 0"),
+    ),
+    "detection bbox of negative height": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_bbox_h_neg.json"],
+        ("dets_bbox_h_neg.json", "entry 0", "'bbox'", "h > 0"),
+    ),
+    "detection of an unknown scene": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_scene_7.json"]
+        + ["--no-serve", "--save", "{u}/o.rrd"],
+        ("dets_scene_7.json", "entry 1", "'scene_id'", "unknown scene 7"),
+    ),
+    "detection of an unknown image": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_image_99.json"],
+        ("dets_image_99.json", "entry 0", "'image_id'", "no image 99"),
+    ),
+    "detection of an unknown object": (
+        ["info", "1", "--dataset", "{d}", "--detections", "{u}/dets_object_99.json"],
+        ("dets_object_99.json", "entry 0", "'category_id'", "unknown object 99"),
+    ),
+    "detection RLE of another size": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_rle_size.json"]
+        + ["--no-serve", "--save", "{u}/o.rrd"],
+        ("dets_rle_size.json", "entry 0", "'segmentation'", "[10, 10]", "[540, 720]"),
+    ),
+    "detection RLE short of its size": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_rle_short.json"],
+        ("dets_rle_short.json", "entry 0", "'segmentation'", "540 x 720"),
+    ),
+    "detection folder without view_ids.npy": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/dets_folder"],
+        ("dets_folder", "missing view_ids.npy"),
+    ),
+    "detections file missing": (
+        ["info", "--dataset", "{d}", "--detections", "{u}/none.json"],
+        ("none.json", "missing"),
+    ),
+    "scene detection without detections": (
+        ["scene", "1", "--dataset", "{d}", "--detection", "0", "--no-serve"],
+        ("--detection", "--detections"),
+    ),
+    "scene detections and an instance": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--instance", "0", "--no-serve"],
+        ("--instance", "--detections"),
+    ),
+    "scene detection out of range": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--detection", "2", "--no-serve", "--save", "{u}/o.rrd"],
+        ("--detection 2", "2 detections", "0 to 1"),
+    ),
+    "oracle model on a false positive": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--detection", "1", "--model", "oracle", "--no-serve", "--save", "{u}/o.rrd"],
+        ("--detection 1", "false positive", "--model"),
+    ),
+    "make-detections out exists": (
+        ["make-detections", "--dataset", "{d}", "--out", "{u}/file.txt"],
+        ("--out", "file.txt", "exists", "--force"),
+    ),
+    "make-detections out in a missing folder": (
+        ["make-detections", "--dataset", "{d}", "--out", "{u}/no/d.json"],
+        ("--out", "does not exist"),
+    ),
+    "make-detections seed -1": (
+        ["make-detections", "--out", "{u}/d.json", "--seed", "-1"],
+        ("--seed",),
+    ),
 }
+
+#: A valid detection of sample scene 000001 (GT 0 of image 0, obj 1).
+GOOD_DETECTION = {
+    "scene_id": 1,
+    "image_id": 0,
+    "category_id": 1,
+    "score": 0.9,
+    "bbox": [334, 195, 138, 137],
+}
+
+
+def _detection(**changes) -> dict:
+    """:data:`GOOD_DETECTION` with ``changes`` (a value None removes the field)."""
+    e = {**GOOD_DETECTION, **changes}
+    return {k: v for k, v in e.items() if v is not None}
+
+
+def _detection_files(user: Path) -> None:
+    """The detections files of the option cases (``dets_*.json``, ``dets_folder``)."""
+    files = {
+        "good": [_detection(), _detection(bbox=[10, 10, 40, 40], score=0.2)],
+        "no_score": [_detection(), _detection(score=None)],
+        "score_text": [_detection(score="high")],
+        "bbox_3": [_detection(bbox=[334, 195, 138])],
+        "bbox_outside": [_detection(), _detection(bbox=[700, 500, 50, 60])],
+        "bbox_w0": [_detection(bbox=[334, 195, 0, 137])],
+        "bbox_h_neg": [_detection(bbox=[334, 195, 138, -5])],
+        "scene_7": [_detection(), _detection(scene_id=7)],
+        "image_99": [_detection(image_id=99)],
+        "object_99": [_detection(category_id=99)],
+        "rle_size": [_detection(segmentation={"size": [10, 10], "counts": [100]})],
+        "rle_short": [_detection(segmentation={"size": [540, 720], "counts": [1000, 10]})],
+    }
+    for name, entries in files.items():
+        (user / f"dets_{name}.json").write_text(json.dumps(entries))
+    (user / "dets_not_json.json").write_text('[{"scene_id": 1,')
+    (user / "dets_dict.json").write_text(json.dumps(GOOD_DETECTION))
+    folder = user / "dets_folder"
+    folder.mkdir()
+    np.save(folder / "bboxes.npy", np.array([[334.0, 195.0, 472.0, 332.0]]))
+    np.save(folder / "obj_ids.npy", np.array([1]))
+    np.save(folder / "scene_ids.npy", np.array([1]))
 
 
 def _user_files(user: Path) -> Path:
@@ -497,6 +635,7 @@ def _user_files(user: Path) -> Path:
     ds = copy_dataset(user / "ds")
     (ds / "correspondence_model.pt").write_bytes(b"a model the user trained")
     (user / "file.txt").write_text("notes\n")
+    _detection_files(user)
     (user / "old.rrd").write_bytes(b"RRF2 an old recording")
     (user / "old.pt").write_bytes(b"an old model")
     (user / "dir.rrd").mkdir()
