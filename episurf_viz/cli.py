@@ -219,13 +219,13 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         (
             "info",
-            "list a dataset's objects, scenes and multi-view groups",
+            "list a dataset's objects, scenes and multi-view groups (and --detections' matches)",
             add_info_arguments,
             cmd_info,
         ),
         (
             "scene",
-            "estimate one instance's pose and show every stage",
+            "estimate one instance's (or one detection's) pose and show every stage",
             add_scene_arguments,
             cmd_scene,
         ),

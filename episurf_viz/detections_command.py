@@ -20,10 +20,26 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The command's options."""
+    """The command's options (and its description, the error model in short)."""
+    p.description = (
+        "Write SIMULATED detections (no detector ships here) of every image of a dataset, in "
+        "the BOP challenge's detections format, from its GT with a seeded error model of a "
+        "detector such as MaskRCNN: a box's IoU with the visible GT box is 0.5 + 0.5 B, "
+        "B ~ Beta(4, 1.5); an instance is missed with a probability that grows as its visible "
+        "fraction falls (3 % when fully visible, about half at 0.2); false positives are "
+        "background boxes (0.3 per image) and boxes of the most similar other object (5 % of "
+        "the detected instances); scores sigmoid(-1 + 4 B + noise); masks (COCO RLE) the "
+        "visible masks with a 1.5 px boundary noise. core/synth/detections.py documents every "
+        "parameter."
+    )
     dataset_arg(p)
     p.add_argument(
-        "--out", type=Path, required=True, help="detections file to write (BOP JSON format)"
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="detections file to write (BOP JSON format: one detection per line), for "
+        "'info', 'scene' and 'eval' --detections FILE",
     )
     p.add_argument(
         "--seed",
