@@ -24,8 +24,11 @@ from episurf_viz.cli import main
 from episurf_viz.paths import sample_scenes_path
 
 ROOT = Path(__file__).resolve().parents[2]
-#: Reduced sample counts and the speed preset (tests/conftest.py's FAST_TEST_CONFIG).
-FAST = dict(n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200)
+#: Reduced sample counts and the speed preset (tests/conftest.py's FAST_TEST_CONFIG, with a
+#: fifth of the single-view branch's hypotheses).
+FAST = dict(
+    n_mask_samples=1500, n_triplets=30_000, n_hypotheses=200, sv_n_hypotheses=4000, sv_n_scored=1000
+)
 SAMPLE = sample_scenes_path()
 
 # Scene 000001, images 0 and 1 (their GT boxes, bbox_visib of scene_gt_info.json):
@@ -149,11 +152,13 @@ def test_info_reads_the_reference_folder_as_the_json_file(hand_made, tmp_path, c
 
 @pytest.mark.slow
 def test_scene_from_a_detection_estimates_its_instance_and_a_false_positive_without_gt(
-    hand_made,
+    hand_made, tmp_path
 ):
     from core.config import fast_config
+    from episurf_viz.rerun import free_port, write_recording
     from episurf_viz.scene_run import run_scene
     from episurf_viz.view.summary import summary_lines
+    from episurf_viz.viser import ViserDebugger
 
     config = fast_config(**FAST)
     sr = run_scene(1, model="oracle", config=config, draws=2, detections=hand_made)
@@ -170,3 +175,11 @@ def test_scene_from_a_detection_estimates_its_instance_and_a_false_positive_with
     sr = run_scene(1, config=config, draws=2, detections=hand_made, detection=4)
     assert sr.detection.gt_id == -1 and sr.crops.world_T_obj is None and not sr.run.result.errors
     assert summary_lines(sr)[0].startswith("scene 000001 group 1: object 7 (no GT instance)")
+    # recorded and served as any run
+    write_recording(sr, tmp_path / "fp.rrd")
+    assert (tmp_path / "fp.rrd").stat().st_size > 100_000
+    debugger = ViserDebugger(sr, port=free_port())
+    try:
+        assert "detection #4 (no GT instance) (obj 7)" in debugger.controls.title.content
+    finally:
+        debugger.stop()
