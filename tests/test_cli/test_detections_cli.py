@@ -183,3 +183,14 @@ def test_scene_from_a_detection_estimates_its_instance_and_a_false_positive_with
         assert "detection #4 (no GT instance) (obj 7)" in debugger.controls.title.content
     finally:
         debugger.stop()
+
+
+def test_help_states_the_error_model_and_the_detection_options(capsys):
+    for args in (["make-detections", "--help"], ["scene", "--help"], ["info", "--help"]):
+        with pytest.raises(SystemExit) as stop:
+            main(args)
+        assert stop.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "Write SIMULATED detections" in text and "0.5 + 0.5 B, B ~ Beta(4, 1.5)" in text
+    assert "--detection K with --detections: the detection's index" in text
+    assert "false positives, and how many targets no detection matches" in text
