@@ -14,9 +14,10 @@ from pathlib import Path
 
 from core.errors import DataError
 from core.kernels.allocator import keep_freed_memory
-from episurf_viz import checks
+from episurf_viz import checks, detections_command
 from episurf_viz.cli_args import (
     dataset_arg,
+    detections_arg,
     model_arg,
     port_arg,
     preset_arg,
@@ -80,6 +81,13 @@ def add_info_arguments(p: argparse.ArgumentParser) -> None:
         "scene", nargs="?", type=checks.scene_id, default=None, help="also list this scene's groups"
     )
     views_arg(p)
+    detections_arg(
+        p,
+        "also summarise the file (objects, score range) and, per scene (only SCENE's if given) "
+        "and image, how many detections match a GT instance of their object (box IoU >= 0.5), "
+        "are false positives, and how many targets no detection matches; with SCENE each "
+        "detection too, with its index (for 'scene --detection'), score and match",
+    )
 
 
 def add_scene_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,6 +103,21 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     )
     who.add_argument(
         "--instance", type=checks.index, default=None, help="instance by GT index (>= 0)"
+    )
+    detections_arg(
+        p,
+        "estimate the pose from the crop of one detection of the scene instead: a one-view "
+        "run of EpiSurfEmb's single-view branch with --preset's parameters, recorded and "
+        "served as any run; errors against the GT instance it matches (same object, box IoU "
+        ">= 0.5), none for a false positive; in place of --group, --obj-id and --instance",
+    )
+    p.add_argument(
+        "--detection",
+        type=checks.index,
+        default=None,
+        metavar="K",
+        help="with --detections: the detection's index among the scene's detections in the "
+        "file, >= 0 (default: the highest-scoring one; 'info --detections' lists them)",
     )
     model_arg(p)
     preset_arg(p)
@@ -189,14 +212,20 @@ def build_parser() -> argparse.ArgumentParser:
             cmd_make_scenes,
         ),
         (
+            "make-detections",
+            "write a SIMULATED detector's BOP detections file from a dataset's GT",
+            detections_command.add_arguments,
+            detections_command.run,
+        ),
+        (
             "info",
-            "list a dataset's objects, scenes and multi-view groups",
+            "list a dataset's objects, scenes and multi-view groups (and --detections' matches)",
             add_info_arguments,
             cmd_info,
         ),
         (
             "scene",
-            "estimate one instance's pose and show every stage",
+            "estimate one instance's (or one detection's) pose and show every stage",
             add_scene_arguments,
             cmd_scene,
         ),
