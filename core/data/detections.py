@@ -492,10 +492,6 @@ def gt_detections(
     mask as an RLE (the script stores its crop as ``masks.npy``). Instances whose visible mask
     is empty are left out.
     """
-    from pycocotools import mask as mask_utils
-
-    from core.data.crops import outline_points, project_points
-
     scene = dataset.scene(scene_id)
     counts = target_counts(dataset)
     out = []
@@ -506,32 +502,57 @@ def gt_detections(
             if taken.get(g.obj_id, 0) >= counts.get((scene.scene_id, im_id, g.obj_id), 0):
                 continue
             taken[g.obj_id] = taken.get(g.obj_id, 0) + 1
-            visib = scene.mask_visib(im_id, g.gt_id)
-            ys, xs = np.nonzero(visib)
-            if len(xs) == 0:
-                continue
-            if hull:
-                cam = scene.camera(im_id)
-                uv, _ = project_points(outline_points(dataset.mesh(g.obj_id)), g.cam_T_obj, cam.K)
-                box = np.concatenate([uv.min(0), uv.max(0)])
-            else:
-                box = np.array([xs.min(), ys.min(), xs.max(), ys.max()], dtype=np.float64)
-            rle = None
-            if masks:
-                rle = mask_utils.encode(np.asfortranarray(visib.astype(np.uint8)))
-                rle = {"size": [int(s) for s in rle["size"]], "counts": rle["counts"].decode()}
-            out.append(
-                Detection(
-                    scene_id=scene.scene_id,
-                    im_id=im_id,
-                    obj_id=g.obj_id,
-                    score=0.0,
-                    bbox=box,
-                    time=0.0,
-                    rle=rle,
-                    source=f"GT of {scene.path}",
-                    index=len(out),
-                    gt_id=g.gt_id,
-                )
-            )
+            det = gt_detection(dataset, scene.scene_id, im_id, g.gt_id, hull, masks, len(out))
+            if det is not None:
+                out.append(det)
     return out
+
+
+def gt_detection(
+    dataset: BopDataset,
+    scene_id: int,
+    im_id: int,
+    gt_id: int,
+    hull: bool = False,
+    masks: bool = True,
+    index: int = -1,
+) -> Detection | None:
+    """The reference's GT "detection" of one GT instance (:func:`gt_detections` makes each
+    of its detections so; this one is made whether or not the instance is among its image's
+    ``inst_count`` most visible): the box of its visible mask's extreme pixel centres (with
+    ``hull``: of its projected convex hull), score 0, time 0, with ``masks`` the visible mask
+    as an RLE; ``index`` its entry. None where the visible mask is empty."""
+    from pycocotools import mask as mask_utils
+
+    from core.data.crops import outline_points, project_points
+
+    scene = dataset.scene(scene_id)
+    g = next((g for g in scene.gt(im_id) if g.gt_id == gt_id), None)
+    if g is None:
+        raise DataError(f"scene {scene_id:06d} image {im_id} has no GT instance {gt_id}")
+    visib = scene.mask_visib(im_id, gt_id)
+    ys, xs = np.nonzero(visib)
+    if len(xs) == 0:
+        return None
+    if hull:
+        cam = scene.camera(im_id)
+        uv, _ = project_points(outline_points(dataset.mesh(g.obj_id)), g.cam_T_obj, cam.K)
+        box = np.concatenate([uv.min(0), uv.max(0)])
+    else:
+        box = np.array([xs.min(), ys.min(), xs.max(), ys.max()], dtype=np.float64)
+    rle = None
+    if masks:
+        rle = mask_utils.encode(np.asfortranarray(visib.astype(np.uint8)))
+        rle = {"size": [int(s) for s in rle["size"]], "counts": rle["counts"].decode()}
+    return Detection(
+        scene_id=scene.scene_id,
+        im_id=im_id,
+        obj_id=g.obj_id,
+        score=0.0,
+        bbox=box,
+        time=0.0,
+        rle=rle,
+        source=f"GT of {scene.path}",
+        index=index,
+        gt_id=gt_id,
+    )

@@ -27,6 +27,8 @@ _SHOWN_SETTINGS = {
     "diagnostics": "diagnostics",
     "config": "estimator parameters",
     "variants": "rows",
+    "detections": "detections",
+    "detections_digest": "detections file contents",
 }
 
 
@@ -129,7 +131,7 @@ def _load_partial(
             raise DataError(f"{path} holds results of a run with other {kind} ({what}); {advice}")
         result = rec["result"]
         inst = by_id.get(result.get("set"))
-        if inst is not None and (
+        if isinstance(inst, LinkedInstance) and (
             result.get("obj_id") != inst.obj_id or result.get("im_ids") != list(inst.im_ids)
         ):
             raise DataError(

@@ -13,7 +13,7 @@ from typing import Any
 from core.config import canonical_preset, preset_config
 from core.errors import DataError
 
-VARIANTS = (
+GT_VARIANTS = (
     "single_view",
     "single_view_depth",
     "single_view_mv_refined",
@@ -21,27 +21,45 @@ VARIANTS = (
     "multi_view",
     "multi_view_refined",
 )
-"""Every row of the table, in the paper's order (Table 1): SurfEmb single-view; + its depth
-refinement; + the multi-view refinement of each (over the linked views); the multi-view
-hypotheses (EpiSurfEmb); + multi-view refinement."""
+"""The rows of the GT-crop sets, in the paper's order (Table 1's "GT" and "Multi-view GT"
+blocks): SurfEmb (infer.py) on each crop's GT detection; + its depth refinement; + the
+multi-view refinement of each (over the linked views); the multi-view hypotheses
+(EpiSurfEmb); + multi-view refinement."""
 
-SINGLE_VIEW_VARIANTS = VARIANTS[:4]
-DEPTH_VARIANTS = ("single_view_depth", "single_view_depth_mv_refined")
+DETECTION_VARIANTS = ("detections_single_view", "detections_single_view_depth")
+"""The rows of Table 1's "Detections" block (``--detections FILE``): SurfEmb (infer.py) on
+each detection's crop; + its depth refinement."""
+
+VARIANTS = GT_VARIANTS + DETECTION_VARIANTS
+"""Every row of the table, in the order it prints them."""
+
+SINGLE_VIEW_VARIANTS = GT_VARIANTS[:4]
+DEPTH_VARIANTS = ("single_view_depth", "single_view_depth_mv_refined", DETECTION_VARIANTS[1])
 VARIANT_NAMES = {
-    "single_view": "SurfEmb single-view",
+    "single_view": "SurfEmb",
     "single_view_depth": "  + depth refinement",
     "single_view_mv_refined": "  + multi-view refinement",
     "single_view_depth_mv_refined": "  + depth + multi-view ref.",
-    "multi_view": "multi-view hypotheses",
+    "multi_view": "EpiSurfEmb",
     "multi_view_refined": "  + multi-view refinement",
+    "detections_single_view": "SurfEmb",
+    "detections_single_view_depth": "  + depth refinement",
 }
+#: Table 1's blocks: (title, rows), in the order the table prints them.
+BLOCKS = (
+    ("GT", SINGLE_VIEW_VARIANTS),
+    ("Multi-view GT", GT_VARIANTS[4:]),
+    ("Detections", DETECTION_VARIANTS),
+)
 
 
-def parse_variants(text: str | None) -> tuple[str, ...]:
+def parse_variants(text: str | None, detections: bool = False) -> tuple[str, ...]:
     """``--variants``: comma-separated names of :data:`VARIANTS` (any order; ``all``); returned
-    in the table's order. DataError naming the unknown one."""
+    in the table's order. The default (None or ``all``): every GT-crop row, and the detection
+    rows when ``detections`` (a ``--detections`` file is given). DataError naming an unknown
+    one, or a detection row without ``detections``."""
     if text is None or text.strip() == "all":
-        return VARIANTS
+        return VARIANTS if detections else GT_VARIANTS
     names = [t.strip().replace("-", "_") for t in text.split(",") if t.strip()]
     for n in names:
         if n not in VARIANTS:
@@ -49,6 +67,11 @@ def parse_variants(text: str | None) -> tuple[str, ...]:
                 f"--variants: unknown variant {n!r}; expected some of "
                 + ", ".join(v.replace("_", "-") for v in VARIANTS)
                 + " (comma-separated) or all"
+            )
+        if n in DETECTION_VARIANTS and not detections:
+            raise DataError(
+                f"--variants: {n.replace('_', '-')} is a row of detections; it needs "
+                "--detections FILE"
             )
     if not names:
         raise DataError("--variants: expected at least one variant name")
@@ -125,7 +148,9 @@ class EvalSettings:
     version, the source of ``core/`` and of eval, the numeric packages' versions) are filled in
     when left empty, so a resume notices a changed estimator default, a model file replaced at
     the same path or a change of the code. ``variants``: the rows computed (:data:`VARIANTS`,
-    the table's order).
+    the table's order). ``detections``: the detections file or folder of the detection rows
+    ("" for none) and ``detections_digest`` (filled in) its contents' SHA-256, so a resume
+    notices a changed file.
     """
 
     dataset: str
@@ -137,8 +162,10 @@ class EvalSettings:
     preset: str = "reference"
     config: str = ""
     model_digest: str = ""
-    variants: tuple[str, ...] = VARIANTS
+    variants: tuple[str, ...] = GT_VARIANTS
     code: str = ""
+    detections: str = ""
+    detections_digest: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "preset", canonical_preset(self.preset))
@@ -149,6 +176,8 @@ class EvalSettings:
             object.__setattr__(self, "model_digest", _model_digest(self.model))
         if not self.code:
             object.__setattr__(self, "code", code_fingerprint()[0])
+        if self.detections and not self.detections_digest:
+            object.__setattr__(self, "detections_digest", _files_digest(self.detections))
         object.__setattr__(self, "variants", tuple(v for v in VARIANTS if v in self.variants))
 
     def key(self) -> str:
@@ -169,4 +198,23 @@ def _model_digest(spec: str) -> str:
                 h.update(block)
     except OSError as e:
         raise DataError(f"--model {spec}: cannot read the file ({e.strerror})") from None
+    return h.hexdigest()[:16]
+
+
+def _files_digest(spec: str) -> str:
+    """SHA-256 (first 16 hex digits) of a file, or of a folder's files (names and contents,
+    sorted by name); the spec itself for a missing path (reading it reports that)."""
+    path = Path(spec)
+    files = sorted(p for p in path.iterdir() if p.is_file()) if path.is_dir() else [path]
+    if not all(p.is_file() for p in files):
+        return spec
+    h = hashlib.sha256()
+    try:
+        for p in files:
+            h.update(p.name.encode() + b"\0")
+            with open(p, "rb") as f:
+                for block in iter(lambda f=f: f.read(1 << 20), b""):
+                    h.update(block)
+    except OSError as e:
+        raise DataError(f"--detections {spec}: cannot read {p} ({e.strerror})") from None
     return h.hexdigest()[:16]
