@@ -524,7 +524,7 @@ def gt_detection(
     as an RLE; ``index`` its entry. None where the visible mask is empty."""
     from pycocotools import mask as mask_utils
 
-    from core.data.crops import outline_points, project_points
+    from core.data.projection import outline_points, project_points
 
     scene = dataset.scene(scene_id)
     g = next((g for g in scene.gt(im_id) if g.gt_id == gt_id), None)
