@@ -338,15 +338,22 @@ def make_crop_view(
         scene, im_id, gt_id, inst.obj_id, A, box, res, interpolation, cam.cam_T_world
     )
     if with_gt:
-        view.cam_T_obj = inst.cam_T_obj
-        view.mask_full, view.obj_coords = ray_cast_coords(
-            mesh, inst.cam_T_obj, view.K_crop, res, res
-        )
-        mask = scene.mask_visib(im_id, gt_id)
-        _same_size(mask, scene.rgb(im_id), scene, f"mask_visib (GT {gt_id})", im_id)
-        visib = _warp(mask.astype(np.uint8), A, res, nearest=True) > 0
-        view.mask_visib = visib & view.mask_full
+        _add_gt(view, scene, inst, A)
     return view
+
+
+def _add_gt(view: CropView, scene: Scene, inst: GtInstance, A: np.ndarray) -> None:
+    """Fill the GT fields of ``view`` (the crop of ``A``, (3, 3) full image to crop):
+    ``cam_T_obj``, the amodal mask and object coordinates by ray casting, the visible mask
+    (nearest-resampled, within the amodal one)."""
+    res, im_id = view.res, view.im_id
+    mesh = scene.dataset.mesh(inst.obj_id)
+    view.cam_T_obj = inst.cam_T_obj
+    view.mask_full, view.obj_coords = ray_cast_coords(mesh, inst.cam_T_obj, view.K_crop, res, res)
+    mask = scene.mask_visib(im_id, inst.gt_id)
+    _same_size(mask, scene.rgb(im_id), scene, f"mask_visib (GT {inst.gt_id})", im_id)
+    visib = _warp(mask.astype(np.uint8), A, res, nearest=True) > 0
+    view.mask_visib = visib & view.mask_full
 
 
 def detection_crop_affine(bbox: np.ndarray, res: int = 224, crop_scale: float = 1.2) -> np.ndarray:
@@ -378,6 +385,7 @@ def detection_crop_view(
     res: int = 224,
     crop_scale: float = 1.2,
     interpolation: str = "bilinear",
+    with_gt: bool = True,
 ) -> CropView:
     """The crop of one detection as the reference's ``DetectorCropDataset`` with the inference
     auxs of ``from_detections=True`` (``surface_embedding.py:get_infer_auxs``).
@@ -387,9 +395,11 @@ def detection_crop_view(
     ``nearest``), the depth nearest as in GT crops. A detection's mask becomes
     ``mask_input``, what a model with a mask channel reads: the folder format's crop mask as
     it is, a full-image mask (RLE) resampled as the reference's GT-detection script makes its
-    crop masks (0/255, bilinear); both / 255. No GT fields; ``gt_id`` is the detection's
-    (-1 for a detector's). Camera extrinsics are the dataset's, or the identity where it has
-    none (world = camera: a single-view crop needs none).
+    crop masks (0/255, bilinear); both / 255. ``gt_id`` is the detection's (-1 for a
+    detector's); where it names a GT instance (GT and simulated detections) and ``with_gt``,
+    the GT fields are filled as :func:`make_crop_view` fills them (the oracle model reads
+    them; the estimators never do). Camera extrinsics are the dataset's, or the identity where
+    it has none (world = camera: a single-view crop needs none).
     """
     _check_crop_options(res, interpolation, crop_scale)
     if detection.scene_id != scene.scene_id:
@@ -411,6 +421,8 @@ def detection_crop_view(
         cam_T_world,
     )
     view.detection = detection
+    if with_gt and detection.gt_id >= 0:
+        _add_gt(view, scene, _gt_instance(scene, detection.im_id, detection.gt_id), A)
     mask = _detection_mask_crop(detection, A, res, view.image_size)
     if mask is not None:
         view.mask_input = (mask / 255).astype(np.float32)

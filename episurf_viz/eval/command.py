@@ -71,8 +71,10 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="rows to compute, comma-separated (default: all): single-view, "
         "single-view-depth, single-view-mv-refined, single-view-depth-mv-refined, multi-view, "
-        "multi-view-refined (the depth rows need the dataset's depth images)",
+        "multi-view-refined, and with --detections detections-single-view, "
+        "detections-single-view-depth (the depth rows need the dataset's depth images)",
     )
+    _detections_arg(p)
     p.add_argument(
         "--ray",
         nargs="?",
@@ -96,6 +98,19 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         "--force",
         action="store_true",
         help="overwrite existing --out/--json/--records files; implies --fresh",
+    )
+
+
+def _detections_arg(p: argparse.ArgumentParser) -> None:
+    """``--detections FILE``: the detection rows' input."""
+    p.add_argument(
+        "--detections",
+        default=None,
+        metavar="FILE",
+        help="also compute Table 1's detection rows (detections-single-view, "
+        "detections-single-view-depth: SurfEmb on each detection's crop, + depth refinement) "
+        "from a detections file: the BOP challenge's JSON or the reference's folder of .npy "
+        "files; evaluated with BOP's protocol on the images of the chosen view groups",
     )
 
 
@@ -172,7 +187,11 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
     ds_path = str((args.dataset or sample_scenes_path()).resolve())
     ds = BopDataset(ds_path, split=args.split)
     model = resolve_model_spec(args.model, ds)
-    variants = _available_variants(args, ds, parse_variants(args.variants))
+    detections = getattr(args, "detections", None)
+    variants = parse_variants(args.variants, detections=detections is not None)
+    variants = _available_variants(args, ds, variants)
+    if detections is not None:
+        detections = str(Path(detections).resolve())
     return EvalSettings(
         dataset=ds_path,
         split=args.split,
@@ -182,6 +201,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         diagnostics=not args.no_diagnostics,
         preset=args.preset,
         variants=variants,
+        detections=detections or "",
     )
 
 

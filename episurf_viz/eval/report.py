@@ -12,15 +12,27 @@ from typing import Any
 
 import numpy as np
 
-from core.metrics.recall import ImageObjectErrors, recalls
+from core.metrics.recall import VSD_TAUS, ImageObjectErrors, recalls
 from core.metrics.results_csv import ResultRow, write_results
-from episurf_viz.eval.settings import SINGLE_VIEW_VARIANTS, VARIANT_NAMES, VARIANTS, EvalSettings
+from episurf_viz.eval.settings import (
+    BLOCKS,
+    DETECTION_VARIANTS,
+    SINGLE_VIEW_VARIANTS,
+    VARIANT_NAMES,
+    VARIANTS,
+    EvalSettings,
+)
 
 
-def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
-    """One variant's rows grouped per (scene, image, object), the unit BOP's recalls match."""
+def _items(results: list[dict], variant: str, obj: int | None = None) -> list[ImageObjectErrors]:
+    """One variant's rows grouped per (scene, image, object), the unit BOP's recalls match
+    (only object ``obj``'s where given)."""
+    if variant in DETECTION_VARIANTS:
+        return _detection_items(results, variant, obj)
     by_key: dict[tuple[int, int, int], list[dict]] = {}
     for r in results:
+        if variant not in r or (obj is not None and r["obj_id"] != obj):
+            continue
         for row in r[variant]:
             by_key.setdefault((r["scene_id"], row["im_id"], row["obj_id"]), []).append(row)
     items = []
@@ -40,6 +52,47 @@ def _items(results: list[dict], variant: str) -> list[ImageObjectErrors]:
     return items
 
 
+def _detection_items(
+    results: list[dict], variant: str, obj: int | None = None
+) -> list[ImageObjectErrors]:
+    """A detection row's estimates per (scene, image, target object), one item for every
+    target object of every image (none where it has no estimate: its targets are misses);
+    estimates of an object that is no target in the image count nothing (left out)."""
+    items = []
+    for r in results:
+        if r.get("kind") != "detections":
+            continue
+        by_obj: dict[int, list[dict]] = {}
+        for row in r[variant]:
+            by_obj.setdefault(row["obj_id"], []).append(row)
+        for t in r["targets"]:
+            if obj is not None and t["obj_id"] != obj:
+                continue
+            rows, n_gt = by_obj.get(t["obj_id"], []), len(t["gt_ids"])
+            items.append(
+                ImageObjectErrors(
+                    key=(r["scene_id"], r["im_ids"][0], t["obj_id"]),
+                    scores=np.array([x["score"] for x in rows], dtype=np.float64),
+                    gt_ids=np.array(t["gt_ids"]),
+                    is_target=np.array(t["is_target"], dtype=bool),
+                    mssd=np.array([x["mssd"] for x in rows], dtype=np.float64).reshape(-1, n_gt),
+                    mspd=np.array([x["mspd"] for x in rows], dtype=np.float64).reshape(-1, n_gt),
+                    vsd=np.array([x["vsd"] for x in rows], dtype=np.float64).reshape(
+                        -1, n_gt, len(VSD_TAUS)
+                    ),
+                )
+            )
+    return items
+
+
+def _present(results: list[dict], variant: str) -> bool:
+    """Every record of the variant's kind (instance sets, or images with detections) has its
+    rows, and there is at least one."""
+    det = variant in DETECTION_VARIANTS
+    mine = [r for r in results if (r.get("kind") == "detections") == det]
+    return bool(mine) and all(variant in r for r in mine)
+
+
 def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str, list]:
     """Share of target estimates with MSSD below ``tol`` of the diameter, by set size.
 
@@ -49,6 +102,8 @@ def within_mssd(results: list[dict], variant: str, tol: float = 0.1) -> dict[str
     """
     by_views: dict[str, list[float]] = {}
     for r in results:
+        if variant not in r:
+            continue
         rows = r[variant] if variant in SINGLE_VIEW_VARIANTS else r[variant][:1]
         errs = [row["mssd"][row["is_target"].index(True)] for row in rows]
         by_views.setdefault(str(len(r["im_ids"])), []).extend(errs)
@@ -69,12 +124,19 @@ def _default_dataset() -> str:
 def scene_command(inst, settings: EvalSettings) -> str:
     """The ``episurf-viz scene`` command that opens a set (a result dict or a
     :class:`LinkedInstance`) in the debugger with this run's settings."""
-    get = inst.get if isinstance(inst, dict) else lambda k: getattr(inst, k)
+    get = inst.get if isinstance(inst, dict) else lambda k: getattr(inst, k, None)
     dataset_arg = (
         ""
         if settings.dataset == _default_dataset()
         else f" --dataset {shlex.quote(settings.dataset)}"
     )
+    if get("gt_id") is None:  # an image's detections: the eval of its scene's detection rows
+        return (
+            f"episurf-viz eval{dataset_arg} --scenes {get('scene_id')} --detections "
+            f"{shlex.quote(settings.detections)} --variants detections-single-view "
+            f"--seed {settings.seed} --model {settings.model}"
+            + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
+        )
     return (
         f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --group {get('group_id')} "
         f"--instance {get('gt_id')} --seed {settings.seed} --model {settings.model}"
@@ -88,10 +150,13 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
 
     ``variants[v]``: AR, AR_VSD, AR_MSSD, AR_MSPD, n, views (crops per estimate: 1 for
     single-view rows, the largest set for the others), ``error_reduction``: 1 - (1 - AR) /
-    (1 - AR of the best single-view row), as the paper compares (None without a single-view
-    row or when that row is perfect).
+    (1 - AR of the best single-view row of its block: the GT crops' for the GT-crop rows, the
+    detections' for the detection rows), as the paper compares (None without such a row or
+    when that row is perfect). ``time_per_crop_s[v]``: the mean seconds of one row of a
+    single-view variant (one crop or detection: estimate, + its refinements).
     """
-    variants = [v for v in settings.variants if all(v in r for r in results)]
+    variants = [v for v in settings.variants if _present(results, v)]
+    sets = [r for r in results if r.get("kind") != "detections"]
     summary: dict[str, Any] = {
         "preset": settings.preset,
         "config": json.loads(settings.config),
@@ -99,56 +164,94 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
         "per_object": {},
         "settings": asdict(settings),
     }
-    views = max(len(r["im_ids"]) for r in results)
+    views = max((len(r["im_ids"]) for r in sets), default=1)
     for variant in variants:
         rec = recalls(_items(results, variant))
-        summary["variants"][variant] = {
-            k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")
+        row = {k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")}
+        one = variant in ("single_view", "single_view_depth", *DETECTION_VARIANTS)
+        summary["variants"][variant] = {**row, "views": 1 if one else views}
+    _error_reductions(summary["variants"])
+    objs = {r["obj_id"] for r in sets} | {
+        t["obj_id"] for r in results if r.get("kind") == "detections" for t in r["targets"]
+    }
+    for obj in sorted(objs):
+        summary["per_object"][str(obj)] = {
+            v: recalls(_items(results, v, obj))["AR"] for v in variants
         }
-        summary["variants"][variant]["views"] = (
-            1 if variant in ("single_view", "single_view_depth") else views
-        )
-    single = [summary["variants"][v]["AR"] for v in variants if v in SINGLE_VIEW_VARIANTS[:2]]
-    best = max(single) if single else None
-    for row in summary["variants"].values():
-        row["error_reduction"] = (
-            None if best is None or best >= 1.0 else float(1 - (1 - row["AR"]) / (1 - best))
-        )
-    for obj in sorted({r["obj_id"] for r in results}):
-        sub = [r for r in results if r["obj_id"] == obj]
-        summary["per_object"][str(obj)] = {v: recalls(_items(sub, v))["AR"] for v in variants}
-    summary["within_10pct_mssd"] = {v: within_mssd(results, v) for v in variants}
-    summary["sets"] = len(results)
-    multi = [r["time_multi_s"] for r in results if "time_multi_s" in r]
+    gt_variants = [v for v in variants if v not in DETECTION_VARIANTS]
+    summary["within_10pct_mssd"] = {v: within_mssd(sets, v) for v in gt_variants}
+    summary["time_per_crop_s"] = {
+        v: float(np.mean([row["time"] for r in results if v in r for row in r[v]]))
+        for v in variants
+        if summary["variants"][v]["views"] == 1 and any(r.get(v) for r in results)
+    }
+    summary["sets"] = len(sets)
+    summary["images_with_detections"] = len(results) - len(sets)
+    _timings(summary, results)
+    _worst(summary, sets, gt_variants, settings)
+    return summary
+
+
+def _error_reductions(rows: dict[str, dict]) -> None:
+    """Each row's ``error_reduction`` against the best single-view row of its block."""
+    for block in (SINGLE_VIEW_VARIANTS[:2], DETECTION_VARIANTS):
+        single = [rows[v]["AR"] for v in block if v in rows]
+        best = max(single) if single else None
+        for v, row in rows.items():
+            if (v in DETECTION_VARIANTS) == (block == DETECTION_VARIANTS):
+                row["error_reduction"] = (
+                    None if best is None or best >= 1.0 else float(1 - (1 - row["AR"]) / (1 - best))
+                )
+
+
+def _timings(summary: dict[str, Any], results: list[dict]) -> None:
+    """The mean multi-view time, the mean profile of an instance set (and of an image's
+    detections), the diagnostics' means."""
+    sets = [r for r in results if r.get("kind") != "detections"]
+    multi = [r["time_multi_s"] for r in sets if "time_multi_s" in r]
     if multi:
         summary["mean_time_multi_view_s"] = float(np.mean(multi))
-    profiles = [r["profile"] for r in results if "profile" in r]
-    if profiles:
-        parts = sorted({k for p in profiles for k in p})
-        summary["profile_mean_s"] = {
-            k: float(np.sum([p.get(k, 0.0) for p in profiles]) / len(profiles)) for k in parts
-        }
-        summary["mean_time_per_set_s"] = float(np.mean([sum(p.values()) for p in profiles]))
-    diags = [r["diagnostics"] for r in results if "diagnostics" in r]
+    for key, recs in (
+        ("", sets),
+        ("detections_", [r for r in results if r.get("kind") == "detections"]),
+    ):
+        profiles = [r["profile"] for r in recs if "profile" in r]
+        if profiles:
+            parts = sorted({k for p in profiles for k in p})
+            summary[f"{key}profile_mean_s"] = {
+                k: float(np.sum([p.get(k, 0.0) for p in profiles]) / len(profiles)) for k in parts
+            }
+            unit = "image" if key else "set"
+            summary[f"mean_time_per_{unit}_s"] = float(np.mean([sum(p.values()) for p in profiles]))
+    diags = [r["diagnostics"] for r in sets if "diagnostics" in r]
     if diags:
         summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
-    ranked = "multi_view_refined" if "multi_view_refined" in variants else variants[-1]
-    worst = sorted(
-        results,
-        key=lambda r: -max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
-    )
+
+
+def _worst(
+    summary: dict[str, Any], sets: list[dict], variants: list[str], settings: EvalSettings
+) -> None:
+    """The ten instance sets with the largest target MSSD of the refined multi-view row (or
+    of the last GT-crop row computed)."""
+    ranked = "multi_view_refined" if "multi_view_refined" in variants else (variants or [""])[-1]
+    if not ranked:
+        summary["worst_by"], summary["worst"] = "", []
+        return
+
+    def err(r: dict) -> float:
+        return max(row["mssd"][row["is_target"].index(True)] for row in r[ranked])
+
     summary["worst_by"] = ranked
     summary["worst"] = [
         {
             "set": r["set"],
             "obj_id": r["obj_id"],
             "views": len(r["im_ids"]),
-            "mssd_rel": max(row["mssd"][row["is_target"].index(True)] for row in r[ranked]),
+            "mssd_rel": err(r),
             "command": scene_command(r, settings),
         }
-        for r in worst[:10]
+        for r in sorted(sets, key=lambda r: -err(r))[:10]
     ]
-    return summary
 
 
 def variant_paths(out_csv: Path) -> dict[str, Path]:
@@ -176,10 +279,10 @@ def write_variant_csvs(
                 row["obj_id"],
                 row["score"],
                 np.array(row["cam_T_obj"]),
-                row["time"],
+                row.get("image_time", row["time"]),
             )
             for r in results
-            for row in r[variant]
+            for row in r.get(variant, [])
         ]
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
         try:  # a complete file or the old one, never half of one
@@ -191,6 +294,12 @@ def write_variant_csvs(
     return paths
 
 
+def _block_name(variant: str) -> str:
+    """A row's name with its block (``Detections: SurfEmb``)."""
+    block = next(title for title, rows in BLOCKS if variant in rows)
+    return f"{block}: {VARIANT_NAMES[variant].strip()}"
+
+
 def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
     """The paper-like table (Table 1's layout), per-object AR, timings, diagnostics, failed
     and worst sets; ``profile``: also the seconds per part of a set."""
@@ -199,14 +308,28 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
         f"{'':<30}{'views':>6}{'AR':>7}{'1-AR':>7}{'AR_VSD':>8}{'AR_MSSD':>9}{'AR_MSPD':>9}"
         f"{'n':>6}{'err. red.':>11}"
     ]
-    for v, row in summary["variants"].items():
-        red = row.get("error_reduction")
+    for title, block in BLOCKS:
+        shown = [v for v in block if v in summary["variants"]]
+        if shown:
+            lines.append(f"{title}:")
+        for v in shown:
+            row = summary["variants"][v]
+            red = row.get("error_reduction")
+            lines.append(
+                f"{names[v]:<30}{row.get('views', ''):>6}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}"
+                f"{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}{row['AR_MSPD']:>9.3f}{row['n']:>6}"
+                + (f"{100 * red:>10.0f}%" if red is not None else f"{'-':>11}")
+            )
+    lines.append(
+        "(err. red.: 1 - (1-AR) / (1-AR) of the best single-view row of the block, as in the paper)"
+    )
+    if summary.get("time_per_crop_s"):
         lines.append(
-            f"{names[v]:<30}{row.get('views', ''):>6}{row['AR']:>7.3f}{1 - row['AR']:>7.3f}"
-            f"{row['AR_VSD']:>8.3f}{row['AR_MSSD']:>9.3f}{row['AR_MSPD']:>9.3f}{row['n']:>6}"
-            + (f"{100 * red:>10.0f}%" if red is not None else f"{'-':>11}")
+            "seconds per crop or detection: "
+            + ", ".join(
+                f"{_block_name(v)} {t:.2f} s" for v, t in summary["time_per_crop_s"].items()
+            )
         )
-    lines.append("(err. red.: 1 - (1-AR) / (1-AR) of the best single-view row, as in the paper)")
     shown = list(summary["variants"])
     short = {v: v.replace("single_view", "sv").replace("multi_view", "mv") for v in shown}
     lines.append("AR per object: " + " / ".join(short[v] for v in shown))
@@ -221,6 +344,8 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
                 + f"  all {by['all'][0]:.3f} (n={by['all'][1]})"
             )
     timing = f"{summary['sets']} sets"
+    if summary.get("images_with_detections"):
+        timing += f", {summary['images_with_detections']} images of detections"
     if "mean_time_multi_view_s" in summary:
         timing += f"; multi-view estimate {summary['mean_time_multi_view_s']:.1f} s on average"
     if "mean_time_per_set_s" in summary:

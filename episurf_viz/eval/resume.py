@@ -10,11 +10,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from core.data.bop import BopDataset
+from core.data.detections import read_detections
 from core.data.groups import LinkedInstance
 from core.errors import DataError
 from episurf_viz.eval.report import variant_paths
-from episurf_viz.eval.sets import list_sets, set_id
-from episurf_viz.eval.settings import VARIANTS, EvalSettings, code_fingerprint
+from episurf_viz.eval.sets import Unit, detection_units, list_sets, set_id
+from episurf_viz.eval.settings import DETECTION_VARIANTS, VARIANTS, EvalSettings, code_fingerprint
 
 PARTIAL_FORMAT = "episurf-viz-eval-partial"
 _SHOWN_SETTINGS = {
@@ -92,7 +93,7 @@ def _differences(old: dict[str, Any], new: dict[str, Any]) -> tuple[str, str]:
 
 
 def _load_partial(
-    path: Path, settings: EvalSettings, sets: list[LinkedInstance], advice: str
+    path: Path, settings: EvalSettings, sets: list[Unit], advice: str
 ) -> tuple[dict[str, dict], bool]:
     """The finished sets of ``path`` (by set id) if it was written with ``settings`` and the
     same code, and whether it holds any result. Every line is one finished set with the
@@ -186,7 +187,7 @@ class EvalPlan:
     run's own, so its results files may be replaced); ``resumed``: how many of ``sets``.
     """
 
-    sets: list[LinkedInstance]
+    sets: list[Unit]
     done: dict[str, dict]
     out_csv: Path | None
     partial: Path | None
@@ -228,17 +229,26 @@ def plan_eval(
     limit: int | None = None,
     fresh: bool = False,
 ) -> EvalPlan:
-    """List the sets and check the partial file (see :func:`_load_partial`); ``fresh`` starts
+    """List the sets (the instance sets, then with ``settings.detections`` the images of their
+    view groups, :func:`~episurf_viz.eval.sets.detection_units`) and check the partial file
+    (see :func:`_load_partial`); ``fresh`` starts
     over (the partial file's results are ignored and the file removed when the run starts).
     ``out_csv`` None: nothing is written and nothing resumed."""
     if limit is not None and limit < 1:
         raise DataError(f"--limit {limit}: expected at least 1 instance set")
     ds = BopDataset(settings.dataset, split=settings.split)
-    sets = list_sets(ds, scenes, settings.views)
+    sets: list[Unit] = list_sets(ds, scenes, settings.views)
     if limit is not None:
         sets = sets[:limit]
     if not sets:
         raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
+    if settings.detections:
+        units = detection_units(ds, read_detections(settings.detections, ds), sets, settings.views)
+        if not set(settings.variants) & set(DETECTION_VARIANTS):
+            units = []
+        if not set(settings.variants) - set(DETECTION_VARIANTS):
+            sets = []  # only detection rows: the instance sets give none
+        sets = [*sets, *units]
     if out_csv is None:
         return EvalPlan(sets, {}, None, None, resumes=False, variants=settings.variants)
     partial = partial_path(out_csv)

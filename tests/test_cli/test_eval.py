@@ -25,7 +25,7 @@ from core.config import fast_config
 from core.metrics.results_csv import read_results
 from episurf_viz.cli import main
 from episurf_viz.eval.report import variant_paths
-from episurf_viz.eval.settings import VARIANTS, EvalSettings
+from episurf_viz.eval.settings import GT_VARIANTS, EvalSettings
 from episurf_viz.paths import sample_scenes_path
 from episurf_viz.threads import cpu_cores
 
@@ -224,14 +224,14 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
     assert main(args) == 0
     text = capsys.readouterr().out
     s = json.loads(summary.read_text())
-    assert list(s["variants"]) == list(VARIANTS)
-    for v, path in variant_paths(out).items():
-        assert len(read_results(path)) == 4, v  # one row per view
+    assert list(s["variants"]) == list(GT_VARIANTS)
+    for v in GT_VARIANTS:
+        assert len(read_results(variant_paths(out)[v])) == 4, v  # one row per view
         assert s["variants"][v]["n"] == 4 and s["variants"][v]["AR"] > 0.8, v
     assert s["variants"]["single_view_depth"]["views"] == 1
     assert s["variants"]["single_view_mv_refined"]["views"] == 4
     r = _rows(records)["000001-0-0"]
-    poses = {v: np.array([row["cam_T_obj"] for row in r[v]]) for v in VARIANTS}
+    poses = {v: np.array([row["cam_T_obj"] for row in r[v]]) for v in GT_VARIANTS}
     # depth refinement moves only the translation; the refinements move the poses
     np.testing.assert_allclose(
         poses["single_view_depth"][:, :3, :3], poses["single_view"][:, :3, :3], atol=1e-9
@@ -246,7 +246,7 @@ def test_eval_all_rows_of_the_table(tmp_path, capsys):
     mssd = {
         v: np.mean([row["mssd"][row["is_target"].index(True)] for row in r[v]])
         for v in r
-        if v in VARIANTS
+        if v in GT_VARIANTS
     }
     assert mssd["single_view_mv_refined"] <= mssd["single_view"] + 0.005
     assert "+ depth refinement" in text and "err. red." in text
