@@ -104,3 +104,41 @@ def test_detection_rows_results_file_has_every_estimate_with_its_image_time(sett
     rows = read_results(paths[0])
     assert [(r.obj_id, r.score) for r in rows] == [(1, 0.9), (1, 0.5), (2, 0.8), (4, 0.99)]
     assert all(r.time == 2.0 for r in rows)
+
+
+def test_a_changed_detections_file_refuses_the_resume(tmp_path):
+    """The detections file's contents key the run: the same path with other contents is
+    another run, and the partial file of the first is refused naming the difference."""
+    from core.errors import DataError
+    from episurf_viz.eval.resume import PartialWriter, _load_partial
+
+    det = tmp_path / "dets.json"
+    det.write_text(
+        '[{"scene_id": 1, "image_id": 0, "category_id": 1, "score": 0.5, "bbox": [10, 10, 20, 20]}]'
+    )
+    root = sample_scenes_path()
+    kw = dict(dataset=str(root), split=None, model="oracle", views=4, seed=0, diagnostics=False)
+    first = EvalSettings(**kw, variants=DETECTION_VARIANTS, detections=str(det))
+    writer = PartialWriter(tmp_path / "r.csv.partial.jsonl", first)
+    writer.append({"set": "000001-0-image0", "kind": "detections"})
+    writer.close()
+    assert _load_partial(tmp_path / "r.csv.partial.jsonl", first, [], "advice")[1]
+    det.write_text(det.read_text().replace("0.5", "0.6"))
+    second = EvalSettings(**kw, variants=DETECTION_VARIANTS, detections=str(det))
+    assert second.detections_digest != first.detections_digest and second.key() != first.key()
+    with pytest.raises(DataError, match="detections file contents"):
+        _load_partial(tmp_path / "r.csv.partial.jsonl", second, [], "advice")
+
+
+def test_detection_rows_need_a_detections_file():
+    from core.errors import DataError
+    from episurf_viz.eval.settings import GT_VARIANTS, VARIANTS, parse_variants
+
+    assert parse_variants(None) == GT_VARIANTS
+    assert parse_variants(None, detections=True) == VARIANTS
+    assert parse_variants("detections-single-view,single-view", detections=True) == (
+        "single_view",
+        SV,
+    )
+    with pytest.raises(DataError, match="needs --detections FILE"):
+        parse_variants("detections-single-view")
