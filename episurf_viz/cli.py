@@ -106,18 +106,29 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     )
     detections_arg(
         p,
-        "estimate the pose from the crop of one detection of the scene instead: a one-view "
-        "run of EpiSurfEmb's single-view branch with --preset's parameters, recorded and "
-        "served as any run; errors against the GT instance it matches (same object, box IoU "
-        ">= 0.5), none for a false positive; in place of --group, --obj-id and --instance",
+        "estimate a set linked from the detections instead: each detection of one object "
+        "(--obj-id, default that of the highest-scoring detection) in one view group "
+        "(--group, default that detection's) estimated alone with --preset's parameters, "
+        "linked across views, and EpiSurfEmb run on the chosen set's crops (its detections' "
+        "and, in views without one, its projected boxes'); errors against the GT instance "
+        "the set matches (same object, box IoU >= 0.5), none for a false positive",
     )
     p.add_argument(
         "--detection",
         type=checks.index,
         default=None,
         metavar="K",
-        help="with --detections: the detection's index among the scene's detections in the "
-        "file, >= 0 (default: the highest-scoring one; 'info --detections' lists them)",
+        help="with --detections: a one-view run of the detection's crop (EpiSurfEmb's "
+        "single-view branch) instead; K: its index among the scene's detections in the "
+        "file, >= 0 ('info --detections' lists them); in place of --group and --obj-id",
+    )
+    p.add_argument(
+        "--link-set",
+        type=checks.index,
+        default=None,
+        metavar="S",
+        help="with --detections: the linked set to estimate, its index in linking order, "
+        ">= 0 (default: the set of the highest-scoring detection)",
     )
     model_arg(p)
     preset_arg(p)

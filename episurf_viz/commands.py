@@ -167,22 +167,7 @@ def cmd_scene(args: argparse.Namespace) -> int:
     prof = _Profile() if args.profile else None
     _check_detection_options(args)
     _check_scene_outputs(args)
-    from episurf_viz.scene_run import prepare_scene
-
-    inputs = prepare_scene(
-        args.scene_id,
-        dataset=args.dataset,
-        split=args.split,
-        group=args.group,
-        obj_id=args.obj_id,
-        instance=args.instance,
-        model=args.model,
-        seed=args.seed,
-        device=args.device,
-        preset=args.preset,
-        detections=args.detections,
-        detection=args.detection,
-    )
+    inputs, notes = _prepare_scene_inputs(args)
     if prof is not None:
         prof.mark("input checks")
     sr = _estimate_scene(args, inputs, prof)
@@ -192,36 +177,113 @@ def cmd_scene(args: argparse.Namespace) -> int:
         from episurf_viz.detections_command import detection_summary
 
         print(detection_summary(sr.detection, args.detections))
-    for line in summary_lines(sr):
+    if sr.linked is not None:
+        from episurf_viz.linked_run import linked_summary
+
+        print(linked_summary(sr.linked))
+    for line in notes + summary_lines(sr):
         print(line)
     return _record_and_serve(args, sr, prof)
 
 
+def _prepare_scene_inputs(args: argparse.Namespace):
+    """``scene``'s inputs and notes to print: a GT instance's or one detection's
+    (:func:`episurf_viz.scene_run.prepare_scene`), or, for ``--detections`` without
+    ``--detection``, a linked set's (:func:`episurf_viz.linked_run.prepare_linked_scene`, with
+    a progress bar over its single-view estimates)."""
+    from episurf_viz.scene_run import prepare_scene
+
+    if args.detections is None or args.detection is not None:
+        inputs = prepare_scene(
+            args.scene_id,
+            dataset=args.dataset,
+            split=args.split,
+            group=args.group,
+            obj_id=args.obj_id,
+            instance=args.instance,
+            model=args.model,
+            seed=args.seed,
+            device=args.device,
+            preset=args.preset,
+            detections=args.detections,
+            detection=args.detection,
+        )
+        return inputs, []
+    from tqdm import tqdm
+
+    from episurf_viz.linked_run import prepare_linked_scene
+    from episurf_viz.threads import apply_threads
+
+    apply_threads(args.threads)  # before the estimates; printed with the run's
+    bar = tqdm(total=None, desc="single-view estimates", unit="detection")
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        return prepare_linked_scene(
+            args.scene_id,
+            args.detections,
+            dataset=args.dataset,
+            split=args.split,
+            obj_id=args.obj_id,
+            group=args.group,
+            link_set=args.link_set,
+            model=args.model,
+            seed=args.seed,
+            device=args.device,
+            preset=args.preset,
+            progress=progress,
+        )
+    finally:
+        bar.close()
+
+
 def _check_detection_options(args: argparse.Namespace) -> None:
-    """``scene``'s ``--detection`` needs ``--detections``, which replaces the GT instance's
-    choice (``--group``, ``--obj-id``, ``--instance``). DataError (one line) otherwise."""
+    """``scene``'s ``--detection`` and ``--link-set`` need ``--detections``, which replaces
+    ``--instance``; ``--detection`` (a one-view run) also replaces ``--group``, ``--obj-id``
+    and ``--link-set``. DataError (one line) otherwise."""
     if args.detections is None:
-        if args.detection is not None:
-            raise DataError("--detection K picks a detection of --detections FILE; pass both")
+        for option in ("detection", "link_set"):
+            if getattr(args, option) is not None:
+                flag = "--" + option.replace("_", "-")
+                raise DataError(f"{flag} picks from the detections of --detections FILE; pass both")
         return
     given = [o for o in ("group", "obj_id", "instance") if getattr(args, o) is not None]
+    if args.detection is None:
+        given = [o for o in given if o == "instance"]
+    elif args.link_set is not None:
+        given.append("link_set")
     if given:
         option = "--" + given[0].replace("_", "-")
+        what = "a linked set" if given[0] == "link_set" else "a GT instance"
         raise DataError(
-            f"{option} chooses a GT instance, --detections a detection; pass one of them"
+            f"{option} chooses {what}, --detections --detection a detection; pass one of them"
+            if args.detection is not None
+            else f"{option} chooses a GT instance, --detections a detection; pass one of them"
         )
 
 
 def _scene_command(args: argparse.Namespace, inputs) -> str:
     """The command line recorded with a scene run: this process's ``episurf-viz`` arguments,
-    with the detection chosen by default named (``--detection K``), so that the recording's
-    command replays the same run."""
+    with what was chosen by default named (``--detection K``; a linked set's ``--obj-id``,
+    ``--group``, ``--link-set``), so that the recording's command replays the same run."""
     import shlex
     import sys
 
     argv = ["episurf-viz", *sys.argv[1:]]
     if inputs.detection is not None and args.detection is None:
         argv += ["--detection", str(inputs.detection.index)]
+    linked = inputs.linked
+    if linked is not None:
+        for option, value in (
+            ("obj_id", linked.obj_id),
+            ("group", linked.group.group_id),
+            ("link_set", linked.chosen),
+        ):
+            if getattr(args, option) is None:
+                argv += ["--" + option.replace("_", "-"), str(value)]
     return " ".join(shlex.quote(a) for a in argv)
 
 

@@ -47,6 +47,7 @@ if TYPE_CHECKING:  # torch and the estimator are imported once the inputs are ch
     from core.estimator.estimate import Run
     from core.models.base import CorrespondenceModel
     from episurf_viz.detections_command import MatchedDetection
+    from episurf_viz.linked_set import LinkedDetections
 
 
 @dataclass
@@ -64,6 +65,8 @@ class SceneRun:
         (:func:`episurf_viz.versions.dependency_versions`), stored in every recording.
         detection: the detection whose crop the run estimated, with the GT instance it
         matches (``gt_id`` -1: none, and the crops have no GT), or None for a GT-crop run.
+        linked: the detections, their linking and the chosen set of a linked run
+        (:mod:`episurf_viz.linked_run`; the crops are the set's), else None.
     """
 
     dataset: BopDataset
@@ -80,6 +83,7 @@ class SceneRun:
     version: str = __version__
     versions: dict[str, str] = field(default_factory=dependency_versions)
     detection: MatchedDetection | None = None
+    linked: LinkedDetections | None = None
 
     @property
     def preset(self) -> str:
@@ -139,7 +143,7 @@ class SceneInputs:
         dataset: the dataset; ``scene_id``; ``group``; ``instance``: the linked instance.
         crops: its linked crops; ``model``: the correspondence model, loaded on ``device``;
         ``model_spec``: the resolved ``--model`` value it came from; ``config``: the
-        estimator's parameters; ``detection``: see :class:`SceneRun`.
+        estimator's parameters; ``detection``, ``linked``: see :class:`SceneRun`.
     """
 
     dataset: BopDataset
@@ -152,6 +156,7 @@ class SceneInputs:
     config: EstimatorConfig
     device: str
     detection: MatchedDetection | None = None
+    linked: LinkedDetections | None = None
 
 
 def prepare_scene(
@@ -355,6 +360,7 @@ def estimate_scene(
         trace=trace,
         command=cmd,
         detection=inputs.detection,
+        linked=inputs.linked,
     )
 
 

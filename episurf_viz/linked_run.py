@@ -1,0 +1,327 @@
+"""A scene run of an instance set linked from detections (``scene ID --detections FILE``
+without ``--detection``).
+
+The detections of one object in one view group are each estimated by the one-view path
+(:func:`episurf_viz.scene_run.detection_crop_set`, the estimator's single-view method with the
+run's preset), linked across views (:func:`core.estimator.link_groups.link_group`), and one set
+is chosen: by default the set of the highest-scoring detection. The multi-view estimator then
+runs on the set's crops: each member's detection crop and, for a view without a member, the
+crop of the set's projected box (:func:`core.estimator.link_groups.projected_detections`).
+The crops carry the GT of the instance the set's seed matches (box IoU >= 0.5), none when it
+matches none (a false positive).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from core.data.bop import BopDataset
+from core.data.crops import CropSet, detection_crop_view
+from core.data.detections import Detection
+from core.data.groups import LinkedInstance, ViewGroup, scene_groups
+from core.errors import DataError
+
+if TYPE_CHECKING:
+    from core.config import EstimatorConfig
+    from core.estimator.linking import Linking, LinkingConfig
+    from core.models.base import CorrespondenceModel
+    from episurf_viz.detections_command import MatchedDetection
+    from episurf_viz.scene_run import SceneInputs
+
+from episurf_viz.linked_set import LinkedDetections
+
+
+def scene_matches(dataset: BopDataset, scene_id: int, path: Path) -> list[MatchedDetection]:
+    """Every detection of scene ``scene_id`` in ``path`` (file order), matched to its
+    image's GT; DataError for a bad file or a scene without detections in it."""
+    from core.data.detections import read_detections, target_counts
+    from episurf_viz.detections_command import match_image, scene_detections
+
+    scene = dataset.scene(scene_id)
+    mine = scene_detections(read_detections(path, dataset, check_masks=True), scene_id)
+    if not mine:
+        raise DataError(f"--detections {path} has no detections of scene {scene_id:06d}")
+    counts = target_counts(dataset)
+    out = []
+    for im_id in sorted({d.im_id for d in mine}):
+        same = [(k, d) for k, d in enumerate(mine) if d.im_id == im_id]
+        out += match_image(scene, im_id, same, counts).detections
+    return sorted(out, key=lambda m: m.index)
+
+
+def choose_group(
+    dataset: BopDataset,
+    scene_id: int,
+    path: Path,
+    matches: list[MatchedDetection],
+    obj_id: int | None,
+    group: int | None,
+) -> tuple[ViewGroup, int, MatchedDetection]:
+    """The view group, the object and the top detection of a linked run: the
+    highest-scoring detection (of ``obj_id`` when given; ties: file order) fixes the object
+    and, unless ``group`` is given, the group; the top is the best of that object in the
+    group. DataError (one line) when nothing fits."""
+    groups = scene_groups(dataset, scene_id)
+    of_obj = [m for m in matches if obj_id is None or m.detection.obj_id == obj_id]
+    if not of_obj:
+        raise DataError(f"--obj-id {obj_id}: {path} has no detection of it in scene {scene_id:06d}")
+    if group is not None:
+        if group not in {g.group_id for g in groups}:
+            ids = ", ".join(str(g.group_id) for g in groups)
+            raise DataError(f"--group {group}: scene {scene_id:06d} has view groups {ids}")
+        grp = next(g for g in groups if g.group_id == group)
+        of_obj = [m for m in of_obj if m.detection.im_id in grp.im_ids]
+        if not of_obj:
+            what = f"object {obj_id}" if obj_id is not None else "any object"
+            raise DataError(
+                f"--detections {path}: no detection of {what} in the images "
+                f"{list(grp.im_ids)} of scene {scene_id:06d}'s view group {group}"
+            )
+    top = max(of_obj, key=lambda m: (m.detection.score, -m.index))
+    grp = next((g for g in groups if top.detection.im_id in g.im_ids), None)
+    if grp is None:
+        raise DataError(
+            f"--detections {path}: detection #{top.index} (image {top.detection.im_id}) is in "
+            f"no view group of scene {scene_id:06d}"
+        )
+    return grp, top.detection.obj_id, top
+
+
+def single_view_estimates(
+    dataset: BopDataset,
+    group: ViewGroup,
+    matches: list[MatchedDetection],
+    model: CorrespondenceModel,
+    config: EstimatorConfig,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The one-view estimate of each detection's crop (``scene --detection``'s path:
+    :func:`episurf_viz.scene_run.detection_crop_set`, the single-view method with
+    ``config``). Returns (N, 4, 4) ``cam_T_obj`` mm and (N,) the estimates' scores;
+    ``progress(done, total)`` after each."""
+    from core.estimator.estimate import estimate_pose
+    from episurf_viz.scene_run import detection_crop_set
+
+    poses, scores = [], []
+    for k, match in enumerate(matches):
+        crops = detection_crop_set(dataset, match, group.group_id)
+        run = estimate_pose(crops, model, dataset, config=config, device=device)
+        poses.append(np.asarray(run.result.cam_T_obj[0], dtype=np.float64))
+        scores.append(float(run.result.score))
+        if progress is not None:
+            progress(k + 1, len(matches))
+    return np.array(poses).reshape(-1, 4, 4), np.array(scores)
+
+
+def link_matches(
+    dataset: BopDataset,
+    group: ViewGroup,
+    matches: list[MatchedDetection],
+    cam_T_obj: np.ndarray,
+    config: LinkingConfig | None = None,
+) -> Linking:
+    """Link one object's matched detections of ``group`` (``cam_T_obj`` (N, 4, 4) their
+    single-view estimates, mm), ordered by the detections' scores."""
+    from core.estimator.link_groups import link_group
+    from core.estimator.linking import link_objects
+
+    dets = [m.detection for m in matches]
+    objects = link_objects(dataset, sorted({d.obj_id for d in dets}))
+    return link_group(dataset, group, dets, cam_T_obj, objects, config)
+
+
+def set_crops(dataset: BopDataset, linked: LinkedDetections) -> CropSet:
+    """The chosen set's crops in the group's image order: each member's detection crop and,
+    for a view without a member, the crop of the set's projected box; with the GT of
+    instance ``linked.gt_id`` in each view whose image has it (none for -1)."""
+    from core.estimator.link_groups import projected_detections
+    from episurf_viz.scene_run import add_crop_gt
+
+    s = linked.chosen_set
+    scene = dataset.scene(linked.group.scene_id)
+    by_im: dict[int, Detection] = {im: linked.match_of(n).detection for im, n in s.members.items()}
+    for d in projected_detections(s, linked.group.scene_id):
+        by_im[d.im_id] = d
+    views, world_T_obj = [], None
+    for im_id in [im for im in linked.group.im_ids if im in by_im]:
+        view = detection_crop_view(scene, by_im[im_id])
+        if linked.gt_id >= 0 and any(g.gt_id == linked.gt_id for g in scene.gt(im_id)):
+            add_crop_gt(view, scene, linked.gt_id)
+            world_T_obj = view.world_T_cam @ view.cam_T_obj
+        views.append(view)
+    return CropSet(
+        scene_id=linked.group.scene_id,
+        group_id=linked.group.group_id,
+        gt_id=linked.gt_id if world_T_obj is not None else -1,
+        obj_id=linked.obj_id,
+        views=views,
+        world_T_obj=world_T_obj,
+    )
+
+
+def choose_set(linking: Linking, top: int, link_set: int | None, path: Path) -> int:
+    """The set of the linking's detection ``top`` (the highest-scoring one), or set
+    ``link_set``; DataError for one out of range."""
+    if link_set is None:
+        return int(linking.set_of()[top])
+    if not 0 <= link_set < len(linking.sets):
+        raise DataError(
+            f"--link-set {link_set}: the detections of {path} link into {len(linking.sets)} "
+            f"sets here, 0 to {len(linking.sets) - 1}"
+        )
+    return link_set
+
+
+def nothing_links_note(linked: LinkedDetections) -> str | None:
+    """One line when no two detections of the object linked in the group, else None."""
+    if any(len(s.members) > 1 for s in linked.linking.sets):
+        return None
+    g = linked.group
+    return (
+        f"nothing links: the {len(linked.linked)} detections of object {linked.obj_id} in "
+        f"scene {g.scene_id:06d} group {g.group_id} each form a set of one (see the "
+        "Detections stage for why); the set is one detection and its projected boxes"
+    )
+
+
+def link_scene_detections(
+    dataset: BopDataset,
+    scene_id: int,
+    path: Path,
+    model: CorrespondenceModel,
+    config: EstimatorConfig,
+    obj_id: int | None = None,
+    group: int | None = None,
+    link_set: int | None = None,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    model_spec: str = "",
+) -> LinkedDetections | MatchedDetection:
+    """Read, estimate and link one object's detections of one view group and choose a set
+    (module doc; :func:`choose_group`, :func:`single_view_estimates`, :func:`link_matches`,
+    :func:`choose_set`). Returns the top detection alone when it is the object's only one
+    in the group (then the run is the one-view run of it). DataError (one line) on bad
+    input, before any estimate."""
+    matches = scene_matches(dataset, scene_id, path)
+    grp, obj, top = choose_group(dataset, scene_id, path, matches, obj_id, group)
+    in_group = [m for m in matches if m.detection.im_id in grp.im_ids]
+    idx = np.array([k for k, m in enumerate(in_group) if m.detection.obj_id == obj], dtype=np.int64)
+    if len(idx) == 1:
+        if link_set not in (None, 0):
+            raise DataError(f"--link-set {link_set}: one detection of object {obj}, set 0")
+        return top
+    if model_spec == "oracle":
+        fp = [in_group[k] for k in idx if in_group[k].gt_id < 0]
+        if fp:
+            raise DataError(
+                f"--detections {path}: detection #{fp[0].index} of object {obj} matches no GT "
+                "instance (a false positive) and the oracle model needs one; pass a learned --model"
+            )
+    mine = [in_group[k] for k in idx]
+    poses, _ = single_view_estimates(dataset, grp, mine, model, config, device, progress)
+    linking = link_matches(dataset, grp, mine, poses)
+    chosen = choose_set(linking, next(n for n, m in enumerate(mine) if m is top), link_set, path)
+    seed = mine[next(iter(linking.sets[chosen].members.values()))]
+    return LinkedDetections(
+        source=path,
+        group=grp,
+        obj_id=obj,
+        matches=in_group,
+        linked=idx,
+        cam_T_obj=poses,
+        linking=linking,
+        chosen=chosen,
+        gt_id=seed.gt_id,
+    )
+
+
+def linked_instance(linked: LinkedDetections, crops: CropSet) -> LinkedInstance:
+    """The run's instance: the set's GT instance (-1: none) in the crops' views."""
+    g = linked.group
+    return LinkedInstance(
+        g.scene_id, g.group_id, crops.gt_id, linked.obj_id, tuple(v.im_id for v in crops.views)
+    )
+
+
+def prepare_linked_scene(
+    scene_id: int | str,
+    detections: str | Path,
+    dataset: str | Path | None = None,
+    split: str | None = None,
+    obj_id: int | None = None,
+    group: int | None = None,
+    link_set: int | None = None,
+    model: str | None = None,
+    seed: int = 0,
+    device: str = "cpu",
+    preset: str = "reference",
+    config: EstimatorConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[SceneInputs, list[str]]:
+    """:func:`episurf_viz.scene_run.prepare_scene` for a linked set: the inputs of the
+    multi-view run on the chosen set's crops (:func:`link_scene_detections`,
+    :func:`set_crops`), and notes to print. When the object has one detection in the group,
+    the inputs of the one-view run of it, with a note saying so. ``config``: default the
+    preset named ``preset`` with ``seed``; it also sets the single-view estimates."""
+    from core.config import preset_config
+    from episurf_viz.paths import sample_scenes_path
+    from episurf_viz.scene_run import SceneInputs, load_model, prepare_scene, resolve_model_spec
+
+    ds = BopDataset(dataset or sample_scenes_path(), split=split)
+    path = Path(detections)
+    config = config or preset_config(preset, seed=seed)
+    spec = resolve_model_spec(model, ds)
+    mdl = load_model(spec, ds, seed=seed, device=device)
+    out = link_scene_detections(
+        ds, int(scene_id), path, mdl, config, obj_id, group, link_set, device, progress, spec
+    )
+    if not isinstance(out, LinkedDetections):
+        note = (
+            f"object {out.detection.obj_id} has one detection in its view group (#{out.index}, "
+            f"image {out.detection.im_id}): nothing to link, a one-view run of it"
+        )
+        inputs = prepare_scene(
+            scene_id,
+            ds.root,
+            split,
+            model=spec,
+            seed=seed,
+            device=device,
+            config=config,
+            detections=path,
+            detection=out.index,
+        )
+        return inputs, [note]
+    crops = set_crops(ds, out)
+    inputs = SceneInputs(
+        dataset=ds,
+        scene_id=int(scene_id),
+        group=out.group,
+        instance=linked_instance(out, crops),
+        crops=crops,
+        model=mdl,
+        model_spec=spec,
+        config=config,
+        device=device,
+        linked=out,
+    )
+    note = nothing_links_note(out)
+    return inputs, [note] if note else []
+
+
+def linked_summary(linked: LinkedDetections) -> str:
+    """One line on the set a linked run estimates."""
+    s = linked.chosen_set
+    members = ", ".join(f"#{linked.match_of(n).index} (image {im})" for im, n in s.members.items())
+    proj = ", ".join(str(im) for im in sorted(s.projected_boxes)) or "none"
+    gt = f"GT {linked.gt_id}" if linked.gt_id >= 0 else "no GT instance (no errors)"
+    return (
+        f"linked set {linked.chosen} of {len(linked.linking.sets)} (object {linked.obj_id}, "
+        f"scene {linked.group.scene_id:06d} group {linked.group.group_id}): detections "
+        f"{members}; projected boxes in images {proj}; {gt}"
+    )
