@@ -224,16 +224,33 @@ def link_scene_detections(
             )
     mine = [in_group[k] for k in idx]
     poses, _ = single_view_estimates(dataset, grp, mine, model, config, device, progress)
-    linking = link_matches(dataset, grp, mine, poses)
+    return make_linked(dataset, path, grp, in_group, idx, top, poses, link_set)
+
+
+def make_linked(
+    dataset: BopDataset,
+    path: Path,
+    group: ViewGroup,
+    matches: list[MatchedDetection],
+    linked: np.ndarray,
+    top: MatchedDetection,
+    cam_T_obj: np.ndarray,
+    link_set: int | None = None,
+) -> LinkedDetections:
+    """Link the detections ``matches[linked]`` of ``group`` (``matches``: all of the group's;
+    ``cam_T_obj`` (N, 4, 4) mm their single-view estimates) and choose the set of ``top``
+    or ``link_set`` (:func:`choose_set`); the set's GT instance is its seed's match."""
+    mine = [matches[k] for k in linked]
+    linking = link_matches(dataset, group, mine, cam_T_obj)
     chosen = choose_set(linking, next(n for n, m in enumerate(mine) if m is top), link_set, path)
     seed = mine[next(iter(linking.sets[chosen].members.values()))]
     return LinkedDetections(
         source=path,
-        group=grp,
-        obj_id=obj,
-        matches=in_group,
-        linked=idx,
-        cam_T_obj=poses,
+        group=group,
+        obj_id=top.detection.obj_id,
+        matches=matches,
+        linked=np.asarray(linked, dtype=np.int64),
+        cam_T_obj=np.asarray(cam_T_obj, dtype=np.float64),
         linking=linking,
         chosen=chosen,
         gt_id=seed.gt_id,

@@ -1,11 +1,12 @@
 """The view model: everything both viewers display, computed once from a scene run (numpy
 only; no rerun or viser import).
 
-One module per stage: :mod:`.scene` (cameras, masks, meshes, poses, the x cloud),
-:mod:`.draws` (stages 1-3 of one u1), :mod:`.triplets` (stage 4), :mod:`.hypotheses`
-(stage 5), :mod:`.refinement` (stage 6), :mod:`.summary` (the result); :mod:`.style` holds
-every colour, the heat map and the one error scale. The rerun recording
-(``episurf_viz.rerun``) and the viser debugger (``episurf_viz.viser``) only render it.
+One module per stage: :mod:`.detections` (a linked-set run's detections), :mod:`.scene`
+(cameras, masks, meshes, poses, the x cloud), :mod:`.draws` (stages 1-3 of one u1),
+:mod:`.triplets` (stage 4), :mod:`.hypotheses` (stage 5), :mod:`.refinement` (stage 6),
+:mod:`.summary` (the result); :mod:`.style` holds every colour, the heat map and the one
+error scale. The rerun recording (``episurf_viz.rerun``) and the viser debugger
+(``episurf_viz.viser``) only render it.
 
 Typical use::
 
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 
 from core.trace import Correspondences, Draw, Hypotheses, Refinement, Triplets
 from episurf_viz.scene_run import SceneRun
+from episurf_viz.view.detections import DetectionsView, build_detections
 from episurf_viz.view.draws import DrawView, draw_view
 from episurf_viz.view.hypotheses import HypothesesView, build_hypotheses
 from episurf_viz.view.refinement import RefinementView, build_refinement
@@ -37,7 +39,8 @@ class RunView:
         sr: the run; ``scene``: the static part; ``traced``: the trace's draws (in order);
         ``n_draws``: every draw of the run (any can be shown: untraced ones are recomputed
         exactly from the run's uniforms); ``triplets``, ``hypotheses``, ``refinement``: per
-        stage, None where the run has no such stage (single view).
+        stage, None where the run has no such stage (single view); ``detections``: the
+        Detections stage of a linked-set run (:mod:`.detections`), else None.
     """
 
     sr: SceneRun
@@ -47,6 +50,7 @@ class RunView:
     triplets: TripletsView | None
     hypotheses: HypothesesView | None
     refinement: RefinementView | None
+    detections: DetectionsView | None = None
 
     def draw_artifact(self, k: int) -> Draw:
         """Draw ``k`` of the run (0 <= k < ``n_draws``): the trace's if it was recorded."""
@@ -81,4 +85,5 @@ def build_view(sr: SceneRun) -> RunView:
         triplets=build_triplets(tr.get(Triplets), tr.get(Correspondences), scene.gt_pose),
         hypotheses=build_hypotheses(tr.get(Hypotheses)),
         refinement=build_refinement(tr.get(Refinement)),
+        detections=build_detections(sr),
     )

@@ -135,3 +135,15 @@ def err_legend() -> str:
         f"error colours: green 0 -> yellow at {100 * ERR_YELLOW:.0f} % of the diameter -> "
         f"red from {100 * ERR_RED:.0f} %; grey: no GT"
     )
+
+
+#: detection boxes (the Detections stage): in a set of two or more, alone, matching no GT
+#: instance, of another object (not linked), and a set's projected box.
+DET_LINKED_COLOR: Color = (60, 200, 110)
+DET_UNLINKED_COLOR: Color = (255, 200, 40)
+DET_FALSE_POSITIVE_COLOR: Color = (230, 30, 30)
+DET_OTHER_COLOR: Color = (150, 150, 150)
+DET_PROJECTED_COLOR: Color = LINE_COLOR
+#: the chosen set's links across views, and its members' single-view estimates (ghosts).
+DET_LINK_COLOR: Color = (255, 255, 255)
+DET_GHOST_COLOR: Color = GHOST_COLOR

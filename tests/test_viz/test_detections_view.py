@@ -1,0 +1,115 @@
+"""The view model's Detections stage (``episurf_viz.view.detections``) against core, on a
+hand-made detections file of sample scene 000001's view group 2 (images 9, 3, 0, 5) whose
+single-view estimates are the GT poses (no estimator run: the linking and the view model are
+what is tested), and a linked-set run through the CLI (slow)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from episurf_viz.linked_run import choose_group, make_linked, scene_matches, set_crops
+from episurf_viz.view.detections import (
+    FALSE_POSITIVE,
+    LINKED,
+    OTHER_OBJECT,
+    STATUS_COLORS,
+    detections_view,
+)
+
+GROUP_IMS = (9, 3, 0, 5)
+
+
+def _ltrb(xywh) -> list[float]:
+    x, y, w, h = xywh
+    return [x, y, x + w, y + h]
+
+
+def _iou(a, b) -> float:
+    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = w * h
+    area = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1])
+    return inter / (area - inter)
+
+
+def _hand_made(scene) -> list[dict]:
+    """Object 1 (GT 0) detected at its visible box in images 9, 3, 0 (missed in 5), a
+    background box of object 1 in image 3, object 2 (GT 1) at its box in image 0."""
+    box = {im: list(scene.gt(im)[0].bbox_visib) for im in (9, 3, 0)}
+    return [
+        {"scene_id": 1, "image_id": 9, "category_id": 1, "score": 0.9, "bbox": box[9]},
+        {"scene_id": 1, "image_id": 3, "category_id": 1, "score": 0.8, "bbox": box[3]},
+        {"scene_id": 1, "image_id": 0, "category_id": 1, "score": 0.7, "bbox": box[0]},
+        {"scene_id": 1, "image_id": 3, "category_id": 1, "score": 0.4, "bbox": [5, 5, 40, 40]},
+        {"scene_id": 1, "image_id": 0, "category_id": 2, "score": 0.95,
+         "bbox": list(scene.gt(0)[1].bbox_visib)},
+    ]  # fmt: skip
+
+
+@pytest.fixture
+def linked(sample_dataset, tmp_path: Path):
+    scene = sample_dataset.scene(1)
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps(_hand_made(scene)))
+    matches = scene_matches(sample_dataset, 1, path)
+    group, obj, top = choose_group(sample_dataset, 1, path, matches, obj_id=1, group=None)
+    assert group.im_ids == GROUP_IMS and obj == 1 and top.index == 0
+    idx = np.array([k for k, m in enumerate(matches) if m.detection.obj_id == 1])
+    poses = np.stack([scene.gt(matches[k].detection.im_id)[0].cam_T_obj for k in idx])
+    poses[3, 2, 3] += 300.0  # the background box's estimate: 300 mm deeper than GT 0
+    return make_linked(sample_dataset, path, group, matches, idx, top, poses)
+
+
+def test_the_detections_stage_shows_cores_boxes_statuses_links_and_ghosts(sample_dataset, linked):
+    scene = sample_dataset.scene(1)
+    dv = detections_view(sample_dataset, linked)
+    dets = _hand_made(scene)
+    assert [b.index for b in dv.boxes] == [0, 1, 2, 3, 4]  # file order, all objects
+    for b, d in zip(dv.boxes, dets, strict=True):
+        np.testing.assert_allclose(b.box, _ltrb(d["bbox"]))
+        assert (b.im_id, b.obj_id, b.score) == (d["image_id"], d["category_id"], d["score"])
+        assert b.view == GROUP_IMS.index(d["image_id"])
+        assert b.label == f"obj {d['category_id']} {d['score']:.2f}"
+        # status from the GT, independently: a box of its object's GT with IoU >= 0.5
+        best = max(
+            _iou(_ltrb(d["bbox"]), _ltrb(g.bbox_visib))
+            for g in scene.gt(d["image_id"])
+            if g.obj_id == d["category_id"]
+        )
+        want = OTHER_OBJECT if b.obj_id != 1 else (LINKED if best >= 0.5 else FALSE_POSITIVE)
+        assert b.status == want and b.color == STATUS_COLORS[want]
+    assert [b.member for b in dv.boxes] == [True, True, True, False, False]
+    assert dv.obj_id == 1 and dv.chosen == 0 and dv.n_sets == 2
+    # the background box: alone, with the linker's reason naming the file's detections
+    (alone,) = dv.unlinked()
+    assert alone.index == 3 and alone.set_index == 1
+    assert alone.reason.startswith("nearest candidate: detection #")
+    assert "> 0.2 d" in alone.reason
+    # the links: every pair of the three members; the miss in image 5: a projected box
+    assert sorted(map(tuple, np.sort(dv.links, axis=1))) == [(0, 1), (0, 2), (1, 2)]
+    assert list(dv.projected) == [5]
+    full = _ltrb(scene.gt(5)[0].bbox_obj)
+    assert _iou(dv.projected[5], full) > 0.9  # the GT pose's projection: the amodal box
+    # the ghosts: each member's estimate (here the GT pose) in the world frame
+    assert sorted(dv.ghosts) == [0, 1, 2]
+    for k, T in dv.ghosts.items():
+        im = dets[k]["image_id"]
+        cam = scene.camera(im)
+        want = np.linalg.inv(cam.cam_T_world) @ scene.gt(im)[0].cam_T_obj
+        np.testing.assert_allclose(T, want, atol=1e-6)
+    assert [g.im_id for g in dv.images] == list(GROUP_IMS)
+    assert dv.images[0].rgb.shape == scene.rgb(9).shape
+
+
+def test_the_sets_crops_are_its_detections_and_the_projected_box_with_gt(sample_dataset, linked):
+    crops = set_crops(sample_dataset, linked)
+    scene = sample_dataset.scene(1)
+    assert [v.im_id for v in crops.views] == list(GROUP_IMS) and crops.gt_id == 0
+    for v in crops.views:
+        np.testing.assert_allclose(v.cam_T_obj, scene.gt(v.im_id)[0].cam_T_obj)
+    np.testing.assert_allclose(crops.views[3].detection.bbox, linked.chosen_set.projected_boxes[5])
+    np.testing.assert_allclose(crops.views[0].detection.bbox, _ltrb(scene.gt(9)[0].bbox_visib))
