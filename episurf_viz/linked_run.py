@@ -287,7 +287,7 @@ def prepare_linked_scene(
     preset named ``preset`` with ``seed``; it also sets the single-view estimates."""
     from core.config import preset_config
     from episurf_viz.paths import sample_scenes_path
-    from episurf_viz.scene_run import SceneInputs, load_model, prepare_scene, resolve_model_spec
+    from episurf_viz.scene_run import load_model, prepare_scene, resolve_model_spec
 
     ds = BopDataset(dataset or sample_scenes_path(), split=split)
     path = Path(detections)
@@ -314,21 +314,34 @@ def prepare_linked_scene(
             detection=out.index,
         )
         return inputs, [note]
-    crops = set_crops(ds, out)
-    inputs = SceneInputs(
-        dataset=ds,
-        scene_id=int(scene_id),
-        group=out.group,
-        instance=linked_instance(out, crops),
+    note = nothing_links_note(out)
+    return linked_inputs(ds, out, mdl, spec, config, device), [note] if note else []
+
+
+def linked_inputs(
+    dataset: BopDataset,
+    linked: LinkedDetections,
+    model: CorrespondenceModel,
+    model_spec: str,
+    config: EstimatorConfig,
+    device: str = "cpu",
+) -> SceneInputs:
+    """The inputs of the multi-view run on the chosen set's crops (:func:`set_crops`)."""
+    from episurf_viz.scene_run import SceneInputs
+
+    crops = set_crops(dataset, linked)
+    return SceneInputs(
+        dataset=dataset,
+        scene_id=linked.group.scene_id,
+        group=linked.group,
+        instance=linked_instance(linked, crops),
         crops=crops,
-        model=mdl,
-        model_spec=spec,
+        model=model,
+        model_spec=model_spec,
         config=config,
         device=device,
-        linked=out,
+        linked=linked,
     )
-    note = nothing_links_note(out)
-    return inputs, [note] if note else []
 
 
 def linked_summary(linked: LinkedDetections) -> str:

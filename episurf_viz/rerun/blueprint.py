@@ -64,10 +64,18 @@ def build_blueprint(vm: RunView) -> rrb.Blueprint:
         *[rrb.Spatial2DView(origin=v.full, name=f"image v{i}") for i, v in enumerate(views)],
         name="full images",
     )
+    tabs = [crops, fulls]
+    if vm.detections is not None:  # a linked-set run: its Detections stage first
+        dets = [
+            rrb.Spatial2DView(origin=entities.detection_image(k).image, name=f"image {g.im_id}")
+            for k, g in enumerate(vm.detections.images)
+        ]
+        text = rrb.TextDocumentView(origin=entities.INFO_DETECTIONS, name="unlinked")
+        tabs.insert(0, rrb.Horizontal(*dets, text, name="detections"))
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(world, side, column_shares=[2, 1]),
-            rrb.Tabs(crops, fulls),
+            rrb.Tabs(*tabs),
             row_shares=[3, 2],
         ),
         rrb.TimePanel(timeline=entities.TIMELINE_DRAW, state="collapsed"),

@@ -55,6 +55,39 @@ HYPOTHESIS_MESH = mesh_of(HYPOTHESIS)
 REFINE = f"{WORLD}/refine"
 REFINE_MESH = mesh_of(REFINE)
 
+# the Detections stage of a linked-set run (static): each group image with its detection
+# boxes and the set's projected boxes, each member's single-view estimate (a ghost), the
+# set's links, and why each unlinked detection stayed alone
+DETECTIONS = f"{WORLD}/detections"
+DETECTION_LINKS = f"{DETECTIONS}/links"
+INFO_DETECTIONS = "info/detections"
+
+
+@dataclass(frozen=True)
+class DetectionImagePaths:
+    """The entities of group image ``i`` in the Detections stage: its camera, its pinhole
+    (full image), the image, the detection boxes and the set's projected box."""
+
+    cam: str
+    image: str
+    rgb: str
+    boxes: str
+    projected: str
+
+
+def detection_image(index: int) -> DetectionImagePaths:
+    """The entity paths of group image ``index`` (``world/detections/v{index}/...``)."""
+    cam = f"{DETECTIONS}/v{index}"
+    image = f"{cam}/image"
+    return DetectionImagePaths(cam, image, f"{image}/rgb", f"{image}/boxes", f"{image}/projected")
+
+
+def detection_ghost(position: int) -> str:
+    """The ghost (Transform3D; its mesh at :func:`mesh_of`) of the detection at ``position``
+    in the view model's boxes."""
+    return f"{DETECTIONS}/ghost_{position}"
+
+
 # plots
 PLOTS = "plots"
 PLOT_DRAW_P_U2 = f"{PLOTS}/draw/p_u2"

@@ -34,6 +34,7 @@ import rerun as rr
 from core.errors import DataError
 from episurf_viz.rerun.blueprint import build_blueprint
 from episurf_viz.rerun.cameras import log_cameras, log_correspondences, log_masks, log_objects
+from episurf_viz.rerun.detections import log_detections
 from episurf_viz.rerun.draws import log_draws
 from episurf_viz.rerun.hypotheses import log_hypotheses
 from episurf_viz.rerun.info import log_info, log_result
@@ -49,6 +50,7 @@ _ID_NAMESPACE = uuid.UUID("5d3f6c1e-2b7a-4e0c-9a51-8c4f2e7b9d10")
 #: the stage loggers, in order; the name after ``log_`` is what ``write.stages`` lists.
 STAGES: tuple[Callable[[rr.RecordingStream, RunView], None], ...] = (
     log_info,
+    log_detections,
     log_cameras,
     log_masks,
     log_objects,

@@ -113,3 +113,76 @@ def test_the_sets_crops_are_its_detections_and_the_projected_box_with_gt(sample_
         np.testing.assert_allclose(v.cam_T_obj, scene.gt(v.im_id)[0].cam_T_obj)
     np.testing.assert_allclose(crops.views[3].detection.bbox, linked.chosen_set.projected_boxes[5])
     np.testing.assert_allclose(crops.views[0].detection.bbox, _ltrb(scene.gt(9)[0].bbox_visib))
+
+
+@pytest.fixture(scope="module")
+def linked_run(sample_dataset, tmp_path_factory):
+    """A traced multi-view run on the hand-made set (GT poses as the single-view
+    estimates, the oracle model, reduced sample counts)."""
+    from core.models.oracle import OracleConfig, OracleModel
+    from episurf_viz.linked_run import linked_inputs
+    from episurf_viz.scene_run import estimate_scene
+    from tests.conftest import FAST_TEST_CONFIG
+
+    tmp = tmp_path_factory.mktemp("linked")
+    scene = sample_dataset.scene(1)
+    path = tmp / "dets.json"
+    path.write_text(json.dumps(_hand_made(scene)))
+    matches = scene_matches(sample_dataset, 1, path)
+    group, _obj, top = choose_group(sample_dataset, 1, path, matches, obj_id=1, group=None)
+    idx = np.array([k for k, m in enumerate(matches) if m.detection.obj_id == 1])
+    poses = np.stack([scene.gt(matches[k].detection.im_id)[0].cam_T_obj for k in idx])
+    poses[3, 2, 3] += 300.0
+    linked = make_linked(sample_dataset, path, group, matches, idx, top, poses)
+    model = OracleModel(sample_dataset, OracleConfig(seed=0))
+    inputs = linked_inputs(sample_dataset, linked, model, "oracle", FAST_TEST_CONFIG)
+    return estimate_scene(inputs, draws=2, command=f"episurf-viz scene 1 --detections {path}")
+
+
+@pytest.mark.slow
+def test_the_linked_run_estimates_the_sets_four_views(linked_run):
+    assert linked_run.run.result.method == "multi_view"
+    assert [v.im_id for v in linked_run.crops.views] == list(GROUP_IMS)
+    assert linked_run.run.result.errors["mssd_mm"] < 5  # the oracle model: near the GT
+
+
+@pytest.mark.slow
+def test_the_recording_shows_the_view_models_boxes(linked_run, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from episurf_viz.rerun import entities, write_recording
+    from episurf_viz.view import build_view
+
+    dv = build_view(linked_run).detections
+    path = tmp_path / "linked.rrd"
+    write_recording(linked_run, path)
+    static: dict[str, dict] = {}
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.is_static:
+            rb = c.to_record_batch()
+            static.setdefault(c.entity_path, {}).update(
+                {n: rb.column(n).to_pylist()[-1] for n in rb.schema.names}
+            )
+    for k, img in enumerate(dv.images):
+        mine = [b for b in dv.boxes if b.im_id == img.im_id]
+        if not mine:  # image 5: the miss, no box logged
+            assert img.im_id == 5 and "/" + entities.detection_image(k).boxes not in static
+            continue
+        got = static["/" + entities.detection_image(k).boxes]
+        half = np.array([(b.box[2:] - b.box[:2]) / 2 for b in mine])
+        centres = np.array([(b.box[2:] + b.box[:2]) / 2 for b in mine])
+        np.testing.assert_allclose(_values(got, "half_sizes"), half, rtol=1e-6)
+        np.testing.assert_allclose(_values(got, "centers"), centres, rtol=1e-6)
+        assert _values(got, "labels") == [b.label for b in mine]
+    proj = static["/" + entities.detection_image(3).projected]
+    want = dv.projected[5]
+    np.testing.assert_allclose(_values(proj, "centers"), [(want[2:] + want[:2]) / 2], rtol=1e-6)
+    text = _values(static["/" + entities.INFO_DETECTIONS], "text")[0]
+    assert dv.unlinked()[0].reason in text
+    assert "/" + entities.mesh_of(entities.detection_ghost(0)) in static
+
+
+def _values(columns: dict, suffix: str):
+    """The one component column whose name ends in ``suffix``."""
+    (name,) = [n for n in columns if n.endswith(f":{suffix}")]
+    return columns[name]
