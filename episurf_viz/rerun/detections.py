@@ -12,19 +12,7 @@ import rerun as rr
 from episurf_viz.rerun import entities
 from episurf_viz.rerun.common import mesh, rr_K, transform
 from episurf_viz.view import RunView, style
-from episurf_viz.view.detections import DetectionsView
-
-
-def unlinked_markdown(dv: DetectionsView) -> str:
-    """The unlinked detections of the linked object, one line each with the reason."""
-    lines = [f"**Linked set {dv.chosen} of {dv.n_sets}**, object {dv.obj_id}", ""]
-    alone = dv.unlinked()
-    if not alone:
-        return "\n".join([*lines, "every detection of the object is linked"])
-    lines.append("Unlinked detections:")
-    for b in alone:
-        lines.append(f"- #{b.index} (image {b.im_id}, {b.label}, {b.status}): {b.reason}")
-    return "\n".join(lines)
+from episurf_viz.view.detections import unlinked_markdown
 
 
 def log_detections(rec: rr.RecordingStream, vm: RunView) -> None:

@@ -189,3 +189,15 @@ def detections_view(dataset: BopDataset, linked: LinkedDetections) -> Detections
         ghosts={int(box_of[n]): linked.linking.world_T_obj[n].copy() for n in mem},
         set_world_T_obj=np.asarray(s.world_T_obj, dtype=np.float64),
     )
+
+
+def unlinked_markdown(dv: DetectionsView) -> str:
+    """The unlinked detections of the linked object, one line each with the reason."""
+    lines = [f"**Linked set {dv.chosen} of {dv.n_sets}**, object {dv.obj_id}", ""]
+    alone = dv.unlinked()
+    if not alone:
+        return "\n".join([*lines, "every detection of the object is linked"])
+    lines.append("Unlinked detections:")
+    for b in alone:
+        lines.append(f"- #{b.index} (image {b.im_id}, {b.label}, {b.status}): {b.reason}")
+    return "\n".join(lines)

@@ -81,6 +81,10 @@ def result_markdown(sr: SceneRun) -> str:
 
 
 STAGE_TEXT = {
+    "detections": "Every detection of the view group on its camera's image plane: green "
+    "linked, yellow unlinked, red a false positive (no GT box with IoU >= 0.5), grey another "
+    "object; cyan: the set's projected box in a view without a member; orange ghosts: the "
+    "members' single-view estimates; white lines: the set's links.",
     "draws": "A u1 draw or a probe: its ray, p(c|u1) on the surface, the epipolar lines with "
     "p(u2|u1,c), the valid u2s, their rays and x's (" + style.err_legend() + "); Layers > "
     "'Triangulated points (all x)' adds every valid x of the run.",

@@ -34,8 +34,9 @@ from episurf_viz.view import RunView, build_view
 from episurf_viz.view.draws import DrawView
 from episurf_viz.view.summary import STAGE_TEXT
 from episurf_viz.viser import workers
-from episurf_viz.viser.common import PANEL_OF_STAGE, PANELS
+from episurf_viz.viser.common import DETECTIONS_PANEL, DETECTIONS_STAGE, PANEL_OF_STAGE, panels_for
 from episurf_viz.viser.context import Guard, PanelContext
+from episurf_viz.viser.detections import DetectionsPanel
 from episurf_viz.viser.draws import DrawPanel, DrawStage
 from episurf_viz.viser.export import SharePanel
 from episurf_viz.viser.geom import BrowserCamera, ViewGeom
@@ -58,8 +59,11 @@ P = TypeVar("P")
 
 def _instance_label(sr: SceneRun) -> str:
     """What the title calls the run's instance: ``GT 3``, or for a detection's run
-    ``detection #5 (GT 3)`` / ``detection #5 (no GT instance)``."""
+    ``detection #5 (GT 3)`` / ``detection #5 (no GT instance)``, or for a linked-set run
+    ``linked set 0 of detections (GT 3)``."""
     gt = f"GT {sr.instance.gt_id}" if sr.instance.gt_id >= 0 else "no GT instance"
+    if sr.linked is not None:
+        return f"linked set {sr.linked.chosen} of detections ({gt})"
     return gt if sr.detection is None else f"detection #{sr.detection.index} ({gt})"
 
 
@@ -169,6 +173,7 @@ class ViserDebugger:
             for c in vs.cameras
         ]
         self.stage, self.panel = "result", "Result"
+        self.panels = panels_for(self.vm.detections is not None)
         gui = self.server.gui
         ctx = PanelContext(gui, self.server.scene, self.vm, self.geoms, self.guard, self._enter)
         with self.server.atomic():
@@ -178,6 +183,11 @@ class ViserDebugger:
             self.draw_stage.on_show(lambda _dv: self._highlight())
             self.controls = self._build_controls()
             self.folders: dict[str, viser.GuiFolderHandle] = {}
+            self.detections_panel = None
+            if self.vm.detections is not None:
+                self.detections_panel = self._in_folder(
+                    DETECTIONS_PANEL, lambda: DetectionsPanel(ctx)
+                )
             self.masks_panel = self._in_folder("Masks", lambda: MasksPanel(ctx))
             self.draw_panel = self._in_folder("Draw", lambda: DrawPanel(ctx, self.draw_stage))
             self.probe_panel = self._in_folder("Probe", lambda: ProbePanel(ctx, self.draw_stage))
@@ -200,7 +210,7 @@ class ViserDebugger:
                 fr.on_click(self.probe_panel.click_callback(i))
             for label, folder in self.folders.items():
                 folder.visible = label == self.panel
-            self._set_stage(PANELS[self.panel])
+            self._set_stage(self.panels[self.panel])
             if self.vm.n_draws:
                 self.draw_stage.show(self.vm.draw(0))
 
@@ -212,7 +222,7 @@ class ViserDebugger:
             f"{_instance_label(sr)} (obj {inst.obj_id}), {len(self.geoms)} views, "
             f"seed {sr.config.seed}  \n`{sr.command}`"
         )
-        stage = gui.add_button_group("Stage", tuple(PANELS))
+        stage = gui.add_button_group("Stage", tuple(self.panels))
         stage.on_click(self.guard.locked(lambda: self.select(stage.value)))
         return StageControls(title, stage, gui.add_markdown(""))
 
@@ -242,20 +252,21 @@ class ViserDebugger:
     def select(self, what: str) -> None:
         """Show a stage: a Stage button label (``"Hypothesis"``) or a 3D stage name
         (``"hypotheses"``): its panel, its 3D nodes, the Stage buttons on it."""
-        if what in PANELS:
+        of_stage = {**PANEL_OF_STAGE, DETECTIONS_STAGE: DETECTIONS_PANEL}
+        if what in self.panels:
             panel = what
-        elif what in PANEL_OF_STAGE:
-            panel = PANEL_OF_STAGE[what]
+        elif of_stage.get(what) in self.panels:
+            panel = of_stage[what]
         else:
-            raise ValueError(f"unknown stage {what!r}; one of {', '.join(PANELS)}")
+            raise ValueError(f"unknown stage {what!r}; one of {', '.join(self.panels)}")
         with self.guard.block():
             prev, self.panel = self.panel, panel
             if self.controls.stage.value != panel:
                 self.guard.set_quietly(self.controls.stage, panel)
             for label in (prev, panel):  # (only these two change)
                 self.folders[label].visible = label == panel
-            if PANELS[panel] != self.stage or prev == panel:
-                self._set_stage(PANELS[panel])
+            if self.panels[panel] != self.stage or prev == panel:
+                self._set_stage(self.panels[panel])
 
     def _enter(self, label: str) -> None:
         """Show the Stage button ``label``'s stage unless its panel is shown (a panel's own
@@ -272,6 +283,8 @@ class ViserDebugger:
             self.refinement_panel.show(self.refinement_panel.iterate)
         elif prev == "refinement":
             self.refinement_panel.leave()
+        if self.detections_panel is not None:
+            self.detections_panel.show(stage == DETECTIONS_STAGE)
         self.controls.info.content = (
             self.vm.scene.masks_text() if stage == "masks" else STAGE_TEXT[stage]
         )

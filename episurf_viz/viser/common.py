@@ -40,6 +40,14 @@ PANEL_OF_STAGE = {
 }
 #: the stages whose nodes hang under their own frame ``/stage_<name>``.
 NODE_STAGES = STAGES[:4]
+#: a linked-set run's first Stage button and its 3D stage (:mod:`.detections`).
+DETECTIONS_PANEL, DETECTIONS_STAGE = "Detections", "detections"
+
+
+def panels_for(linked: bool) -> dict[str, str]:
+    """The Stage buttons of a run: :data:`PANELS`, after a Detections button for a
+    linked-set run."""
+    return {DETECTIONS_PANEL: DETECTIONS_STAGE, **PANELS} if linked else dict(PANELS)
 
 
 @dataclass(frozen=True)
@@ -60,8 +68,8 @@ LAYERS = {
     "gt_mesh": Layer("GT mesh", ("masks", "triplets", "hypotheses", "refinement", "result")),
     "est_mesh": Layer("Estimate mesh", ("masks", "refinement", "result")),
     "cloud": Layer("Triangulated points (all x)", ("draws", "result"), on=False),
-    "grid": Layer("Table grid", STAGES),
-    "world": Layer("World frame", STAGES),
+    "grid": Layer("Table grid", (DETECTIONS_STAGE, *STAGES)),
+    "world": Layer("World frame", (DETECTIONS_STAGE, *STAGES)),
 }
 
 #: point clouds are sent as float32 (viser's float16 default rounds mm coordinates).

@@ -186,3 +186,45 @@ def _values(columns: dict, suffix: str):
     """The one component column whose name ends in ``suffix``."""
     (name,) = [n for n in columns if n.endswith(f":{suffix}")]
     return columns[name]
+
+
+@pytest.mark.slow
+def test_the_viser_scene_holds_the_view_models_boxes(linked_run):
+    from episurf_viz.rerun import free_port
+    from episurf_viz.view import build_view
+    from episurf_viz.viser import ViserDebugger
+    from episurf_viz.viser.detections import plane_depths
+
+    dv = build_view(linked_run).detections
+    dbg = ViserDebugger(linked_run, port=free_port())
+    try:
+        assert dbg.controls.stage.options[0] == "Detections"
+        assert "linked set 0 of detections (GT 0)" in dbg.controls.title.content
+        h = dbg.detections_panel.handles
+        assert not h.frame.visible
+        dbg.select("Detections")
+        assert h.frame.visible and dbg.folders["Detections"].visible
+        assert dbg.controls.info.content.startswith("Every detection of the view group")
+        for k, (img, z) in enumerate(zip(dv.images, plane_depths(dv), strict=True)):
+            mine = [b for b in dv.boxes if b.im_id == img.im_id]
+            if not mine:
+                assert h.boxes[k] is None and img.im_id == 5
+                continue
+            # the segments' start points, back in the camera: the boxes' corners, in order
+            pts = np.asarray(h.boxes[k].points, np.float64)[:, 0]
+            cam = (pts - img.world_T_cam[:3, 3]) @ img.world_T_cam[:3, :3]
+            np.testing.assert_allclose(cam[:, 2], z, rtol=1e-5)
+            uv = cam @ img.K.T
+            uv = uv[:, :2] / uv[:, 2:]
+            want = [[[b.box[0], b.box[1]], [b.box[2], b.box[1]], [b.box[2], b.box[3]],
+                     [b.box[0], b.box[3]]] for b in mine]  # fmt: skip
+            np.testing.assert_allclose(uv, np.reshape(want, (-1, 2)), atol=0.05)
+            cols = np.asarray(h.boxes[k].colors)[::4, 0]
+            np.testing.assert_array_equal(cols, [b.color for b in mine])
+        assert h.projected[3] is not None and sum(p is not None for p in h.projected) == 1
+        assert sorted(h.ghosts) == sorted(dv.ghosts) and h.links is not None
+        assert dv.unlinked()[0].reason in h.text.content
+        dbg.select("Result")
+        assert not h.frame.visible
+    finally:
+        dbg.stop()
