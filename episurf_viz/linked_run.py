@@ -14,6 +14,7 @@ matches none (a false positive).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -189,42 +190,69 @@ def nothing_links_note(linked: LinkedDetections) -> str | None:
     )
 
 
-def link_scene_detections(
+@dataclass(frozen=True)
+class LinkChoice:
+    """What a linked run links, chosen and checked before any estimate
+    (:func:`choose_detections`): the ``group``, all its ``matches``, the ``linked`` (N,)
+    indices into them of the object's detections, the ``top`` detection."""
+
+    path: Path
+    group: ViewGroup
+    matches: list[MatchedDetection]
+    linked: np.ndarray
+    top: MatchedDetection
+
+
+def choose_detections(
     dataset: BopDataset,
     scene_id: int,
     path: Path,
-    model: CorrespondenceModel,
-    config: EstimatorConfig,
     obj_id: int | None = None,
     group: int | None = None,
     link_set: int | None = None,
-    device: str = "cpu",
-    progress: Callable[[int, int], None] | None = None,
     model_spec: str = "",
-) -> LinkedDetections | MatchedDetection:
-    """Read, estimate and link one object's detections of one view group and choose a set
-    (module doc; :func:`choose_group`, :func:`single_view_estimates`, :func:`link_matches`,
-    :func:`choose_set`). Returns the top detection alone when it is the object's only one
-    in the group (then the run is the one-view run of it). DataError (one line) on bad
-    input, before any estimate."""
+) -> LinkChoice:
+    """Read the detections file and choose the group and the object's detections to link
+    (:func:`choose_group`). DataError (one line) on bad input: also ``link_set`` > 0 for a
+    single detection, and a false positive among them for the oracle model (it needs GT)."""
     matches = scene_matches(dataset, scene_id, path)
     grp, obj, top = choose_group(dataset, scene_id, path, matches, obj_id, group)
     in_group = [m for m in matches if m.detection.im_id in grp.im_ids]
     idx = np.array([k for k, m in enumerate(in_group) if m.detection.obj_id == obj], dtype=np.int64)
-    if len(idx) == 1:
-        if link_set not in (None, 0):
-            raise DataError(f"--link-set {link_set}: one detection of object {obj}, set 0")
-        return top
-    if model_spec == "oracle":
-        fp = [in_group[k] for k in idx if in_group[k].gt_id < 0]
-        if fp:
-            raise DataError(
-                f"--detections {path}: detection #{fp[0].index} of object {obj} matches no GT "
-                "instance (a false positive) and the oracle model needs one; pass a learned --model"
-            )
-    mine = [in_group[k] for k in idx]
-    poses, _ = single_view_estimates(dataset, grp, mine, model, config, device, progress)
-    return make_linked(dataset, path, grp, in_group, idx, top, poses, link_set)
+    if len(idx) == 1 and link_set not in (None, 0):
+        raise DataError(f"--link-set {link_set}: object {obj} has one detection here, set 0")
+    fp = [in_group[k] for k in idx if in_group[k].gt_id < 0]
+    if model_spec == "oracle" and len(idx) > 1 and fp:
+        raise DataError(
+            f"--detections {path}: detection #{fp[0].index} of object {obj} matches no GT "
+            "instance (a false positive) and the oracle model needs one; pass a learned --model"
+        )
+    return LinkChoice(path, grp, in_group, idx, top)
+
+
+def link_chosen(
+    dataset: BopDataset,
+    choice: LinkChoice,
+    model: CorrespondenceModel,
+    config: EstimatorConfig,
+    link_set: int | None = None,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> LinkedDetections:
+    """Estimate the chosen detections one by one (:func:`single_view_estimates`), link
+    them and choose the set (:func:`make_linked`)."""
+    mine = [choice.matches[k] for k in choice.linked]
+    poses, _ = single_view_estimates(dataset, choice.group, mine, model, config, device, progress)
+    return make_linked(
+        dataset,
+        choice.path,
+        choice.group,
+        choice.matches,
+        choice.linked,
+        choice.top,
+        poses,
+        link_set,
+    )
 
 
 def make_linked(
@@ -281,9 +309,10 @@ def prepare_linked_scene(
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[SceneInputs, list[str]]:
     """:func:`episurf_viz.scene_run.prepare_scene` for a linked set: the inputs of the
-    multi-view run on the chosen set's crops (:func:`link_scene_detections`,
-    :func:`set_crops`), and notes to print. When the object has one detection in the group,
-    the inputs of the one-view run of it, with a note saying so. ``config``: default the
+    multi-view run on the chosen set's crops (every input checked before the model loads:
+    :func:`choose_detections`, :func:`link_chosen`, :func:`set_crops`), and notes to print.
+    When the object has one detection in the group, the inputs of the one-view run of it,
+    with a note saying so. ``config``: default the
     preset named ``preset`` with ``seed``; it also sets the single-view estimates."""
     from core.config import preset_config
     from episurf_viz.paths import sample_scenes_path
@@ -293,14 +322,12 @@ def prepare_linked_scene(
     path = Path(detections)
     config = config or preset_config(preset, seed=seed)
     spec = resolve_model_spec(model, ds)
-    mdl = load_model(spec, ds, seed=seed, device=device)
-    out = link_scene_detections(
-        ds, int(scene_id), path, mdl, config, obj_id, group, link_set, device, progress, spec
-    )
-    if not isinstance(out, LinkedDetections):
+    choice = choose_detections(ds, int(scene_id), path, obj_id, group, link_set, spec)
+    if len(choice.linked) == 1:
+        top = choice.top
         note = (
-            f"object {out.detection.obj_id} has one detection in its view group (#{out.index}, "
-            f"image {out.detection.im_id}): nothing to link, a one-view run of it"
+            f"object {top.detection.obj_id} has one detection in its view group (#{top.index}, "
+            f"image {top.detection.im_id}): nothing to link, a one-view run of it"
         )
         inputs = prepare_scene(
             scene_id,
@@ -311,9 +338,11 @@ def prepare_linked_scene(
             device=device,
             config=config,
             detections=path,
-            detection=out.index,
+            detection=top.index,
         )
         return inputs, [note]
+    mdl = load_model(spec, ds, seed=seed, device=device)
+    out = link_chosen(ds, choice, mdl, config, link_set, device, progress)
     note = nothing_links_note(out)
     return linked_inputs(ds, out, mdl, spec, config, device), [note] if note else []
 

@@ -570,6 +570,30 @@ OPTION_CASES: dict[str, tuple[list[str], tuple[str, ...]]] = {
         + ["--detection", "1", "--model", "oracle", "--no-serve", "--save", "{u}/o.rrd"],
         ("--detection 1", "false positive", "--model"),
     ),
+    "scene linked set: no detection in the group": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--group", "0", "--model", "oracle", "--no-serve", "--save", "{u}/o.rrd"],
+        ("--detections", "no detection of any object", "view group 0", "[6, 11, 4, 10]"),
+    ),
+    "scene linked set: no detection of the object": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--obj-id", "3", "--model", "oracle", "--no-serve", "--save", "{u}/o.rrd"],
+        ("--obj-id 3", "no detection of it", "000001"),
+    ),
+    "scene linked set: oracle model and a false positive": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--model", "oracle", "--no-serve", "--save", "{u}/o.rrd"],
+        ("detection #1", "false positive", "--model"),
+    ),
+    "scene link set and a detection": (
+        ["scene", "1", "--dataset", "{d}", "--detections", "{u}/dets_good.json"]
+        + ["--detection", "0", "--link-set", "0", "--no-serve"],
+        ("--link-set", "--detection"),
+    ),
+    "scene link set without detections": (
+        ["scene", "1", "--dataset", "{d}", "--link-set", "0", "--no-serve"],
+        ("--link-set", "--detections"),
+    ),
     "make-detections out exists": (
         ["make-detections", "--dataset", "{d}", "--out", "{u}/file.txt"],
         ("--out", "file.txt", "exists", "--force"),

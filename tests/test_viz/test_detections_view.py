@@ -228,3 +228,48 @@ def test_the_viser_scene_holds_the_view_models_boxes(linked_run):
         assert not h.frame.visible
     finally:
         dbg.stop()
+
+
+def test_an_object_with_one_detection_falls_back_to_its_one_view_run(sample_dataset, tmp_path):
+    from episurf_viz.linked_run import prepare_linked_scene
+
+    scene = sample_dataset.scene(1)
+    path = tmp_path / "one.json"
+    path.write_text(json.dumps(_hand_made(scene)[4:]))  # object 2 in image 0 only
+    inputs, notes = prepare_linked_scene(1, path, model="oracle")
+    assert inputs.linked is None and inputs.detection.index == 0
+    assert len(inputs.crops) == 1 and inputs.crops.views[0].im_id == 0
+    assert notes == [
+        "object 2 has one detection in its view group (#0, image 0): nothing to link, a "
+        "one-view run of it"
+    ]
+
+
+def test_a_group_where_nothing_links_says_so_and_still_has_the_sets_crops(sample_dataset, tmp_path):
+    from episurf_viz.linked_run import nothing_links_note
+
+    scene = sample_dataset.scene(1)
+    path = tmp_path / "dets.json"
+    dets = _hand_made(scene)[:1] + [  # two more boxes of object 1 in image 9: one view
+        {"scene_id": 1, "image_id": 9, "category_id": 1, "score": s, "bbox": b}
+        for s, b in ((0.5, [5, 5, 40, 40]), (0.3, [600, 400, 40, 40]))
+    ]
+    path.write_text(json.dumps(dets))
+    matches = scene_matches(sample_dataset, 1, path)
+    group, _obj, top = choose_group(sample_dataset, 1, path, matches, obj_id=None, group=None)
+    poses = np.stack([scene.gt(9)[0].cam_T_obj] * 3)
+    linked = make_linked(sample_dataset, path, group, matches, np.arange(3), top, poses)
+    assert [len(s.members) for s in linked.linking.sets] == [1, 1, 1]
+    assert nothing_links_note(linked) == (
+        "nothing links: the 3 detections of object 1 in scene 000001 group 2 each form a set "
+        "of one (see the Detections stage for why); the set is one detection and its "
+        "projected boxes"
+    )
+    crops = set_crops(sample_dataset, linked)
+    # the top detection's crop, then the crops of its projected boxes in the three others
+    assert [v.im_id for v in crops.views] == list(GROUP_IMS) and crops.gt_id == 0
+    np.testing.assert_allclose(crops.views[0].detection.bbox, _ltrb(scene.gt(9)[0].bbox_visib))
+    for v in crops.views[1:]:
+        np.testing.assert_allclose(v.detection.bbox, linked.chosen_set.projected_boxes[v.im_id])
+    reasons = [s.unlinked.message for s in linked.linking.sets]
+    assert all(r == "no detection of its object in another view" for r in reasons)
