@@ -273,3 +273,46 @@ def test_a_group_where_nothing_links_says_so_and_still_has_the_sets_crops(sample
         np.testing.assert_allclose(v.detection.bbox, linked.chosen_set.projected_boxes[v.im_id])
     reasons = [s.unlinked.message for s in linked.linking.sets]
     assert all(r == "no detection of its object in another view" for r in reasons)
+
+
+def _browser():
+    try:
+        import browser  # tests/test_viz/browser.py (shared Playwright helper)
+    except ImportError:
+        return None
+    return browser if browser.have_chromium() else None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(_browser() is None, reason="needs /usr/bin/chromium and playwright")
+def test_browser_shows_the_detections_stage(linked_run, tmp_path):
+    """The Detections stage in a real browser: its Stage button first, its panel's list of
+    unlinked detections with the reason, and a drawn (not blank) 3D canvas."""
+    from episurf_viz.rerun import free_port
+    from episurf_viz.viser import ViserDebugger
+
+    browser = _browser()
+    d = ViserDebugger(linked_run, port=free_port())
+    try:
+        d.select("Detections")
+        reason = d.vm.detections.unlinked()[0].reason
+
+        def loaded(page) -> bool:
+            if "Unlinked detections" not in page.inner_text("body"):
+                return False
+            png = browser.page_png(page, timeout=30)
+            return png is not None and not browser.is_blank(png, region=(0, 0, 800, 800))
+
+        page_kw = dict(width=1200, height=800, wait_for=loaded, timeout=180, wait_s=2)
+        with browser.open_page(d.url, **page_kw) as page:
+            browser.dismiss_notices(page)
+            png = page.screenshot(timeout=60_000)
+            text = page.inner_text("body")
+        (tmp_path / "detections.png").write_bytes(png)
+        assert not browser.is_blank(png, region=(0, 0, 800, 800), min_colors=100)
+        assert text.index("Detections") < text.index("Masks")  # the first Stage button
+        assert "Linked set 0 of 2" in text and "#3 (image 3, obj 1 0.40, false positive)" in text
+        assert reason.split(":")[0] in text  # "nearest candidate" and the detection it names
+        assert "Every detection of the view group" in text  # the stage's legend
+    finally:
+        d.stop()
