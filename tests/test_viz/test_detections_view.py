@@ -122,7 +122,7 @@ def linked_run(sample_dataset, tmp_path_factory):
     from core.models.oracle import OracleConfig, OracleModel
     from episurf_viz.linked_run import linked_inputs
     from episurf_viz.scene_run import estimate_scene
-    from tests.conftest import FAST_TEST_CONFIG
+    from conftest import FAST_TEST_CONFIG
 
     tmp = tmp_path_factory.mktemp("linked")
     scene = sample_dataset.scene(1)
