@@ -119,10 +119,11 @@ def test_the_sets_crops_are_its_detections_and_the_projected_box_with_gt(sample_
 def linked_run(sample_dataset, tmp_path_factory):
     """A traced multi-view run on the hand-made set (GT poses as the single-view
     estimates, the oracle model, reduced sample counts)."""
+    from conftest import FAST_TEST_CONFIG
+
     from core.models.oracle import OracleConfig, OracleModel
     from episurf_viz.linked_run import linked_inputs
     from episurf_viz.scene_run import estimate_scene
-    from conftest import FAST_TEST_CONFIG
 
     tmp = tmp_path_factory.mktemp("linked")
     scene = sample_dataset.scene(1)
