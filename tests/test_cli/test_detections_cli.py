@@ -192,5 +192,6 @@ def test_help_states_the_error_model_and_the_detection_options(capsys):
         assert stop.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "Write SIMULATED detections" in text and "0.5 + 0.5 B, B ~ Beta(4, 1.5)" in text
-    assert "--detection K with --detections: the detection's index" in text
+    assert "--detection K with --detections: a one-view run of the detection's crop" in text
+    assert "--link-set S with --detections: the linked set to estimate" in text
     assert "false positives, and how many targets no detection matches" in text
