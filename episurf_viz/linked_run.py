@@ -14,14 +14,14 @@ matches none (a false positive).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.data.bop import BopDataset
-from core.data.crops import CropSet, detection_crop_view
+from core.data.crops import CropSet
 from core.data.detections import Detection
 from core.data.groups import LinkedInstance, ViewGroup, scene_groups
 from core.errors import DataError
@@ -140,28 +140,20 @@ def set_crops(dataset: BopDataset, linked: LinkedDetections) -> CropSet:
     """The chosen set's crops in the group's image order: each member's detection crop and,
     for a view without a member, the crop of the set's projected box; with the GT of
     instance ``linked.gt_id`` in each view whose image has it (none for -1)."""
-    from core.estimator.link_groups import projected_detections
+    from core.estimator.link_groups import linked_set_crops
     from episurf_viz.scene_run import add_crop_gt
 
     s = linked.chosen_set
     scene = dataset.scene(linked.group.scene_id)
     by_im: dict[int, Detection] = {im: linked.match_of(n).detection for im, n in s.members.items()}
-    for d in projected_detections(s, linked.group.scene_id):
-        by_im[d.im_id] = d
-    views, world_T_obj = [], None
-    for im_id in [im for im in linked.group.im_ids if im in by_im]:
-        view = detection_crop_view(scene, by_im[im_id])
-        if linked.gt_id >= 0 and any(g.gt_id == linked.gt_id for g in scene.gt(im_id)):
+    crops = linked_set_crops(dataset, linked.group, s, by_im)
+    world_T_obj = None
+    for view in crops.views:
+        if linked.gt_id >= 0 and any(g.gt_id == linked.gt_id for g in scene.gt(view.im_id)):
             add_crop_gt(view, scene, linked.gt_id)
             world_T_obj = view.world_T_cam @ view.cam_T_obj
-        views.append(view)
-    return CropSet(
-        scene_id=linked.group.scene_id,
-        group_id=linked.group.group_id,
-        gt_id=linked.gt_id if world_T_obj is not None else -1,
-        obj_id=linked.obj_id,
-        views=views,
-        world_T_obj=world_T_obj,
+    return replace(
+        crops, gt_id=linked.gt_id if world_T_obj is not None else -1, world_T_obj=world_T_obj
     )
 
 

@@ -342,6 +342,29 @@ def make_crop_view(
     return view
 
 
+def box_crop_view(
+    scene: Scene,
+    im_id: int,
+    obj_id: int,
+    box: tuple[float, float, float],
+    res: int = 224,
+    interpolation: str = "nearest",
+) -> CropView:
+    """The crop square ``box`` (x0, y0, side) of image ``im_id`` for object ``obj_id``,
+    without GT (``gt_id`` -1): the crop :func:`make_crop_view` makes around a pose that is
+    no GT instance's (e.g. a detection's estimate, re-cropped for its multi-view
+    refinement)."""
+    _check_crop_options(res, interpolation, 1.2)
+    cam = scene.camera(im_id)
+    if cam.cam_T_world is None:
+        raise DataError(
+            f"{scene.path / 'scene_camera.json'}: image {im_id} has no cam_R_w2c/cam_t_w2c; "
+            "multi-view crops need camera extrinsics"
+        )
+    A = crop_affine(box, res)
+    return _warped_view(scene, im_id, -1, obj_id, A, box, res, interpolation, cam.cam_T_world)
+
+
 def _add_gt(view: CropView, scene: Scene, inst: GtInstance, A: np.ndarray) -> None:
     """Fill the GT fields of ``view`` (the crop of ``A``, (3, 3) full image to crop):
     ``cam_T_obj``, the amodal mask and object coordinates by ray casting, the visible mask

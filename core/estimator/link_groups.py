@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.data.bop import BopDataset
+from core.data.crops import CropSet, detection_crop_view
 from core.data.detections import Detection, image_size
 from core.data.groups import ViewGroup
 from core.errors import DataError
@@ -60,16 +61,18 @@ def link_group(
     objects: Mapping[int, LinkObject],
     config: LinkingConfig | None = None,
     scores: np.ndarray | None = None,
+    members: Sequence[Sequence[int]] | None = None,
 ) -> Linking:
     """Link the detections of one view group (``detections``: the group's only; ``cam_T_obj``
     (N, 4, 4) their single-view estimates, mm; ``scores`` (N,) the order of the sets,
-    default the detections' scores)."""
+    default the detections' scores; ``members``: given sets instead of linking, e.g.
+    :func:`gt_link_members`)."""
     scores = np.array([d.score for d in detections]) if scores is None else scores
     dets = [
         LinkDetection(d.im_id, d.obj_id, float(s), d.bbox, T)
         for d, s, T in zip(detections, scores, cam_T_obj, strict=True)
     ]
-    return link_detections(group_views(dataset, group), dets, objects, config)
+    return link_detections(group_views(dataset, group), dets, objects, config, members)
 
 
 @dataclass(frozen=True)
@@ -129,3 +132,60 @@ def projected_detections(linked: InstanceSet, scene_id: int) -> list[Detection]:
         )
         for im_id, box in sorted(linked.projected_boxes.items())
     ]
+
+
+def gt_link_members(det_gt: np.ndarray, scores: np.ndarray) -> list[list[int]]:
+    """GT links as sets for :func:`link_group`'s ``members``: the detections matching one
+    GT instance (``det_gt`` (N,), :func:`core.metrics.linking.match_detections`; at most one
+    per image and instance, so at most one per view) together, every unmatched detection
+    (-1) alone; each set highest ``scores`` (N,) first (ties: the lower index), the sets in
+    descending order of their first member's score."""
+    det_gt = np.asarray(det_gt, dtype=np.int64)
+    order = np.lexsort((np.arange(len(det_gt)), -np.asarray(scores, dtype=np.float64)))
+    sets: list[list[int]] = []
+    of_instance: dict[int, list[int]] = {}
+    for d in order.tolist():
+        g = int(det_gt[d])
+        if g < 0:
+            sets.append([d])
+        elif g in of_instance:
+            of_instance[g].append(d)
+        else:
+            of_instance[g] = [d]
+            sets.append(of_instance[g])
+    return sets
+
+
+def linked_set_crops(
+    dataset: BopDataset,
+    group: ViewGroup,
+    linked: InstanceSet,
+    member_detections: Mapping[int, Detection],
+    with_gt: bool = True,
+) -> CropSet:
+    """The crops EpiSurfEmb estimates a linked set from, in the group's image order: each
+    member's detection crop (``member_detections``: im_id -> its detection) and, in a view
+    without a member, the crop of the set's projected box (:func:`projected_detections`),
+    both :func:`core.data.crops.detection_crop_view` (``with_gt``: as there). The crop set
+    carries no GT instance (``gt_id`` -1, ``world_T_obj`` None): which one a set is, is
+    the caller's (it matched the set's detections against GT)."""
+    if set(member_detections) != set(linked.members):
+        raise ValueError(
+            f"member_detections has images {sorted(member_detections)}, the set's members "
+            f"{sorted(linked.members)}"
+        )
+    scene = dataset.scene(group.scene_id)
+    by_im: dict[int, Detection] = dict(member_detections)
+    for d in projected_detections(linked, group.scene_id):
+        by_im[d.im_id] = d
+    views = [
+        detection_crop_view(scene, by_im[im], with_gt=with_gt) for im in group.im_ids if im in by_im
+    ]
+    return CropSet(
+        scene_id=group.scene_id,
+        group_id=group.group_id,
+        gt_id=-1,
+        obj_id=linked.obj_id,
+        views=views,
+        world_T_obj=None,
+    )

@@ -565,11 +565,23 @@ def unlinked_reason(
     )
 
 
+def _check_members(members: list[list[int]], view_of: np.ndarray, obj_ids: list[int]) -> None:
+    """ValueError unless given sets partition the detections, each of one object with at
+    most one detection per view."""
+    flat = sorted(d for m in members for d in m)
+    if flat != list(range(len(view_of))) or any(not m for m in members):
+        raise ValueError("members: every detection must be in exactly one non-empty set")
+    for m in members:
+        if len({obj_ids[d] for d in m}) > 1 or len(set(view_of[m].tolist())) < len(m):
+            raise ValueError(f"members: set {m} mixes objects or has two detections in a view")
+
+
 def link_detections(
     views: Sequence[LinkView],
     detections: Sequence[LinkDetection],
     objects: Mapping[int, LinkObject],
     config: LinkingConfig | None = None,
+    members: Sequence[Sequence[int]] | None = None,
 ) -> Linking:
     """Link a view group's detections into instance sets (module doc).
 
@@ -578,6 +590,10 @@ def link_detections(
         detections: (N) detections with their single-view estimates ``cam_T_obj``.
         objects: a :class:`LinkObject` for every detected object id (:func:`link_objects`).
         config: thresholds (default :class:`LinkingConfig`).
+        members: given sets instead of grown ones (e.g. GT links: the detections matching
+            one GT instance), each a list of detection indices of one object, at most one
+            per view, highest score first, every detection in one; their poses, projected
+            boxes and (one-member sets) unlinked reasons as for grown sets.
 
     Returns:
         :class:`Linking`: sets in growing order (member indices into ``detections``), every
@@ -592,7 +608,11 @@ def link_detections(
     world_T_obj = world_T_cam[view_of] @ cam_T_obj
     scores = np.array([float(d.score) for d in detections])
     pairs = pair_table(views, detections, objects, world_T_obj, view_of, config)
-    members = grow_sets(scores, view_of, pairs)
+    if members is None:
+        members = grow_sets(scores, view_of, pairs)
+    else:
+        members = [[int(d) for d in m] for m in members]
+        _check_members(members, view_of, [int(d.obj_id) for d in detections])
     set_of = np.empty(n, dtype=np.int64)
     for k, m in enumerate(members):
         set_of[m] = k

@@ -34,9 +34,10 @@ import torch
 
 from core.config import EstimatorConfig
 from core.data.bop import BopDataset
-from core.data.crops import CropSet, make_crop_view, square_around
+from core.data.crops import CropSet, box_crop_view, make_crop_view, square_around
 from core.data.projection import outline_points, project_points
 from core.data.surface import KeysCache, sample_surface, surface_keys
+from core.errors import DataError
 from core.estimator.problem import prepare_problem
 from core.estimator.refine import refine_pose
 from core.models.base import CorrespondenceModel
@@ -64,7 +65,9 @@ def crops_at_pose(
         with_gt: also the GT masks and object coordinates in the new crops (what the oracle
             model reads; a ray cast per view).
         im_ids: the images to crop (e.g. every view of the group); default the views of
-            ``crops``. An image without a GT entry of the instance's index is left out.
+            ``crops``. An image without a GT entry of the instance's index is left out;
+            crops of no GT instance (``crops.gt_id`` -1: a detection's) crop every image,
+            without GT (``with_gt`` must then be False).
         interpolation, geometry: the crop rule (:func:`core.data.crops.make_crop_view`).
 
     Returns:
@@ -76,16 +79,27 @@ def crops_at_pose(
     outline = outline_points(mesh)
     res = crops.res
     ids = tuple(v.im_id for v in crops.views) if im_ids is None else tuple(im_ids)
+    if crops.gt_id < 0 and with_gt:
+        raise DataError(
+            f"object {crops.obj_id} in scene {crops.scene_id:06d}: crops of no GT instance "
+            "(a detection's) have no GT to give a model that reads it (the oracle); pass a "
+            "learned model"
+        )
     views = []
     for im_id in ids:
         gts = scene.gt(im_id)
-        if not (crops.gt_id < len(gts) and gts[crops.gt_id].obj_id == crops.obj_id):
+        if crops.gt_id >= 0 and not (
+            crops.gt_id < len(gts) and gts[crops.gt_id].obj_id == crops.obj_id
+        ):
             continue
         cam = scene.camera(im_id)
         uv, depth = project_points(outline, cam.cam_T_world @ world_T_obj, cam.K)
         if np.any(depth <= 1e-6):
             continue
         box = square_around(uv, pad, res, geometry)
+        if crops.gt_id < 0:
+            views.append(box_crop_view(scene, im_id, crops.obj_id, box, res, interpolation))
+            continue
         views.append(
             make_crop_view(
                 scene,
