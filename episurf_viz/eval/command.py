@@ -72,7 +72,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         help="rows to compute, comma-separated (default: all): single-view, "
         "single-view-depth, single-view-mv-refined, single-view-depth-mv-refined, multi-view, "
         "multi-view-refined, and with --detections detections-single-view, "
-        "detections-single-view-depth (the depth rows need the dataset's depth images)",
+        "detections-single-view-depth, detections-single-view-mv-refined, "
+        "detections-single-view-depth-mv-refined, detections-multi-view, "
+        "detections-multi-view-refined (the depth rows need the dataset's depth images)",
     )
     _detections_arg(p)
     p.add_argument(
@@ -107,10 +109,12 @@ def _detections_arg(p: argparse.ArgumentParser) -> None:
         "--detections",
         default=None,
         metavar="FILE",
-        help="also compute Table 1's detection rows (detections-single-view, "
-        "detections-single-view-depth: SurfEmb on each detection's crop, + depth refinement) "
-        "from a detections file: the BOP challenge's JSON or the reference's folder of .npy "
-        "files; evaluated with BOP's protocol on the images of the chosen view groups",
+        help="also compute Table 1's detection rows from a detections file (SurfEmb on each "
+        "detection's crop, + depth refinement, + multi-view refinement of either; the "
+        "detections linked across views and EpiSurfEmb on each linked set, + multi-view "
+        "refinement; the linking's precision and recall and the AR it loses against GT "
+        "links): the BOP challenge's JSON or the reference's folder of .npy files; evaluated "
+        "with BOP's protocol on the images of the chosen view groups",
     )
 
 
@@ -240,6 +244,8 @@ def _announce(args: argparse.Namespace, settings: EvalSettings, plan: EvalPlan) 
         print(f"backend: Ray tasks on {where}, {threads} thread(s) each")
     if args.out is None:
         print("no --out: no BOP results files, and no partial file to resume an interrupted run")
+    for note in plan.notes:
+        print(f"note: {note}")
     start = plan.start_line()
     if start:
         print(start)

@@ -16,18 +16,21 @@ from core.metrics.recall import VSD_TAUS, ImageObjectErrors, recalls
 from core.metrics.results_csv import ResultRow, write_results
 from episurf_viz.eval.settings import (
     BLOCKS,
+    DETECTION_LINKED_VARIANTS,
     DETECTION_VARIANTS,
+    ONE_VIEW_VARIANTS,
     SINGLE_VIEW_VARIANTS,
     VARIANT_NAMES,
     VARIANTS,
     EvalSettings,
+    gt_links_key,
 )
 
 
 def _items(results: list[dict], variant: str, obj: int | None = None) -> list[ImageObjectErrors]:
     """One variant's rows grouped per (scene, image, object), the unit BOP's recalls match
     (only object ``obj``'s where given)."""
-    if variant in DETECTION_VARIANTS:
+    if variant.startswith("detections_"):
         return _detection_items(results, variant, obj)
     by_key: dict[tuple[int, int, int], list[dict]] = {}
     for r in results:
@@ -57,21 +60,23 @@ def _detection_items(
 ) -> list[ImageObjectErrors]:
     """A detection row's estimates per (scene, image, target object), one item for every
     target object of every image (none where it has no estimate: its targets are misses);
-    estimates of an object that is no target in the image count nothing (left out)."""
+    estimates of an object that is no target in the image count nothing (left out).
+    ``variant`` may also be a row with GT links (:func:`gt_links_key`)."""
     items = []
     for r in results:
         if r.get("kind") != "detections":
             continue
-        by_obj: dict[int, list[dict]] = {}
-        for row in r[variant]:
-            by_obj.setdefault(row["obj_id"], []).append(row)
+        by_obj: dict[tuple[int, int], list[dict]] = {}
+        for row in r.get(variant, []):
+            by_obj.setdefault((row["im_id"], row["obj_id"]), []).append(row)
         for t in r["targets"]:
             if obj is not None and t["obj_id"] != obj:
                 continue
-            rows, n_gt = by_obj.get(t["obj_id"], []), len(t["gt_ids"])
+            im_id = t.get("im_id", r["im_ids"][0])
+            rows, n_gt = by_obj.get((im_id, t["obj_id"]), []), len(t["gt_ids"])
             items.append(
                 ImageObjectErrors(
-                    key=(r["scene_id"], r["im_ids"][0], t["obj_id"]),
+                    key=(r["scene_id"], im_id, t["obj_id"]),
                     scores=np.array([x["score"] for x in rows], dtype=np.float64),
                     gt_ids=np.array(t["gt_ids"]),
                     is_target=np.array(t["is_target"], dtype=bool),
@@ -123,14 +128,24 @@ def _default_dataset() -> str:
 
 def scene_command(inst, settings: EvalSettings) -> str:
     """The ``episurf-viz scene`` command that opens a set (a result dict or a
-    :class:`LinkedInstance`) in the debugger with this run's settings."""
+    :class:`LinkedInstance`) in the debugger with this run's settings; for a set linked
+    from detections (a dict with ``link_set``), the linked-set run that links the same
+    SurfEmb estimates and estimates that set."""
     get = inst.get if isinstance(inst, dict) else lambda k: getattr(inst, k, None)
     dataset_arg = (
         ""
         if settings.dataset == _default_dataset()
         else f" --dataset {shlex.quote(settings.dataset)}"
     )
-    if get("gt_id") is None:  # an image's detections: the eval of its scene's detection rows
+    if get("link_set") is not None:  # a set linked from detections: its linked-set run
+        return (
+            f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --detections "
+            f"{shlex.quote(settings.detections)} --group {get('group_id')} --obj-id "
+            f"{get('obj_id')} --link-set {get('link_set')} --link-estimates surfemb "
+            f"--seed {settings.seed} --model {settings.model}"
+            + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
+        )
+    if get("gt_id") is None:  # a group's detections: the eval of its scene's detection rows
         return (
             f"episurf-viz eval{dataset_arg} --scenes {get('scene_id')} --detections "
             f"{shlex.quote(settings.detections)} --variants detections-single-view "
@@ -168,8 +183,10 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
     for variant in variants:
         rec = recalls(_items(results, variant))
         row = {k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")}
-        one = variant in ("single_view", "single_view_depth", *DETECTION_VARIANTS)
-        summary["variants"][variant] = {**row, "views": 1 if one else views}
+        one = variant in ONE_VIEW_VARIANTS
+        det_views = max((len(r["im_ids"]) for r in results if r.get("kind")), default=1)
+        many = det_views if variant in DETECTION_VARIANTS else views
+        summary["variants"][variant] = {**row, "views": 1 if one else many}
     _error_reductions(summary["variants"])
     objs = {r["obj_id"] for r in sets} | {
         t["obj_id"] for r in results if r.get("kind") == "detections" for t in r["targets"]
@@ -186,27 +203,29 @@ def summarize(results: list[dict], settings: EvalSettings) -> dict[str, Any]:
         if summary["variants"][v]["views"] == 1 and any(r.get(v) for r in results)
     }
     summary["sets"] = len(sets)
-    summary["images_with_detections"] = len(results) - len(sets)
+    summary["detection_groups"] = len(results) - len(sets)
     _timings(summary, results)
     _worst(summary, sets, gt_variants, settings)
+    _linking_summary(summary, results, variants, settings)
     return summary
 
 
 def _error_reductions(rows: dict[str, dict]) -> None:
     """Each row's ``error_reduction`` against the best single-view row of its block."""
-    for block in (SINGLE_VIEW_VARIANTS[:2], DETECTION_VARIANTS):
+    for block in (SINGLE_VIEW_VARIANTS[:2], DETECTION_VARIANTS[:2]):
         single = [rows[v]["AR"] for v in block if v in rows]
         best = max(single) if single else None
         for v, row in rows.items():
-            if (v in DETECTION_VARIANTS) == (block == DETECTION_VARIANTS):
+            if (v in DETECTION_VARIANTS) == (block == DETECTION_VARIANTS[:2]):
                 row["error_reduction"] = (
                     None if best is None or best >= 1.0 else float(1 - (1 - row["AR"]) / (1 - best))
                 )
 
 
 def _timings(summary: dict[str, Any], results: list[dict]) -> None:
-    """The mean multi-view time, the mean profile of an instance set (and of an image's
-    detections), the diagnostics' means."""
+    """The mean multi-view time, the mean profile of an instance set (and of a view group's
+    detections; ``time_per_linked_set_s``: the detection block's seconds over its linked
+    sets), the diagnostics' means."""
     sets = [r for r in results if r.get("kind") != "detections"]
     multi = [r["time_multi_s"] for r in sets if "time_multi_s" in r]
     if multi:
@@ -221,8 +240,12 @@ def _timings(summary: dict[str, Any], results: list[dict]) -> None:
             summary[f"{key}profile_mean_s"] = {
                 k: float(np.sum([p.get(k, 0.0) for p in profiles]) / len(profiles)) for k in parts
             }
-            unit = "image" if key else "set"
-            summary[f"mean_time_per_{unit}_s"] = float(np.mean([sum(p.values()) for p in profiles]))
+            unit = "detection_group" if key else "set"
+            totals = [sum(p.values()) for p in profiles]
+            summary[f"mean_time_per_{unit}_s"] = float(np.mean(totals))
+            n_sets = sum(len(r.get("linking", {}).get("sets", [])) for r in recs)
+            if key and n_sets:
+                summary["time_per_linked_set_s"] = float(np.sum(totals) / n_sets)
     diags = [r["diagnostics"] for r in sets if "diagnostics" in r]
     if diags:
         summary["diagnostics_mean"] = {k: float(np.mean([d[k] for d in diags])) for k in diags[0]}
@@ -252,6 +275,57 @@ def _worst(
         }
         for r in sorted(sets, key=lambda r: -err(r))[:10]
     ]
+
+
+def _linking_summary(
+    summary: dict[str, Any], results: list[dict], variants: list[str], settings: EvalSettings
+) -> None:
+    """``linking``: the links' quality against GT over every group (counts summed), the AR
+    of each linked detection row with GT links on the same detections and what linking
+    loses (``lost``: AR with GT links - AR linked); ``worst_detection_sets``: the ten sets
+    of a GT instance with the largest MSSD of the last linked row computed, each with the
+    command that opens it; ``detection_notes``: the groups' notes."""
+    from core.metrics.linking import LinkQuality, add_qualities
+
+    groups = [r for r in results if r.get("kind") == "detections" and "linking" in r]
+    summary["detection_notes"] = [n for r in results for n in r.get("notes", [])]
+    if not groups:
+        return
+    q = add_qualities([LinkQuality(**r["linking"]["quality"]) for r in groups])
+    sets = [s for r in groups for s in r["linking"]["sets"]]
+    out: dict[str, Any] = {
+        **asdict(q),
+        "groups": len(groups),
+        "sets": len(sets),
+        "sets_linked": sum(len(s["members"]) > 1 for s in sets),
+        "gt_links": {},
+    }
+    for v in DETECTION_LINKED_VARIANTS:
+        if v in variants:
+            rec = recalls(_items(results, gt_links_key(v)))
+            ar = {k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")}
+            out["gt_links"][v] = {**ar, "lost": rec["AR"] - summary["variants"][v]["AR"]}
+    summary["linking"] = out
+    ranked = [v for v in DETECTION_LINKED_VARIANTS if v in variants][-1:]
+    worst = []
+    for r in groups:
+        for s in r["linking"]["sets"]:
+            err = s.get("mssd_rel", {}).get(ranked[0]) if ranked else None
+            if err is not None:
+                info = {**s, "scene_id": r["scene_id"], "group_id": r["group_id"]}
+                worst.append(
+                    {
+                        "set": f"{r['scene_id']:06d}-{r['group_id']}-obj{s['obj_id']}-"
+                        f"link{s['link_set']}",
+                        "obj_id": s["obj_id"],
+                        "views": len(s["members"]),
+                        "gt_id": s["gt_id"],
+                        "mssd_rel": err,
+                        "command": scene_command(info, settings),
+                    }
+                )
+    summary["worst_detection_sets_by"] = ranked[0] if ranked else ""
+    summary["worst_detection_sets"] = sorted(worst, key=lambda w: -w["mssd_rel"])[:10]
 
 
 def variant_paths(out_csv: Path) -> dict[str, Path]:
@@ -335,7 +409,7 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
     lines.append("AR per object: " + " / ".join(short[v] for v in shown))
     for o, a in summary["per_object"].items():
         lines.append(f"  object {o:>3}: " + " / ".join(f"{a[v]:.2f}" for v in shown))
-    if "within_10pct_mssd" in summary:
+    if summary.get("within_10pct_mssd"):
         lines.append("MSSD < 10 % of the diameter (share of target estimates, by crops per set):")
         for v, by in summary["within_10pct_mssd"].items():
             lines.append(
@@ -343,9 +417,15 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
                 + "  ".join(f"{k} views {a:.3f} (n={n})" for k, (a, n) in by.items() if k != "all")
                 + f"  all {by['all'][0]:.3f} (n={by['all'][1]})"
             )
+    lines += _linking_lines(summary)
     timing = f"{summary['sets']} sets"
-    if summary.get("images_with_detections"):
-        timing += f", {summary['images_with_detections']} images of detections"
+    if summary.get("detection_groups"):
+        timing += f", {summary['detection_groups']} view groups of detections"
+        if "mean_time_per_detection_group_s" in summary:
+            timing += f" ({summary['mean_time_per_detection_group_s']:.1f} s per group"
+            if "time_per_linked_set_s" in summary:
+                timing += f", {summary['time_per_linked_set_s']:.1f} s per linked set"
+            timing += ")"
     if "mean_time_multi_view_s" in summary:
         timing += f"; multi-view estimate {summary['mean_time_multi_view_s']:.1f} s on average"
     if "mean_time_per_set_s" in summary:
@@ -367,10 +447,41 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
         for f in summary["failed"]:
             lines.append(f"  {f['set']}: {f['reason']}   reproduce: {f['command']}")
     by = names.get(summary.get("worst_by", "multi_view_refined"), "").strip()
-    lines.append(f"worst sets by {by} (open one in the debugger with its command):")
+    if summary["worst"]:
+        lines.append(f"worst sets by {by} (open one in the debugger with its command):")
     for w in summary["worst"]:
         lines.append(
             f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
             f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
         )
+    if summary.get("worst_detection_sets"):
+        by = _block_name(summary["worst_detection_sets_by"])
+        lines.append(f"worst linked detection sets by {by} (each with the command that opens it):")
+        for w in summary["worst_detection_sets"]:
+            lines.append(
+                f"  {w['set']} obj {w['obj_id']} ({w['views']} detections, GT {w['gt_id']}): "
+                f"MSSD {100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
+            )
     return "\n".join(lines)
+
+
+def _linking_lines(summary: dict[str, Any]) -> list[str]:
+    """The detection block's linking against GT, the AR each linked row loses to it, and
+    the groups' notes."""
+    lines = [f"note: {n}" for n in summary.get("detection_notes", [])]
+    q = summary.get("linking")
+    if not q:
+        return lines
+    lines.append(
+        f"linking ({q['groups']} view groups, {q['sets']} sets, {q['sets_linked']} of more "
+        f"than one detection): precision {q['precision']:.3f} ({q['correct']} of "
+        f"{q['predicted']} links), recall {q['recall']:.3f} ({q['correct']} of {q['true']}), "
+        f"GT instances split {q['split']}, sets merged {q['merged']}"
+    )
+    for v, g in q["gt_links"].items():
+        ar = summary["variants"][v]["AR"]
+        lines.append(
+            f"  {_block_name(v):<42} AR {ar:.3f} linked, {g['AR']:.3f} with GT links: "
+            f"{g['lost']:+.3f} lost to linking"
+        )
+    return lines

@@ -5,7 +5,7 @@ sets, those already finished, the files it writes)."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -14,7 +14,13 @@ from core.data.detections import read_detections
 from core.data.groups import LinkedInstance
 from core.errors import DataError
 from episurf_viz.eval.report import variant_paths
-from episurf_viz.eval.sets import Unit, detection_units, list_sets, set_id
+from episurf_viz.eval.sets import (
+    Unit,
+    detection_units,
+    list_sets,
+    set_id,
+    ungrouped_detections_note,
+)
 from episurf_viz.eval.settings import DETECTION_VARIANTS, VARIANTS, EvalSettings, code_fingerprint
 
 PARTIAL_FORMAT = "episurf-viz-eval-partial"
@@ -185,6 +191,7 @@ class EvalPlan:
     ``fresh``: the partial file is discarded when the run starts (``--fresh`` / ``--force``).
     ``resumes``: the partial file holds sets of these settings and this code (it is this
     run's own, so its results files may be replaced); ``resumed``: how many of ``sets``.
+    ``notes``: lines to print before the run (detections no row can count).
     """
 
     sets: list[Unit]
@@ -194,6 +201,7 @@ class EvalPlan:
     resumes: bool
     variants: tuple[str, ...] = VARIANTS
     fresh: bool = False
+    notes: list[str] = field(default_factory=list)
 
     @property
     def resumed(self) -> int:
@@ -242,17 +250,24 @@ def plan_eval(
         sets = sets[:limit]
     if not sets:
         raise DataError("nothing to evaluate: no visible instance in the chosen scenes")
+    notes = []
     if settings.detections:
-        units = detection_units(ds, read_detections(settings.detections, ds), sets, settings.views)
+        detections = read_detections(settings.detections, ds)
+        note = ungrouped_detections_note(ds, detections, settings.views, settings.detections)
+        notes = [note] if note else []
+        units = detection_units(ds, detections, sets, settings.views)
         if not set(settings.variants) & set(DETECTION_VARIANTS):
             units = []
         if not set(settings.variants) - set(DETECTION_VARIANTS):
             sets = []  # only detection rows: the instance sets give none
         sets = [*sets, *units]
     if out_csv is None:
-        return EvalPlan(sets, {}, None, None, resumes=False, variants=settings.variants)
+        plan = EvalPlan(sets, {}, None, None, resumes=False, variants=settings.variants)
+        plan.notes = notes
+        return plan
     partial = partial_path(out_csv)
     plan = EvalPlan(sets, {}, out_csv, partial, False, variants=settings.variants, fresh=fresh)
+    plan.notes = notes
     if not fresh:
         existing = [p for p, _ in plan.outputs() if p.exists()]
         advice = (

@@ -1,6 +1,7 @@
 """The units of work of a run and their evaluator (:class:`SetEvaluator`): the instance sets
-of a dataset (every GT-crop row of one set) and, with a detections file, the images of those
-sets' view groups (:class:`ImageDetections`: the detection rows of one image's detections);
+of a dataset (every GT-crop row of one set) and, with a detections file, those sets' view
+groups (:class:`GroupDetections`: the detection rows of a group's detections,
+:mod:`episurf_viz.eval.detection_rows`);
 each unit's rows with their errors against every GT, its diagnostics and the seconds per
 part."""
 
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ from core.data.surface import KeysCache
 from core.errors import DataError
 from core.estimator.depth_refine import depth_refine
 from core.estimator.estimate import estimate_pose
+from core.estimator.linking import LinkObject, link_objects
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.problem import Normalisers
 from core.estimator.stages import timed
@@ -31,10 +33,10 @@ from core.metrics.pose_errors import mspd, mssd, symmetric_pixels, symmetric_poi
 from core.metrics.recall import VSD_DELTA_TLESS, VSD_TAUS, valid_gt_mask
 from core.metrics.symmetry import symmetry_transforms
 from core.trace import MemoryTrace
+from episurf_viz.eval.detection_rows import GroupDetections, run_group
 from episurf_viz.eval.diagnostics import stage_diagnostics
 from episurf_viz.eval.settings import (
     DEPTH_VARIANTS,
-    DETECTION_VARIANTS,
     SINGLE_VIEW_VARIANTS,
     VARIANTS,
     EvalSettings,
@@ -55,39 +57,23 @@ def list_sets(ds: BopDataset, scenes: list[int] | None, views: int) -> list[Link
     return out
 
 
-@dataclass(frozen=True)
-class ImageDetections:
-    """The detection rows' unit of work: one image and the detections in it.
-
-    Attributes:
-        scene_id, group_id, im_id: the image and the view group it belongs to.
-        indices: the entries of the detections file in this image, in file order (may be
-            empty: the image's targets are then misses).
-    """
-
-    scene_id: int
-    group_id: int
-    im_id: int
-    indices: tuple[int, ...]
-
-
-Unit = LinkedInstance | ImageDetections
+Unit = LinkedInstance | GroupDetections
 """What a run evaluates one at a time (a record each)."""
 
 
 def set_id(inst: Unit) -> str:
     """A unit's id (the key of its records): ``<scene, 6 digits>-<group>-<GT index>`` for an
-    instance set, ``<scene, 6 digits>-<group>-image<im_id>`` for an image's detections."""
-    if isinstance(inst, ImageDetections):
-        return f"{inst.scene_id:06d}-{inst.group_id}-image{inst.im_id}"
+    instance set, ``<scene, 6 digits>-<group>-detections`` for a view group's detections."""
+    if isinstance(inst, GroupDetections):
+        return f"{inst.scene_id:06d}-{inst.group_id}-detections"
     return f"{inst.scene_id:06d}-{inst.group_id}-{inst.gt_id}"
 
 
 def detection_units(
     ds: BopDataset, detections: list[Detection], sets: list[LinkedInstance], views: int
-) -> list[ImageDetections]:
-    """One :class:`ImageDetections` per image of the view groups of ``sets`` (the images the
-    GT-crop rows cover), in group and image order, each with its detections' indices."""
+) -> list[GroupDetections]:
+    """One :class:`GroupDetections` per view group of ``sets`` (the images the GT-crop rows
+    cover), in group order, each with the indices of its images' detections."""
     groups = {(s.scene_id, s.group_id) for s in sets}
     by_image: dict[tuple[int, int], list[int]] = {}
     for i, d in enumerate(detections):
@@ -95,10 +81,26 @@ def detection_units(
     out = []
     for g in dataset_groups(ds, n_views=views):
         if (g.scene_id, g.group_id) in groups:
-            for im_id in g.im_ids:
-                idx = tuple(by_image.get((g.scene_id, im_id), ()))
-                out.append(ImageDetections(g.scene_id, g.group_id, im_id, idx))
+            idx = sorted(i for im in g.im_ids for i in by_image.get((g.scene_id, im), ()))
+            out.append(GroupDetections(g.scene_id, g.group_id, tuple(g.im_ids), tuple(idx)))
     return out
+
+
+def ungrouped_detections_note(
+    ds: BopDataset, detections: list[Detection], views: int, path: str
+) -> str | None:
+    """One line when detections of ``path`` lie in images of no view group of ``views``
+    views (no detection row can count them), else None."""
+    grouped = {(g.scene_id, im) for g in dataset_groups(ds, n_views=views) for im in g.im_ids}
+    out = [d for d in detections if (d.scene_id, d.im_id) not in grouped]
+    if not out:
+        return None
+    d = out[0]
+    return (
+        f"--detections {path}: {len(out)} of {len(detections)} detections are in images of "
+        f"no view group of {views} views (the first: scene {d.scene_id:06d} image {d.im_id}); "
+        "no detection row counts them"
+    )
 
 
 _CPU = torch.device("cpu")
@@ -145,6 +147,7 @@ class SetEvaluator:
             read_detections(settings.detections, self.ds) if settings.detections else []
         )
         self._targets: dict[tuple[int, int, int], int] | None = None  # inst_count per target
+        self._link_objects: dict[int, LinkObject] = {}  # linking's points per object
 
     def _renderer(self, w: int, h: int):
         from core.synth.render_gl import GLRenderer
@@ -156,8 +159,11 @@ class SetEvaluator:
     def run(self, inst: Unit) -> dict[str, Any]:
         """Rows of every variant, errors, diagnostics and the profile of one unit (JSON-able):
         an instance set's GT-crop rows, or an image's detection rows."""
-        if isinstance(inst, ImageDetections):
-            return self.run_detections(inst)
+        if isinstance(inst, GroupDetections):
+            prof = Profile()
+            out = run_group(self, inst, prof)
+            out["profile"] = prof.seconds
+            return out
         want = set(self.s.variants)
         prof = Profile()
         with prof("crops"):
@@ -261,82 +267,35 @@ class SetEvaluator:
         prof.add_estimate("surfemb estimate", est.timings, t)
         return est, t
 
-    def run_detections(self, unit: ImageDetections) -> dict[str, Any]:
-        """The detection rows of one image (JSON-able): per detection, SurfEmb (infer.py) on
-        its crop (:func:`core.data.crops.detection_crop_view`) and its depth refinement, each
-        row with its errors against every GT of the detected object; ``targets``: every
-        target object of the image with its GT indices and which are valid (BOP's
-        ``inst_count`` most visible, :func:`core.metrics.recall.valid_gt_mask`), so that
-        targets without a detection count as misses. Rows' ``time``: the detection's seconds
-        (estimate, + depth refinement); ``image_time``: the detector's time of the image
-        (where known) plus every detection's, as BOP's results files take it."""
-        want = set(self.s.variants) & set(DETECTION_VARIANTS)
-        prof = Profile()
-        scene = self.ds.scene(unit.scene_id)
-        valid = self._valid_gt(unit)
-        self._gt, self._sensor_depth = {}, {}
-        rows: dict[str, list] = {v: [] for v in DETECTION_VARIANTS if v in want}
-        for i in unit.indices:
-            with prof("crops"):
-                view = detection_crop_view(scene, self.detections[i])
-            one = CropSet(scene.scene_id, unit.group_id, -1, view.obj_id, [view], None)
-            est, t_sv = self._surfemb(view, prof)
-            poses = {"detections_single_view": (est.cam_T_obj, t_sv)}
-            if "detections_single_view_depth" in want:
-                t0 = time.perf_counter()
-                with prof("depth refinement"):
-                    cam_T_obj = self._depth_refined(view, est)
-                poses["detections_single_view_depth"] = (cam_T_obj, t_sv + time.perf_counter() - t0)
-            for name, (cam_T_obj, t) in poses.items():
-                if name in want:
-                    with prof("metrics"):
-                        row = self._rows(one, view.world_T_cam @ cam_T_obj, est.score, t, valid)
-                    rows[name] += [{**row[0], "detection": i}]
-        det_time = {self.detections[i].time for i in unit.indices} - {-1.0}
-        for r in rows.values():
-            total = sum(row["time"] for row in r) + (max(det_time) if det_time else 0.0)
-            for row in r:
-                row["image_time"] = total
-        gts = scene.gt(unit.im_id)
-        targets = [
-            {
-                "obj_id": obj,
-                "gt_ids": [g.gt_id for g in gts if g.obj_id == obj],
-                "is_target": [g.gt_id in valid for g in gts if g.obj_id == obj],
-            }
-            for obj in sorted({g.obj_id for g in gts if g.gt_id in valid})
-        ]
-        return {
-            "set": set_id(unit),
-            "kind": "detections",
-            "scene_id": unit.scene_id,
-            "group_id": unit.group_id,
-            "im_ids": [unit.im_id],
-            "targets": targets,
-            **rows,
-            "profile": prof.seconds,
-        }
-
-    def _valid_gt(self, unit: ImageDetections) -> set[int]:
+    def valid_gt(self, scene_id: int, im_id: int) -> set[int]:
         """The GT indices of an image that are BOP targets (:func:`valid_gt_mask` with the
         dataset's ``inst_count``s, :func:`core.data.detections.target_counts`)."""
         if self._targets is None:
             self._targets = target_counts(self.ds)
-        gts = self.ds.scene(unit.scene_id).gt(unit.im_id)
+        gts = self.ds.scene(scene_id).gt(im_id)
         counts = {
-            obj: n
-            for (sid, im, obj), n in self._targets.items()
-            if (sid, im) == (unit.scene_id, unit.im_id)
+            obj: n for (sid, im, obj), n in self._targets.items() if (sid, im) == (scene_id, im_id)
         }
         mask = valid_gt_mask([g.obj_id for g in gts], [g.visib_fract for g in gts], counts)
         return {g.gt_id for g, m in zip(gts, mask, strict=True) if m}
 
-    def _group_im_ids(self, crops: CropSet) -> tuple[int, ...]:
-        """Every image of the view group of ``crops`` (the reference refines over them all)."""
+    def group(self, scene_id: int, group_id: int) -> ViewGroup:
+        """A view group of the run's views."""
         if self._groups is None:
             groups = dataset_groups(self.ds, n_views=self.s.views)
             self._groups = {(g.scene_id, g.group_id): g for g in groups}
-        return self._groups[(crops.scene_id, crops.group_id)].im_ids
+        return self._groups[(scene_id, group_id)]
+
+    def link_objects(self, obj_ids: list[int]) -> dict[int, LinkObject]:
+        """:func:`core.estimator.linking.link_objects` of the objects, built once each."""
+        missing = [o for o in obj_ids if o not in self._link_objects]
+        if missing:
+            self._link_objects.update(link_objects(self.ds, missing))
+        return {o: self._link_objects[o] for o in obj_ids}
+
+    def _group_im_ids(self, crops: CropSet) -> tuple[int, ...]:
+        """Every image of the view group of ``crops`` (the reference refines over them all)."""
+        return self.group(crops.scene_id, crops.group_id).im_ids
 
     def _depth_refined(self, view: CropView, est: SurfEmbEstimate) -> np.ndarray:
         """(4, 4) ``cam_T_obj`` (mm) of a SurfEmb estimate after SurfEmb's depth refinement

@@ -26,15 +26,39 @@ blocks): SurfEmb (infer.py) on each crop's GT detection; + its depth refinement;
 multi-view refinement of each (over the linked views); the multi-view hypotheses
 (EpiSurfEmb); + multi-view refinement."""
 
-DETECTION_VARIANTS = ("detections_single_view", "detections_single_view_depth")
-"""The rows of Table 1's "Detections" block (``--detections FILE``): SurfEmb (infer.py) on
-each detection's crop; + its depth refinement."""
+DETECTION_VARIANTS = (
+    "detections_single_view",
+    "detections_single_view_depth",
+    "detections_single_view_mv_refined",
+    "detections_single_view_depth_mv_refined",
+    "detections_multi_view",
+    "detections_multi_view_refined",
+)
+"""The rows of Table 1's "Detections" block (``--detections FILE``), in the order of the GT
+block: SurfEmb (infer.py) on each detection's crop; + its depth refinement; + the
+multi-view refinement of each over the group's views; EpiSurfEmb on the linked detections'
+crops; + multi-view refinement (:mod:`episurf_viz.eval.detection_rows`)."""
+
+DETECTION_LINKED_VARIANTS = DETECTION_VARIANTS[4:]
+"""The detection rows that use the cross-view links (each also computed with GT links)."""
 
 VARIANTS = GT_VARIANTS + DETECTION_VARIANTS
 """Every row of the table, in the order it prints them."""
 
 SINGLE_VIEW_VARIANTS = GT_VARIANTS[:4]
-DEPTH_VARIANTS = ("single_view_depth", "single_view_depth_mv_refined", DETECTION_VARIANTS[1])
+DEPTH_VARIANTS = (
+    "single_view_depth",
+    "single_view_depth_mv_refined",
+    "detections_single_view_depth",
+    "detections_single_view_depth_mv_refined",
+)
+ONE_VIEW_VARIANTS = (
+    "single_view",
+    "single_view_depth",
+    "detections_single_view",
+    "detections_single_view_depth",
+)
+"""The rows whose estimates see one crop."""
 VARIANT_NAMES = {
     "single_view": "SurfEmb",
     "single_view_depth": "  + depth refinement",
@@ -44,7 +68,18 @@ VARIANT_NAMES = {
     "multi_view_refined": "  + multi-view refinement",
     "detections_single_view": "SurfEmb",
     "detections_single_view_depth": "  + depth refinement",
+    "detections_single_view_mv_refined": "  + multi-view refinement",
+    "detections_single_view_depth_mv_refined": "  + depth + multi-view ref.",
+    "detections_multi_view": "EpiSurfEmb (linked)",
+    "detections_multi_view_refined": "  + multi-view refinement",
 }
+
+
+def gt_links_key(variant: str) -> str:
+    """The record key of a linked detection row computed with GT links."""
+    return f"{variant}_gt_links"
+
+
 #: Table 1's blocks: (title, rows), in the order the table prints them.
 BLOCKS = (
     ("GT", SINGLE_VIEW_VARIANTS),

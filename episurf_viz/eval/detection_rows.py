@@ -1,0 +1,354 @@
+"""Table 1's "Detections" block for one view group (:class:`GroupDetections`): every row of
+the detections of the group's images.
+
+Per detection (file order): SurfEmb (infer.py) on its crop, its depth refinement, and the
+multi-view refinement of either over the group's views (``infer_refine_multiview_csv.py``:
+every view of the group re-cropped around the estimate, the mask term; no links). The RGB
+SurfEmb estimates are linked across the group's views
+(:func:`core.estimator.link_groups.link_group`, the detections' scores as the order), and
+EpiSurfEmb (stages 1-5, then stage 6) runs on each set's crops: its members' detection crops
+and, in views without a member, the crop of its projected box
+(:func:`core.estimator.link_groups.linked_set_crops`). A set's estimate becomes one estimate
+per image it has a crop in (``cam_T_world @ world_T_obj``), scored by the estimate's score.
+The same EpiSurfEmb rows with GT links (the detections matching one GT instance by box IoU
+>= 0.5 as one set, :func:`core.estimator.link_groups.gt_link_members`) are kept beside them
+(``<row>_gt_links``), with the linking's quality against GT, so that the report can say what
+linking costs; a set with the same members and pose as a linked one is estimated once.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from core.data.crops import CropSet, CropView, detection_crop_view
+from core.data.detections import Detection
+from core.estimator.estimate import estimate_pose
+from core.estimator.link_groups import gt_link_members, link_group, linked_set_crops
+from core.estimator.linking import Linking
+from core.estimator.multiview_refine import refine_over_views
+from core.estimator.surfemb_single_view import SurfEmbEstimate
+from core.metrics.linking import gt_boxes, link_quality, match_detections
+from episurf_viz.eval.settings import (
+    DETECTION_LINKED_VARIANTS,
+    DETECTION_VARIANTS,
+    gt_links_key,
+)
+
+if TYPE_CHECKING:
+    from core.data.groups import ViewGroup
+    from episurf_viz.eval.sets import Profile, SetEvaluator
+
+
+@dataclass(frozen=True)
+class GroupDetections:
+    """The detection rows' unit of work: one view group and the detections in its images.
+
+    Attributes:
+        scene_id, group_id: the view group; ``im_ids``: its images.
+        indices: the entries of the detections file in those images, in file order (may be
+            empty: the images' targets are then misses).
+    """
+
+    scene_id: int
+    group_id: int
+    im_ids: tuple[int, ...]
+    indices: tuple[int, ...]
+
+
+@dataclass
+class _Single:
+    """One detection's single-view estimates: its crop, SurfEmb's estimate and seconds,
+    the depth-refined pose (None without the depth rows) and seconds."""
+
+    view: CropView
+    est: SurfEmbEstimate
+    t: float
+    cam_T_obj_depth: np.ndarray | None = None
+    t_depth: float = 0.0
+
+
+def _single_rows(
+    ev: SetEvaluator,
+    unit: GroupDetections,
+    singles: list[_Single],
+    want: set[str],
+    valid: dict[int, set[int]],
+    prof: Profile,
+    rows: dict[str, list],
+) -> None:
+    """The per-detection rows: SurfEmb, + depth, and the multi-view refinement of each over
+    the group's views."""
+    for i, s in zip(unit.indices, singles, strict=True):
+        one = CropSet(unit.scene_id, unit.group_id, -1, s.view.obj_id, [s.view], None)
+        poses = {"detections_single_view": (s.est.cam_T_obj, s.t)}
+        if s.cam_T_obj_depth is not None:
+            poses["detections_single_view_depth"] = (s.cam_T_obj_depth, s.t + s.t_depth)
+        for name, (cam_T_obj, t) in poses.items():
+            world = s.view.world_T_cam @ cam_T_obj
+            if name in want:
+                with prof("metrics"):
+                    row = ev._rows(one, world, s.est.score, t, valid[s.view.im_id])
+                rows[name] += [{**row[0], "detection": i}]
+            refined = f"{name}_mv_refined"
+            if refined not in want:
+                continue
+            t0 = time.perf_counter()
+            with prof("multi-view refinement of single-view"):
+                world_r, _ = refine_over_views(
+                    ev.ds, one, ev.model, world, ev.cfg, keys_cache=ev._keys,
+                    group_im_ids=unit.im_ids,
+                )  # fmt: skip
+            t_r = t + time.perf_counter() - t0
+            with prof("metrics"):
+                row = ev._rows(one, world_r, s.est.score, t_r, valid[s.view.im_id])
+            rows[refined] += [{**row[0], "detection": i}]
+
+
+def _estimate_singles(
+    ev: SetEvaluator, unit: GroupDetections, want: set[str], prof: Profile
+) -> list[_Single]:
+    """Every detection's crop, SurfEmb estimate and (with a depth row) depth refinement."""
+    scene = ev.ds.scene(unit.scene_id)
+    depth = bool(want & {"detections_single_view_depth", "detections_single_view_depth_mv_refined"})
+    out = []
+    for i in unit.indices:
+        with prof("crops"):
+            view = detection_crop_view(scene, ev.detections[i])
+        est, t = ev._surfemb(view, prof)
+        s = _Single(view, est, t)
+        if depth:
+            t0 = time.perf_counter()
+            with prof("depth refinement"):
+                s.cam_T_obj_depth = ev._depth_refined(view, est)
+            s.t_depth = time.perf_counter() - t0
+        out.append(s)
+    return out
+
+
+def _set_info(
+    linking: Linking, dets: list[Detection], det_gt: np.ndarray, unit: GroupDetections
+) -> list[dict[str, Any]]:
+    """Each set of a linking as the record keeps it: object, members (im_id -> file index),
+    the GT instance its seed matches (-1: none), its index among its object's sets (what
+    ``scene --link-set`` takes), the projected views and why a one-member set is alone."""
+    out, per_obj = [], {}
+    for s in linking.sets:
+        seed = next(iter(s.members.values()))
+        per_obj[s.obj_id] = per_obj.get(s.obj_id, -1) + 1
+        out.append(
+            {
+                "obj_id": s.obj_id,
+                "members": {str(im): unit.indices[n] for im, n in s.members.items()},
+                "gt_id": int(det_gt[seed]),
+                "link_set": per_obj[s.obj_id],
+                "projected": sorted(int(im) for im in s.projected_boxes),
+                "unlinked": s.unlinked.message if s.unlinked is not None else None,
+            }
+        )
+    return out
+
+
+def _notes(unit: GroupDetections, dets: list[Detection], linking: Linking) -> list[str]:
+    """One line each for a group where nothing links and an object with one detection."""
+    notes = []
+    where = f"scene {unit.scene_id:06d} group {unit.group_id}"
+    objs = sorted({d.obj_id for d in dets})
+    if len(dets) > 1 and all(len(s.members) == 1 for s in linking.sets):
+        notes.append(
+            f"{where}: nothing links ({len(dets)} detections, each a set of one); the "
+            "multi-view rows estimate each from its detection and its projected boxes"
+        )
+    for obj in objs:
+        mine = [k for k, d in enumerate(dets) if d.obj_id == obj]
+        if len(mine) == 1:
+            d = dets[mine[0]]
+            notes.append(
+                f"{where}: object {obj} has one detection (#{unit.indices[mine[0]]}, image "
+                f"{d.im_id}); its set is that detection and its projected boxes"
+            )
+    return notes
+
+
+def _link(
+    ev: SetEvaluator, unit: GroupDetections, group: ViewGroup, singles: list[_Single]
+) -> tuple[Linking, Linking, np.ndarray, float]:
+    """The linking of the RGB SurfEmb estimates, the GT links' sets, each detection's GT
+    instance (-1: none) and the linking's seconds."""
+    dets = [ev.detections[i] for i in unit.indices]
+    t0 = time.perf_counter()
+    objects = ev.link_objects(sorted({d.obj_id for d in dets}))
+    poses = np.array([s.est.cam_T_obj for s in singles]).reshape(-1, 4, 4)
+    linking = link_group(ev.ds, group, dets, poses, objects)
+    t_link = time.perf_counter() - t0
+    det_gt = match_detections(
+        np.array([d.im_id for d in dets], dtype=np.int64),
+        np.array([d.obj_id for d in dets], dtype=np.int64),
+        np.array([d.bbox for d in dets]).reshape(-1, 4),
+        np.array([d.score for d in dets]),
+        gt_boxes(ev.ds, unit.scene_id, unit.im_ids),
+    )
+    scores = np.array([d.score for d in dets])
+    gt_linking = link_group(
+        ev.ds, group, dets, poses, objects, members=gt_link_members(det_gt, scores)
+    )
+    return linking, gt_linking, det_gt, t_link
+
+
+def _set_key(linking: Linking, n: int) -> tuple:
+    """What determines a set's crops: its members and the member its pose comes from."""
+    s = linking.sets[n]
+    return tuple(sorted(s.members.items())), s.pose_from
+
+
+def _multi_view_rows(
+    ev: SetEvaluator,
+    unit: GroupDetections,
+    group: ViewGroup,
+    singles: list[_Single],
+    linkings: dict[str, Linking],
+    t_link: float,
+    valid: dict[int, set[int]],
+    prof: Profile,
+) -> dict[str, list]:
+    """EpiSurfEmb (unrefined and refined) on every set of each linking (``{"": linked,
+    "_gt_links": GT links}``), one row per image of the set's crops; ``row["set"]`` the
+    set's index in its linking. A row's ``time``: the set's seconds (its members' SurfEmb
+    estimates, its share of the linking, its estimate) shared by its images."""
+    cache: dict[tuple, tuple[CropSet, Any, float]] = {}
+    out: dict[str, list] = {}
+    for suffix, linking in linkings.items():
+        names = [gt_links_key(v) if suffix else v for v in DETECTION_LINKED_VARIANTS]
+        out.update({name: [] for name in names})
+        for n, s in enumerate(linking.sets):
+            key = _set_key(linking, n)
+            if key not in cache:
+                members = {im: ev.detections[unit.indices[d]] for im, d in s.members.items()}
+                with prof("crops"):
+                    crops = linked_set_crops(ev.ds, group, s, members, with_gt=ev.model.reads_gt)
+                t0 = time.perf_counter()
+                run = estimate_pose(crops, ev.model, ev.ds, config=ev.cfg, keys_cache=ev._keys)
+                t_est = time.perf_counter() - t0
+                what = "detections multi_view" if len(crops) > 1 else "detections single_view"
+                prof.add_estimate(f"{what} estimate", run.result.timings, t_est)
+                t_set = t_est + sum(singles[d].t for d in s.members.values())
+                cache[key] = (crops, run.result, t_set + t_link / len(linking.sets))
+            crops, res, t_set = cache[key]
+            worlds = (res.world_T_obj_unrefined, res.world_T_obj)
+            for name, world in zip(names, worlds, strict=True):
+                for v in crops.views:
+                    with prof("metrics"):
+                        row = ev._rows(
+                            replace(crops, views=[v]),
+                            world,
+                            res.score,
+                            t_set / len(crops.views),
+                            valid[v.im_id],
+                        )
+                    out[name] += [{**row[0], "set": n}]
+    return out
+
+
+def set_errors(rows: list[dict], sets: list[dict]) -> None:
+    """Each set's MSSD (/ diameter) against the GT instance its seed matches, in ``sets``'
+    ``mssd_rel`` by row name (None for a set of no GT instance)."""
+    for name, rs in rows.items():
+        for n, info in enumerate(sets):
+            err = [
+                r["mssd"][r["gt_ids"].index(info["gt_id"])]
+                for r in rs
+                if r["set"] == n and info["gt_id"] in r["gt_ids"]
+            ]
+            info.setdefault("mssd_rel", {})[name] = err[0] if err else None
+
+
+def run_group(ev: SetEvaluator, unit: GroupDetections, prof: Profile) -> dict[str, Any]:
+    """Every detection row of one view group (module doc) with the record's ``targets``
+    (per image: every target object with its GT indices and which are BOP targets),
+    ``linking`` (the sets, their quality against GT, the GT links' sets) and ``notes``
+    (nothing links, an object detected once). Rows' ``image_time``: the detector's time of
+    the image (where known) plus the row's seconds in that image."""
+    want = set(ev.s.variants) & set(DETECTION_VARIANTS)
+    group = ev.group(unit.scene_id, unit.group_id)
+    valid = {im: ev.valid_gt(unit.scene_id, im) for im in unit.im_ids}
+    ev._gt, ev._sensor_depth = {}, {}
+    rows: dict[str, list] = {v: [] for v in DETECTION_VARIANTS if v in want}
+    singles = _estimate_singles(ev, unit, want, prof)
+    _single_rows(ev, unit, singles, want, valid, prof, rows)
+    record: dict[str, Any] = {}
+    if want & set(DETECTION_LINKED_VARIANTS) and unit.indices:
+        with prof("linking"):
+            linking, gt_linking, det_gt, t_link = _link(ev, unit, group, singles)
+        dets = [ev.detections[i] for i in unit.indices]
+        mv = _multi_view_rows(
+            ev, unit, group, singles, {"": linking, "_gt_links": gt_linking}, t_link, valid, prof
+        )
+        sets, gt_sets = (_set_info(x, dets, det_gt, unit) for x in (linking, gt_linking))
+        set_errors({v: mv[v] for v in DETECTION_LINKED_VARIANTS}, sets)
+        set_errors({v: mv[gt_links_key(v)] for v in DETECTION_LINKED_VARIANTS}, gt_sets)
+        quality = link_quality([list(s.members.values()) for s in linking.sets], det_gt)
+        for v in DETECTION_LINKED_VARIANTS:
+            if v in want:
+                rows[v], rows[gt_links_key(v)] = mv[v], mv[gt_links_key(v)]
+        record["linking"] = {
+            "quality": asdict(quality),
+            "sets": sets,
+            "gt_link_sets": gt_sets,
+            "det_gt": det_gt.tolist(),
+        }
+        record["notes"] = _notes(unit, dets, linking)
+    _image_times(ev, unit, rows)
+    return {
+        "set": f"{unit.scene_id:06d}-{unit.group_id}-detections",
+        "kind": "detections",
+        "scene_id": unit.scene_id,
+        "group_id": unit.group_id,
+        "im_ids": list(unit.im_ids),
+        "targets": _targets(ev, unit, valid),
+        **rows,
+        **record,
+    }
+
+
+def _image_times(ev: SetEvaluator, unit: GroupDetections, rows: dict[str, list]) -> None:
+    """Each row's ``image_time``: its image's detector time (where the file gives one) plus
+    the seconds of the row's estimates in that image, as BOP's results files take it."""
+    det_time: dict[int, float] = {}
+    for i in unit.indices:
+        d = ev.detections[i]
+        if d.time != -1.0:
+            det_time[d.im_id] = max(det_time.get(d.im_id, 0.0), d.time)
+    for r in rows.values():
+        per_image: dict[int, float] = {}
+        for row in r:
+            per_image[row["im_id"]] = per_image.get(row["im_id"], 0.0) + row["time"]
+        for row in r:
+            row["image_time"] = per_image[row["im_id"]] + det_time.get(row["im_id"], 0.0)
+
+
+def _targets(
+    ev: SetEvaluator, unit: GroupDetections, valid: dict[int, set[int]]
+) -> list[dict[str, Any]]:
+    """Every target object of every image of the group, with its GT indices and which are
+    valid (BOP's ``inst_count`` most visible), so that targets without an estimate count as
+    misses."""
+    scene = ev.ds.scene(unit.scene_id)
+    out = []
+    for im in unit.im_ids:
+        gts = scene.gt(im)
+        for obj in sorted({g.obj_id for g in gts if g.gt_id in valid[im]}):
+            out.append(
+                {
+                    "im_id": im,
+                    "obj_id": obj,
+                    "gt_ids": [g.gt_id for g in gts if g.obj_id == obj],
+                    "is_target": [g.gt_id in valid[im] for g in gts if g.obj_id == obj],
+                }
+            )
+    return out
+
+
+__all__ = ["GroupDetections", "run_group", "set_errors"]
