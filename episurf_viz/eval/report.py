@@ -146,9 +146,11 @@ def scene_command(inst, settings: EvalSettings) -> str:
             + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
         )
     if get("gt_id") is None:  # a group's detections: the eval of its scene's detection rows
+        rows = [v.replace("_", "-") for v in settings.variants if v in DETECTION_VARIANTS]
         return (
             f"episurf-viz eval{dataset_arg} --scenes {get('scene_id')} --detections "
-            f"{shlex.quote(settings.detections)} --variants detections-single-view "
+            f"{shlex.quote(settings.detections)} --variants "
+            f"{','.join(rows) or 'detections-single-view'} "
             f"--seed {settings.seed} --model {settings.model}"
             + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
         )

@@ -51,7 +51,7 @@ def _records() -> list[dict]:
     img0 = {**common, "set": "000001-0-image0", "im_ids": [0], "targets": targets0}
     img1 = {**common, "set": "000001-0-image1", "im_ids": [1]}
     img1["targets"] = [{"obj_id": 3, "gt_ids": [0], "is_target": [True]}]
-    for v in DETECTION_VARIANTS:
+    for v in DETECTION_VARIANTS[:2]:
         img0[v], img1[v] = rows, []
     return [img0, img1]
 
@@ -66,7 +66,7 @@ def settings() -> EvalSettings:
         views=4,
         seed=0,
         diagnostics=False,
-        variants=DETECTION_VARIANTS,
+        variants=DETECTION_VARIANTS[:2],
         detections=str(root / "detections_simulated.json"),
     )
 
@@ -89,14 +89,14 @@ def test_detection_block_counts_as_bop_by_hand(settings):
     assert s["per_object"]["3"][SV] == 0.0  # the miss
     assert s["per_object"]["2"][SV] == pytest.approx((0.9 + 1.0 + 0.6) / 3)
     assert s["time_per_crop_s"][SV] == pytest.approx(0.5)
-    assert s["images_with_detections"] == 2 and s["sets"] == 0
+    assert s["detection_groups"] == 2 and s["sets"] == 0
     text = format_summary(s)
     assert "Detections:" in text and "GT:" not in text
     assert "Detections: SurfEmb 0.50 s" in text
 
 
 def test_detection_rows_results_file_has_every_estimate_with_its_image_time(settings, tmp_path):
-    paths = write_variant_csvs(_records(), tmp_path / "res.csv", DETECTION_VARIANTS)
+    paths = write_variant_csvs(_records(), tmp_path / "res.csv", DETECTION_VARIANTS[:2])
     assert [p.name for p in paths] == [
         "res.detections-single-view.csv",
         "res.detections-single-view-depth.csv",
