@@ -130,6 +130,14 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         help="with --detections: the linked set to estimate, its index in linking order, "
         ">= 0 (default: the set of the highest-scoring detection)",
     )
+    p.add_argument(
+        "--link-estimates",
+        choices=("one-view", "surfemb"),
+        default="one-view",
+        help="with --detections: the single-view estimates that are linked: one-view "
+        "(EpiSurfEmb's single-view branch with --preset's parameters, the default) or surfemb "
+        "(SurfEmb's infer.py configuration, what eval's detection rows link)",
+    )
     model_arg(p)
     preset_arg(p)
     seed_arg(p)

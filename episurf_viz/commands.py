@@ -235,6 +235,7 @@ def _prepare_scene_inputs(args: argparse.Namespace):
             device=args.device,
             preset=args.preset,
             progress=progress,
+            link_estimates=args.link_estimates,
         )
     finally:
         bar.close()

@@ -35,6 +35,9 @@ if TYPE_CHECKING:
 
 from episurf_viz.linked_set import LinkedDetections
 
+#: The single-view estimates a linked run links (:func:`single_view_estimates`).
+LINK_ESTIMATES = ("one-view", "surfemb")
+
 
 def scene_matches(dataset: BopDataset, scene_id: int, path: Path) -> list[MatchedDetection]:
     """Every detection of scene ``scene_id`` in ``path`` (file order), matched to its
@@ -100,20 +103,31 @@ def single_view_estimates(
     config: EstimatorConfig,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    estimates: str = "one-view",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The one-view estimate of each detection's crop (``scene --detection``'s path:
-    :func:`episurf_viz.scene_run.detection_crop_set`, the single-view method with
-    ``config``). Returns (N, 4, 4) ``cam_T_obj`` mm and (N,) the estimates' scores;
-    ``progress(done, total)`` after each."""
+    """The single-view estimate of each detection's crop
+    (:func:`episurf_viz.scene_run.detection_crop_set`): ``estimates`` ``one-view``,
+    ``scene --detection``'s path (EpiSurfEmb's single-view branch with ``config``), or
+    ``surfemb``, SurfEmb (infer.py, :mod:`core.estimator.surfemb_single_view`), the
+    estimates eval's detection rows link. Returns (N, 4, 4) ``cam_T_obj`` mm and (N,) the
+    estimates' scores; ``progress(done, total)`` after each."""
     from core.estimator.estimate import estimate_pose
+    from core.estimator.surfemb_single_view import surfemb_single_view
     from episurf_viz.scene_run import detection_crop_set
 
+    if estimates not in LINK_ESTIMATES:
+        raise DataError(f"--link-estimates {estimates}: expected one of {LINK_ESTIMATES}")
     poses, scores = [], []
     for k, match in enumerate(matches):
         crops = detection_crop_set(dataset, match, group.group_id)
-        run = estimate_pose(crops, model, dataset, config=config, device=device)
-        poses.append(np.asarray(run.result.cam_T_obj[0], dtype=np.float64))
-        scores.append(float(run.result.score))
+        if estimates == "surfemb":
+            est = surfemb_single_view(crops.views[0], model, dataset, config, device=device)
+            poses.append(np.asarray(est.cam_T_obj, dtype=np.float64))
+            scores.append(float(est.score))
+        else:
+            run = estimate_pose(crops, model, dataset, config=config, device=device)
+            poses.append(np.asarray(run.result.cam_T_obj[0], dtype=np.float64))
+            scores.append(float(run.result.score))
         if progress is not None:
             progress(k + 1, len(matches))
     return np.array(poses).reshape(-1, 4, 4), np.array(scores)
@@ -230,11 +244,14 @@ def link_chosen(
     link_set: int | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    estimates: str = "one-view",
 ) -> LinkedDetections:
-    """Estimate the chosen detections one by one (:func:`single_view_estimates`), link
-    them and choose the set (:func:`make_linked`)."""
+    """Estimate the chosen detections one by one (:func:`single_view_estimates` with
+    ``estimates``), link them and choose the set (:func:`make_linked`)."""
     mine = [choice.matches[k] for k in choice.linked]
-    poses, _ = single_view_estimates(dataset, choice.group, mine, model, config, device, progress)
+    poses, _ = single_view_estimates(
+        dataset, choice.group, mine, model, config, device, progress, estimates
+    )
     return make_linked(
         dataset,
         choice.path,
@@ -299,13 +316,15 @@ def prepare_linked_scene(
     preset: str = "reference",
     config: EstimatorConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    link_estimates: str = "one-view",
 ) -> tuple[SceneInputs, list[str]]:
     """:func:`episurf_viz.scene_run.prepare_scene` for a linked set: the inputs of the
     multi-view run on the chosen set's crops (every input checked before the model loads:
     :func:`choose_detections`, :func:`link_chosen`, :func:`set_crops`), and notes to print.
     When the object has one detection in the group, the inputs of the one-view run of it,
     with a note saying so. ``config``: default the
-    preset named ``preset`` with ``seed``; it also sets the single-view estimates."""
+    preset named ``preset`` with ``seed``; it also sets the single-view estimates, which
+    ``link_estimates`` chooses (:func:`single_view_estimates`)."""
     from core.config import preset_config
     from episurf_viz.paths import sample_scenes_path
     from episurf_viz.scene_run import load_model, prepare_scene, resolve_model_spec
@@ -334,7 +353,7 @@ def prepare_linked_scene(
         )
         return inputs, [note]
     mdl = load_model(spec, ds, seed=seed, device=device)
-    out = link_chosen(ds, choice, mdl, config, link_set, device, progress)
+    out = link_chosen(ds, choice, mdl, config, link_set, device, progress, link_estimates)
     note = nothing_links_note(out)
     return linked_inputs(ds, out, mdl, spec, config, device), [note] if note else []
 
