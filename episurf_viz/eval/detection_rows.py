@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -32,6 +32,7 @@ from core.estimator.linking import Linking
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.surfemb_single_view import SurfEmbEstimate
 from core.metrics.linking import gt_boxes, link_quality, match_detections
+from episurf_viz.eval.profile import Profile
 from episurf_viz.eval.settings import (
     DETECTION_LINKED_VARIANTS,
     DETECTION_VARIANTS,
@@ -39,8 +40,40 @@ from episurf_viz.eval.settings import (
 )
 
 if TYPE_CHECKING:
+    from core.config import EstimatorConfig
+    from core.data.bop import BopDataset
     from core.data.groups import ViewGroup
-    from episurf_viz.eval.sets import Profile, SetEvaluator
+    from core.data.surface import KeysCache
+    from core.estimator.linking import LinkObject
+    from core.models.base import CorrespondenceModel
+    from episurf_viz.eval.settings import EvalSettings
+
+
+class Evaluator(Protocol):
+    """What the rows need of the worker's evaluator
+    (:class:`episurf_viz.eval.sets.SetEvaluator`)."""
+
+    s: EvalSettings
+    ds: BopDataset
+    model: CorrespondenceModel
+    cfg: EstimatorConfig
+    keys: KeysCache
+    detections: list[Detection]
+
+    def start_unit(self) -> None: ...
+    def surfemb(self, view: CropView, prof: Profile) -> tuple[SurfEmbEstimate, float]: ...
+    def depth_refined(self, view: CropView, est: SurfEmbEstimate) -> np.ndarray: ...
+    def group(self, scene_id: int, group_id: int) -> ViewGroup: ...
+    def valid_gt(self, scene_id: int, im_id: int) -> set[int]: ...
+    def link_objects(self, obj_ids: list[int]) -> dict[int, LinkObject]: ...
+    def pose_rows(
+        self,
+        crops: CropSet,
+        world_T_obj: np.ndarray,
+        score: float,
+        t: float,
+        targets: set[int] | None = None,
+    ) -> list: ...
 
 
 @dataclass(frozen=True)
@@ -72,7 +105,7 @@ class _Single:
 
 
 def _single_rows(
-    ev: SetEvaluator,
+    ev: Evaluator,
     unit: GroupDetections,
     singles: list[_Single],
     want: set[str],
@@ -91,7 +124,7 @@ def _single_rows(
             world = s.view.world_T_cam @ cam_T_obj
             if name in want:
                 with prof("metrics"):
-                    row = ev._rows(one, world, s.est.score, t, valid[s.view.im_id])
+                    row = ev.pose_rows(one, world, s.est.score, t, valid[s.view.im_id])
                 rows[name] += [{**row[0], "detection": i}]
             refined = f"{name}_mv_refined"
             if refined not in want:
@@ -99,17 +132,17 @@ def _single_rows(
             t0 = time.perf_counter()
             with prof("multi-view refinement of single-view"):
                 world_r, _ = refine_over_views(
-                    ev.ds, one, ev.model, world, ev.cfg, keys_cache=ev._keys,
+                    ev.ds, one, ev.model, world, ev.cfg, keys_cache=ev.keys,
                     group_im_ids=unit.im_ids,
                 )  # fmt: skip
             t_r = t + time.perf_counter() - t0
             with prof("metrics"):
-                row = ev._rows(one, world_r, s.est.score, t_r, valid[s.view.im_id])
+                row = ev.pose_rows(one, world_r, s.est.score, t_r, valid[s.view.im_id])
             rows[refined] += [{**row[0], "detection": i}]
 
 
 def _estimate_singles(
-    ev: SetEvaluator, unit: GroupDetections, want: set[str], prof: Profile
+    ev: Evaluator, unit: GroupDetections, want: set[str], prof: Profile
 ) -> list[_Single]:
     """Every detection's crop, SurfEmb estimate and (with a depth row) depth refinement."""
     scene = ev.ds.scene(unit.scene_id)
@@ -118,12 +151,12 @@ def _estimate_singles(
     for i in unit.indices:
         with prof("crops"):
             view = detection_crop_view(scene, ev.detections[i])
-        est, t = ev._surfemb(view, prof)
+        est, t = ev.surfemb(view, prof)
         s = _Single(view, est, t)
         if depth:
             t0 = time.perf_counter()
             with prof("depth refinement"):
-                s.cam_T_obj_depth = ev._depth_refined(view, est)
+                s.cam_T_obj_depth = ev.depth_refined(view, est)
             s.t_depth = time.perf_counter() - t0
         out.append(s)
     return out
@@ -174,7 +207,7 @@ def _notes(unit: GroupDetections, dets: list[Detection], linking: Linking) -> li
 
 
 def _link(
-    ev: SetEvaluator, unit: GroupDetections, group: ViewGroup, singles: list[_Single]
+    ev: Evaluator, unit: GroupDetections, group: ViewGroup, singles: list[_Single]
 ) -> tuple[Linking, Linking, np.ndarray, float]:
     """The linking of the RGB SurfEmb estimates, the GT links' sets, each detection's GT
     instance (-1: none) and the linking's seconds."""
@@ -205,7 +238,7 @@ def _set_key(linking: Linking, n: int) -> tuple:
 
 
 def _multi_view_rows(
-    ev: SetEvaluator,
+    ev: Evaluator,
     unit: GroupDetections,
     group: ViewGroup,
     singles: list[_Single],
@@ -230,7 +263,7 @@ def _multi_view_rows(
                 with prof("crops"):
                     crops = linked_set_crops(ev.ds, group, s, members, with_gt=ev.model.reads_gt)
                 t0 = time.perf_counter()
-                run = estimate_pose(crops, ev.model, ev.ds, config=ev.cfg, keys_cache=ev._keys)
+                run = estimate_pose(crops, ev.model, ev.ds, config=ev.cfg, keys_cache=ev.keys)
                 t_est = time.perf_counter() - t0
                 what = "detections multi_view" if len(crops) > 1 else "detections single_view"
                 prof.add_estimate(f"{what} estimate", run.result.timings, t_est)
@@ -241,7 +274,7 @@ def _multi_view_rows(
             for name, world in zip(names, worlds, strict=True):
                 for v in crops.views:
                     with prof("metrics"):
-                        row = ev._rows(
+                        row = ev.pose_rows(
                             replace(crops, views=[v]),
                             world,
                             res.score,
@@ -265,7 +298,7 @@ def set_errors(rows: list[dict], sets: list[dict]) -> None:
             info.setdefault("mssd_rel", {})[name] = err[0] if err else None
 
 
-def run_group(ev: SetEvaluator, unit: GroupDetections, prof: Profile) -> dict[str, Any]:
+def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, Any]:
     """Every detection row of one view group (module doc) with the record's ``targets``
     (per image: every target object with its GT indices and which are BOP targets),
     ``linking`` (the sets, their quality against GT, the GT links' sets) and ``notes``
@@ -274,7 +307,7 @@ def run_group(ev: SetEvaluator, unit: GroupDetections, prof: Profile) -> dict[st
     want = set(ev.s.variants) & set(DETECTION_VARIANTS)
     group = ev.group(unit.scene_id, unit.group_id)
     valid = {im: ev.valid_gt(unit.scene_id, im) for im in unit.im_ids}
-    ev._gt, ev._sensor_depth = {}, {}
+    ev.start_unit()
     rows: dict[str, list] = {v: [] for v in DETECTION_VARIANTS if v in want}
     singles = _estimate_singles(ev, unit, want, prof)
     _single_rows(ev, unit, singles, want, valid, prof, rows)
@@ -313,7 +346,7 @@ def run_group(ev: SetEvaluator, unit: GroupDetections, prof: Profile) -> dict[st
     }
 
 
-def _image_times(ev: SetEvaluator, unit: GroupDetections, rows: dict[str, list]) -> None:
+def _image_times(ev: Evaluator, unit: GroupDetections, rows: dict[str, list]) -> None:
     """Each row's ``image_time``: its image's detector time (where the file gives one) plus
     the seconds of the row's estimates in that image, as BOP's results files take it."""
     det_time: dict[int, float] = {}
@@ -330,7 +363,7 @@ def _image_times(ev: SetEvaluator, unit: GroupDetections, rows: dict[str, list])
 
 
 def _targets(
-    ev: SetEvaluator, unit: GroupDetections, valid: dict[int, set[int]]
+    ev: Evaluator, unit: GroupDetections, valid: dict[int, set[int]]
 ) -> list[dict[str, Any]]:
     """Every target object of every image of the group, with its GT indices and which are
     valid (BOP's ``inst_count`` most visible), so that targets without an estimate count as

@@ -448,22 +448,7 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
         lines.append(f"FAILED sets ({len(summary['failed'])}; the others are in the table):")
         for f in summary["failed"]:
             lines.append(f"  {f['set']}: {f['reason']}   reproduce: {f['command']}")
-    by = names.get(summary.get("worst_by", "multi_view_refined"), "").strip()
-    if summary["worst"]:
-        lines.append(f"worst sets by {by} (open one in the debugger with its command):")
-    for w in summary["worst"]:
-        lines.append(
-            f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
-            f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
-        )
-    if summary.get("worst_detection_sets"):
-        by = _block_name(summary["worst_detection_sets_by"])
-        lines.append(f"worst linked detection sets by {by} (each with the command that opens it):")
-        for w in summary["worst_detection_sets"]:
-            lines.append(
-                f"  {w['set']} obj {w['obj_id']} ({w['views']} detections, GT {w['gt_id']}): "
-                f"MSSD {100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
-            )
+    lines += _worst_lines(summary)
     return "\n".join(lines)
 
 
@@ -486,4 +471,28 @@ def _linking_lines(summary: dict[str, Any]) -> list[str]:
             f"  {_block_name(v):<42} AR {ar:.3f} linked, {g['AR']:.3f} with GT links: "
             f"{g['lost']:+.3f} lost to linking"
         )
+    return lines
+
+
+def _worst_lines(summary: dict[str, Any]) -> list[str]:
+    """The worst instance sets and the worst linked detection sets, each with the command
+    that opens it."""
+    lines: list[str] = []
+    names = VARIANT_NAMES
+    by = names.get(summary.get("worst_by", "multi_view_refined"), "").strip()
+    if summary["worst"]:
+        lines.append(f"worst sets by {by} (open one in the debugger with its command):")
+    for w in summary["worst"]:
+        lines.append(
+            f"  {w['set']} obj {w['obj_id']} ({w['views']} views): MSSD "
+            f"{100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
+        )
+    if summary.get("worst_detection_sets"):
+        by = _block_name(summary["worst_detection_sets_by"])
+        lines.append(f"worst linked detection sets by {by} (each with the command that opens it):")
+        for w in summary["worst_detection_sets"]:
+            lines.append(
+                f"  {w['set']} obj {w['obj_id']} ({w['views']} detections, GT {w['gt_id']}): "
+                f"MSSD {100 * w['mssd_rel']:.1f} % of diameter   {w['command']}"
+            )
     return lines

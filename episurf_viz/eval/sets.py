@@ -27,7 +27,6 @@ from core.estimator.estimate import estimate_pose
 from core.estimator.linking import LinkObject, link_objects
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.problem import Normalisers
-from core.estimator.stages import timed
 from core.estimator.surfemb_single_view import SurfEmbEstimate, surfemb_single_view
 from core.metrics.pose_errors import mspd, mssd, symmetric_pixels, symmetric_points, vsd
 from core.metrics.recall import VSD_DELTA_TLESS, VSD_TAUS, valid_gt_mask
@@ -35,6 +34,7 @@ from core.metrics.symmetry import symmetry_transforms
 from core.trace import MemoryTrace
 from episurf_viz.eval.detection_rows import GroupDetections, run_group
 from episurf_viz.eval.diagnostics import stage_diagnostics
+from episurf_viz.eval.profile import Profile
 from episurf_viz.eval.settings import (
     DEPTH_VARIANTS,
     SINGLE_VIEW_VARIANTS,
@@ -103,28 +103,6 @@ def ungrouped_detections_note(
     )
 
 
-_CPU = torch.device("cpu")
-
-
-class Profile:
-    """Seconds spent per part of a set's evaluation (``with prof("part"): ...`` adds up)."""
-
-    def __init__(self) -> None:
-        self.seconds: dict[str, float] = {}
-
-    def __call__(self, part: str):
-        return timed(self.seconds, part, _CPU)
-
-    def add(self, part: str, seconds: float) -> None:
-        self.seconds[part] = self.seconds.get(part, 0.0) + seconds
-
-    def add_estimate(self, what: str, timings: dict[str, float], total: float) -> None:
-        """An estimate's own stage timings as ``what/<stage>`` (the rest as ``what/other``)."""
-        for stage, t in timings.items():
-            self.add(f"{what}/{stage}", t)
-        self.add(f"{what}/other", max(0.0, total - sum(timings.values())))
-
-
 class SetEvaluator:
     """Estimates and scores instance sets (one per worker process)."""
 
@@ -141,7 +119,7 @@ class SetEvaluator:
         self._gt: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor, np.ndarray]] = {}
         self._sensor_depth: dict[int, np.ndarray] = {}  # the set's depth images, read once
         self._normalisers = Normalisers()  # the set's crops, estimated together and alone
-        self._keys: KeysCache = {}  # the model's keys of each object's surface samples
+        self.keys: KeysCache = {}  # the model's keys of each object's surface samples
         self._groups: dict[tuple[int, int], ViewGroup] | None = None  # (scene, group) -> group
         self.detections: list[Detection] = (
             read_detections(settings.detections, self.ds) if settings.detections else []
@@ -187,8 +165,12 @@ class SetEvaluator:
             res = run.result
             out["time_multi_s"] = t_multi
             with prof("metrics"):
-                out["multi_view"] = self._rows(crops, res.world_T_obj_unrefined, res.score, t_multi)
-                out["multi_view_refined"] = self._rows(crops, res.world_T_obj, res.score, t_multi)
+                out["multi_view"] = self.pose_rows(
+                    crops, res.world_T_obj_unrefined, res.score, t_multi
+                )
+                out["multi_view_refined"] = self.pose_rows(
+                    crops, res.world_T_obj, res.score, t_multi
+                )
             if trace is not None:
                 with prof("diagnostics"):
                     out["diagnostics"] = stage_diagnostics(crops, trace, res, self.ds)
@@ -208,7 +190,7 @@ class SetEvaluator:
             self.ds,
             config=self.cfg,
             trace=trace,
-            keys_cache=self._keys,
+            keys_cache=self.keys,
             normalisers=self._normalisers,
         )
 
@@ -225,12 +207,12 @@ class SetEvaluator:
                 det = gt_detection(self.ds, crops.scene_id, v.im_id, v.gt_id)
                 view = detection_crop_view(self.ds.scene(crops.scene_id), det)
             one = replace(crops, views=[view])
-            est, t_sv = self._surfemb(view, prof)
+            est, t_sv = self.surfemb(view, prof)
             starts = {"single_view": (view.world_T_cam @ est.cam_T_obj, t_sv)}
             if want & set(DEPTH_VARIANTS):
                 t0 = time.perf_counter()
                 with prof("depth refinement"):
-                    cam_T_obj = self._depth_refined(view, est)
+                    cam_T_obj = self.depth_refined(view, est)
                 starts["single_view_depth"] = (
                     view.world_T_cam @ cam_T_obj,
                     t_sv + time.perf_counter() - t0,
@@ -238,7 +220,7 @@ class SetEvaluator:
             for name, (world, t) in starts.items():
                 if name in want:
                     with prof("metrics"):
-                        rows[name] += self._rows(one, world, est.score, t)
+                        rows[name] += self.pose_rows(one, world, est.score, t)
                 refined = f"{name}_mv_refined"
                 if refined in want:
                     t0 = time.perf_counter()
@@ -249,23 +231,27 @@ class SetEvaluator:
                             self.model,
                             world,
                             self.cfg,
-                            keys_cache=self._keys,
+                            keys_cache=self.keys,
                             group_im_ids=self._group_im_ids(crops),
                         )
                     t_r = t + time.perf_counter() - t0
                     with prof("metrics"):
-                        rows[refined] += self._rows(one, world_r, est.score, t_r)
+                        rows[refined] += self.pose_rows(one, world_r, est.score, t_r)
         for name, r in rows.items():
             if name in want:
                 out[name] = r
 
-    def _surfemb(self, view: CropView, prof: Profile) -> tuple[SurfEmbEstimate, float]:
+    def surfemb(self, view: CropView, prof: Profile) -> tuple[SurfEmbEstimate, float]:
         """SurfEmb (infer.py) on one crop with the worker's keys, and its seconds."""
         t0 = time.perf_counter()
-        est = surfemb_single_view(view, self.model, self.ds, self.cfg, keys_cache=self._keys)
+        est = surfemb_single_view(view, self.model, self.ds, self.cfg, keys_cache=self.keys)
         t = time.perf_counter() - t0
         prof.add_estimate("surfemb estimate", est.timings, t)
         return est, t
+
+    def start_unit(self) -> None:
+        """Forget the previous unit's GT renders and depth images."""
+        self._gt, self._sensor_depth = {}, {}
 
     def valid_gt(self, scene_id: int, im_id: int) -> set[int]:
         """The GT indices of an image that are BOP targets (:func:`valid_gt_mask` with the
@@ -297,7 +283,7 @@ class SetEvaluator:
         """Every image of the view group of ``crops`` (the reference refines over them all)."""
         return self.group(crops.scene_id, crops.group_id).im_ids
 
-    def _depth_refined(self, view: CropView, est: SurfEmbEstimate) -> np.ndarray:
+    def depth_refined(self, view: CropView, est: SurfEmbEstimate) -> np.ndarray:
         """(4, 4) ``cam_T_obj`` (mm) of a SurfEmb estimate after SurfEmb's depth refinement
         (``infer_refine_depth.py``; the estimate itself where it finds no pixel to use)."""
         p = est.problem
@@ -320,7 +306,7 @@ class SetEvaluator:
             self._sensor_depth[im_id] = self.ds.scene(scene_id).depth(im_id)
         return self._sensor_depth[im_id]
 
-    def _rows(
+    def pose_rows(
         self,
         crops: CropSet,
         world_T_obj: np.ndarray,
