@@ -112,10 +112,16 @@ def _single_rows(
     valid: dict[int, set[int]],
     prof: Profile,
     rows: dict[str, list],
+    linking: Linking | None = None,
 ) -> None:
     """The per-detection rows: SurfEmb, + depth, and the multi-view refinement of each over
-    the group's views."""
-    for i, s in zip(unit.indices, singles, strict=True):
+    the group's views (``given_refine_views="linked"``: over the views of the members of
+    the detection's set in ``linking``)."""
+    cfg, views = replace(ev.cfg, given_refine_views="group"), {}
+    if ev.cfg.given_refine_views == "linked" and linking is not None:
+        for ls in linking.sets:
+            views.update({d: tuple(sorted(ls.members)) for d in ls.members.values()})
+    for k, (i, s) in enumerate(zip(unit.indices, singles, strict=True)):
         one = CropSet(unit.scene_id, unit.group_id, -1, s.view.obj_id, [s.view], None)
         poses = {"detections_single_view": (s.est.cam_T_obj, s.t)}
         if s.cam_T_obj_depth is not None:
@@ -132,8 +138,8 @@ def _single_rows(
             t0 = time.perf_counter()
             with prof("multi-view refinement of single-view"):
                 world_r, _ = refine_over_views(
-                    ev.ds, one, ev.model, world, ev.cfg, keys_cache=ev.keys,
-                    group_im_ids=unit.im_ids,
+                    ev.ds, one, ev.model, world, cfg, keys_cache=ev.keys,
+                    group_im_ids=views.get(k, unit.im_ids),
                 )  # fmt: skip
             t_r = t + time.perf_counter() - t0
             with prof("metrics"):
@@ -310,22 +316,25 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
     ev.start_unit()
     rows: dict[str, list] = {v: [] for v in DETECTION_VARIANTS if v in want}
     singles = _estimate_singles(ev, unit, want, prof)
-    _single_rows(ev, unit, singles, want, valid, prof, rows)
     record: dict[str, Any] = {}
-    if want & set(DETECTION_LINKED_VARIANTS) and unit.indices:
+    linked_refine = ev.cfg.given_refine_views == "linked" and any("mv_refined" in v for v in want)
+    if not (want & set(DETECTION_LINKED_VARIANTS) or linked_refine) or not unit.indices:
+        _single_rows(ev, unit, singles, want, valid, prof, rows)
+    else:
         with prof("linking"):
             linking, gt_linking, det_gt, t_link = _link(ev, unit, group, singles)
+        _single_rows(ev, unit, singles, want, valid, prof, rows, linking)
         dets = [ev.detections[i] for i in unit.indices]
-        mv = _multi_view_rows(
-            ev, unit, group, singles, {"": linking, "_gt_links": gt_linking}, t_link, valid, prof
-        )
         sets, gt_sets = (_set_info(x, dets, det_gt, unit) for x in (linking, gt_linking))
-        set_errors({v: mv[v] for v in DETECTION_LINKED_VARIANTS}, sets)
-        set_errors({v: mv[gt_links_key(v)] for v in DETECTION_LINKED_VARIANTS}, gt_sets)
+        if want & set(DETECTION_LINKED_VARIANTS):
+            links = {"": linking, "_gt_links": gt_linking}
+            mv = _multi_view_rows(ev, unit, group, singles, links, t_link, valid, prof)
+            set_errors({v: mv[v] for v in DETECTION_LINKED_VARIANTS}, sets)
+            set_errors({v: mv[gt_links_key(v)] for v in DETECTION_LINKED_VARIANTS}, gt_sets)
+            for v in DETECTION_LINKED_VARIANTS:
+                if v in want:
+                    rows[v], rows[gt_links_key(v)] = mv[v], mv[gt_links_key(v)]
         quality = link_quality([list(s.members.values()) for s in linking.sets], det_gt)
-        for v in DETECTION_LINKED_VARIANTS:
-            if v in want:
-                rows[v], rows[gt_links_key(v)] = mv[v], mv[gt_links_key(v)]
         record["linking"] = {
             "quality": asdict(quality),
             "sets": sets,

@@ -230,3 +230,38 @@ def test_detections_in_no_view_group_are_said_and_the_rest_counted(tmp_path):
     ) in out
     line = next(ln for ln in out.splitlines() if ln.startswith("SurfEmb"))
     assert int(line.split()[-2]) > 0  # the row's targets, counted
+
+
+@pytest.mark.slow
+def test_linked_refine_views_refine_a_detection_over_its_sets_views(tmp_path):
+    """``given_refine_views="linked"``: a detection alone in its set is refined over its own
+    view only, the pose ``refine_over_views`` gives over that image."""
+    from dataclasses import replace
+
+    from conftest import FAST_TEST_CONFIG
+
+    from core.data.crops import CropSet, detection_crop_view
+    from core.estimator.multiview_refine import refine_over_views
+
+    (det,) = _sample_detections(lambda d: d["category_id"] == 1 and d["image_id"] == 6)
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps([det]))
+    cfg = replace(FAST_TEST_CONFIG, given_refine_views="linked")
+    settings = replace(
+        _settings(path, ("detections_single_view", "detections_single_view_mv_refined")),
+        config=json.dumps(cfg.to_dict(), sort_keys=True),
+    )
+    ev = SetEvaluator(settings)
+    (unit,) = detection_units(ev.ds, ev.detections, _first_set_of_group(ev.ds), 4)
+    rec = ev.run(unit)
+    (row,) = rec["detections_single_view"]
+    (refined,) = rec["detections_single_view_mv_refined"]
+    view = detection_crop_view(ev.ds.scene(1), ev.detections[0])
+    one = CropSet(1, 0, -1, 1, [view], None)
+    start = view.world_T_cam @ np.array(row["cam_T_obj"])
+    want, crops = refine_over_views(
+        ev.ds, one, ev.model, start, replace(cfg, given_refine_views="group"), group_im_ids=(6,)
+    )
+    assert [v.im_id for v in crops.views] == [6]
+    # the start pose went through the world frame and back: BFGS moves it by rounding only
+    np.testing.assert_allclose(view.cam_T_world @ want, refined["cam_T_obj"], atol=1e-4)
