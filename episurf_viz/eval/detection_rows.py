@@ -28,7 +28,7 @@ from core.data.crops import CropSet, CropView, detection_crop_view
 from core.data.detections import Detection
 from core.estimator.estimate import estimate_pose
 from core.estimator.link_groups import gt_link_members, link_group, linked_set_crops
-from core.estimator.linking import Linking
+from core.estimator.linking import InstanceSet, Linking
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.surfemb_single_view import SurfEmbEstimate
 from core.metrics.linking import gt_boxes, link_quality, match_detections
@@ -243,6 +243,29 @@ def _set_key(linking: Linking, n: int) -> tuple:
     return tuple(sorted(s.members.items())), s.pose_from
 
 
+def _set_estimate(
+    ev: Evaluator,
+    unit: GroupDetections,
+    group: ViewGroup,
+    linked: InstanceSet,
+    prof: Profile,
+) -> tuple[CropSet, Any | None, float, str | None]:
+    """EpiSurfEmb on one set's crops: the crops, the result (None where the estimator found
+    no hypothesis), its seconds and, then, the reason."""
+    members = {im: ev.detections[unit.indices[d]] for im, d in linked.members.items()}
+    with prof("crops"):
+        crops = linked_set_crops(ev.ds, group, linked, members, with_gt=ev.model.reads_gt)
+    t0 = time.perf_counter()
+    try:
+        run = estimate_pose(crops, ev.model, ev.ds, config=ev.cfg, keys_cache=ev.keys)
+    except RuntimeError as e:  # no hypothesis survived: the set has no estimate
+        return crops, None, time.perf_counter() - t0, str(e)
+    t_est = time.perf_counter() - t0
+    what = "detections multi_view" if len(crops) > 1 else "detections single_view"
+    prof.add_estimate(f"{what} estimate", run.result.timings, t_est)
+    return crops, run.result, t_est, None
+
+
 def _multi_view_rows(
     ev: Evaluator,
     unit: GroupDetections,
@@ -252,30 +275,32 @@ def _multi_view_rows(
     t_link: float,
     valid: dict[int, set[int]],
     prof: Profile,
-) -> dict[str, list]:
+) -> tuple[dict[str, list], list[str]]:
     """EpiSurfEmb (unrefined and refined) on every set of each linking (``{"": linked,
     "_gt_links": GT links}``), one row per image of the set's crops; ``row["set"]`` the
     set's index in its linking. A row's ``time``: the set's seconds (its members' SurfEmb
-    estimates, its share of the linking, its estimate) shared by its images."""
-    cache: dict[tuple, tuple[CropSet, Any, float]] = {}
+    estimates, its share of the linking, its estimate) shared by its images. Also a note
+    for each set without an estimate (no hypothesis survived: its targets are misses)."""
+    cache: dict[tuple, tuple[CropSet, Any, float, str | None]] = {}
     out: dict[str, list] = {}
+    notes = []
     for suffix, linking in linkings.items():
         names = [gt_links_key(v) if suffix else v for v in DETECTION_LINKED_VARIANTS]
         out.update({name: [] for name in names})
         for n, s in enumerate(linking.sets):
             key = _set_key(linking, n)
             if key not in cache:
-                members = {im: ev.detections[unit.indices[d]] for im, d in s.members.items()}
-                with prof("crops"):
-                    crops = linked_set_crops(ev.ds, group, s, members, with_gt=ev.model.reads_gt)
-                t0 = time.perf_counter()
-                run = estimate_pose(crops, ev.model, ev.ds, config=ev.cfg, keys_cache=ev.keys)
-                t_est = time.perf_counter() - t0
-                what = "detections multi_view" if len(crops) > 1 else "detections single_view"
-                prof.add_estimate(f"{what} estimate", run.result.timings, t_est)
+                crops, res, t_est, why = _set_estimate(ev, unit, group, s, prof)
                 t_set = t_est + sum(singles[d].t for d in s.members.values())
-                cache[key] = (crops, run.result, t_set + t_link / len(linking.sets))
-            crops, res, t_set = cache[key]
+                cache[key] = (crops, res, t_set + t_link / len(linking.sets), why)
+            crops, res, t_set, why = cache[key]
+            if res is None:
+                what = "with GT links" if suffix else "linked"
+                notes.append(
+                    f"scene {unit.scene_id:06d} group {unit.group_id}: set {n} ({what}, object "
+                    f"{s.obj_id}) has no estimate: {why}"
+                )
+                continue
             worlds = (res.world_T_obj_unrefined, res.world_T_obj)
             for name, world in zip(names, worlds, strict=True):
                 for v in crops.views:
@@ -288,7 +313,7 @@ def _multi_view_rows(
                             valid[v.im_id],
                         )
                     out[name] += [{**row[0], "set": n}]
-    return out
+    return out, notes
 
 
 def set_errors(rows: list[dict], sets: list[dict]) -> None:
@@ -326,9 +351,10 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
         _single_rows(ev, unit, singles, want, valid, prof, rows, linking)
         dets = [ev.detections[i] for i in unit.indices]
         sets, gt_sets = (_set_info(x, dets, det_gt, unit) for x in (linking, gt_linking))
+        failed: list[str] = []
         if want & set(DETECTION_LINKED_VARIANTS):
             links = {"": linking, "_gt_links": gt_linking}
-            mv = _multi_view_rows(ev, unit, group, singles, links, t_link, valid, prof)
+            mv, failed = _multi_view_rows(ev, unit, group, singles, links, t_link, valid, prof)
             set_errors({v: mv[v] for v in DETECTION_LINKED_VARIANTS}, sets)
             set_errors({v: mv[gt_links_key(v)] for v in DETECTION_LINKED_VARIANTS}, gt_sets)
             for v in DETECTION_LINKED_VARIANTS:
@@ -341,7 +367,7 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
             "gt_link_sets": gt_sets,
             "det_gt": det_gt.tolist(),
         }
-        record["notes"] = _notes(unit, dets, linking)
+        record["notes"] = _notes(unit, dets, linking) + failed
     _image_times(ev, unit, rows)
     return {
         "set": f"{unit.scene_id:06d}-{unit.group_id}-detections",
