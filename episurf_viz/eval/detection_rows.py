@@ -168,9 +168,7 @@ def _estimate_singles(
     return out
 
 
-def _set_info(
-    linking: Linking, dets: list[Detection], det_gt: np.ndarray, unit: GroupDetections
-) -> list[dict[str, Any]]:
+def _set_info(linking: Linking, det_gt: np.ndarray, unit: GroupDetections) -> list[dict[str, Any]]:
     """Each set of a linking as the record keeps it: object, members (im_id -> file index),
     the GT instance its seed matches (-1: none), its index among its object's sets (what
     ``scene --link-set`` takes), the projected views and why a one-member set is alone."""
@@ -350,7 +348,7 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
             linking, gt_linking, det_gt, t_link = _link(ev, unit, group, singles)
         _single_rows(ev, unit, singles, want, valid, prof, rows, linking)
         dets = [ev.detections[i] for i in unit.indices]
-        sets, gt_sets = (_set_info(x, dets, det_gt, unit) for x in (linking, gt_linking))
+        sets, gt_sets = (_set_info(x, det_gt, unit) for x in (linking, gt_linking))
         failed: list[str] = []
         if want & set(DETECTION_LINKED_VARIANTS):
             links = {"": linking, "_gt_links": gt_linking}
