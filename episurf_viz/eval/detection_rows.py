@@ -27,11 +27,16 @@ import numpy as np
 from core.data.crops import CropSet, CropView, detection_crop_view
 from core.data.detections import Detection
 from core.estimator.estimate import estimate_pose
-from core.estimator.link_groups import gt_link_members, link_group, linked_set_crops
+from core.estimator.link_groups import (
+    GroupLinking,
+    gt_link_members,
+    link_and_measure,
+    link_group,
+    linked_set_crops,
+)
 from core.estimator.linking import InstanceSet, Linking
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.surfemb_single_view import SurfEmbEstimate
-from core.metrics.linking import gt_boxes, link_quality, match_detections
 from episurf_viz.eval.profile import Profile
 from episurf_viz.eval.settings import (
     DETECTION_LINKED_VARIANTS,
@@ -212,27 +217,19 @@ def _notes(unit: GroupDetections, dets: list[Detection], linking: Linking) -> li
 
 def _link(
     ev: Evaluator, unit: GroupDetections, group: ViewGroup, singles: list[_Single]
-) -> tuple[Linking, Linking, np.ndarray, float]:
-    """The linking of the RGB SurfEmb estimates, the GT links' sets, each detection's GT
-    instance (-1: none) and the linking's seconds."""
+) -> tuple[GroupLinking, Linking, float]:
+    """The linking of the RGB SurfEmb estimates measured against GT
+    (:func:`core.estimator.link_groups.link_and_measure`: each detection's GT instance, the
+    links' quality), the GT links' sets and the linking's seconds."""
     dets = [ev.detections[i] for i in unit.indices]
     t0 = time.perf_counter()
     objects = ev.link_objects(sorted({d.obj_id for d in dets}))
     poses = np.array([s.est.cam_T_obj for s in singles]).reshape(-1, 4, 4)
-    linking = link_group(ev.ds, group, dets, poses, objects)
+    (measured,) = link_and_measure(ev.ds, [group], dets, poses, objects)
     t_link = time.perf_counter() - t0
-    det_gt = match_detections(
-        np.array([d.im_id for d in dets], dtype=np.int64),
-        np.array([d.obj_id for d in dets], dtype=np.int64),
-        np.array([d.bbox for d in dets]).reshape(-1, 4),
-        np.array([d.score for d in dets]),
-        gt_boxes(ev.ds, unit.scene_id, unit.im_ids),
-    )
-    scores = np.array([d.score for d in dets])
-    gt_linking = link_group(
-        ev.ds, group, dets, poses, objects, members=gt_link_members(det_gt, scores)
-    )
-    return linking, gt_linking, det_gt, t_link
+    members = gt_link_members(measured.det_gt, np.array([d.score for d in dets]))
+    gt_linking = link_group(ev.ds, group, dets, poses, objects, members=members)
+    return measured, gt_linking, t_link
 
 
 def _set_key(linking: Linking, n: int) -> tuple:
@@ -345,7 +342,8 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
         _single_rows(ev, unit, singles, want, valid, prof, rows)
     else:
         with prof("linking"):
-            linking, gt_linking, det_gt, t_link = _link(ev, unit, group, singles)
+            measured, gt_linking, t_link = _link(ev, unit, group, singles)
+        linking, det_gt = measured.linking, measured.det_gt
         _single_rows(ev, unit, singles, want, valid, prof, rows, linking)
         dets = [ev.detections[i] for i in unit.indices]
         sets, gt_sets = (_set_info(x, det_gt, unit) for x in (linking, gt_linking))
@@ -358,9 +356,8 @@ def run_group(ev: Evaluator, unit: GroupDetections, prof: Profile) -> dict[str, 
             for v in DETECTION_LINKED_VARIANTS:
                 if v in want:
                     rows[v], rows[gt_links_key(v)] = mv[v], mv[gt_links_key(v)]
-        quality = link_quality([list(s.members.values()) for s in linking.sets], det_gt)
         record["linking"] = {
-            "quality": asdict(quality),
+            "quality": asdict(measured.quality),
             "sets": sets,
             "gt_link_sets": gt_sets,
             "det_gt": det_gt.tolist(),
