@@ -306,7 +306,8 @@ def _linking_summary(
         if v in variants:
             rec = recalls(_items(results, gt_links_key(v)))
             ar = {k: rec[k] for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "n")}
-            out["gt_links"][v] = {**ar, "lost": rec["AR"] - summary["variants"][v]["AR"]}
+            lost = rec["AR"] - summary["variants"][v]["AR"]
+            out["gt_links"][v] = {**ar, "lost": 0.0 if abs(lost) < 1e-12 else lost}
     summary["linking"] = out
     ranked = [v for v in DETECTION_LINKED_VARIANTS if v in variants][-1:]
     worst = []
@@ -433,10 +434,12 @@ def format_summary(summary: dict[str, Any], profile: bool = False) -> str:
     if "mean_time_per_set_s" in summary:
         timing += f"; {summary['mean_time_per_set_s']:.1f} s per set in all"
     lines.append(timing)
-    if profile and "profile_mean_s" in summary:
-        prof = summary["profile_mean_s"]
+    for key, unit in (("profile_mean_s", "set"), ("detections_profile_mean_s", "detection group")):
+        if not profile or key not in summary:
+            continue
+        prof = summary[key]
         total = sum(prof.values()) or 1.0
-        lines.append("seconds per set, by part (mean over sets; --profile):")
+        lines.append(f"seconds per {unit}, by part (mean over {unit}s; --profile):")
         for part, t in sorted(prof.items(), key=lambda kv: -kv[1]):
             lines.append(f"  {part:<44}{t:>8.2f} s {100 * t / total:>5.1f} %")
     if "diagnostics_mean" in summary:
@@ -469,7 +472,7 @@ def _linking_lines(summary: dict[str, Any]) -> list[str]:
         ar = summary["variants"][v]["AR"]
         lines.append(
             f"  {_block_name(v):<42} AR {ar:.3f} linked, {g['AR']:.3f} with GT links: "
-            f"{g['lost']:+.3f} lost to linking"
+            f"{g['lost']:+.4f} lost to linking (negative: linking gains)"
         )
     return lines
 
