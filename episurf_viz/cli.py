@@ -132,11 +132,12 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--link-estimates",
-        choices=("one-view", "surfemb"),
+        choices=("one-view", "surfemb", "surfemb-depth"),
         default="one-view",
         help="with --detections: the single-view estimates that are linked: one-view "
-        "(EpiSurfEmb's single-view branch with --preset's parameters, the default) or surfemb "
-        "(SurfEmb's infer.py configuration, what eval's detection rows link)",
+        "(EpiSurfEmb's single-view branch with --preset's parameters, the default), surfemb "
+        "(SurfEmb's infer.py configuration) or surfemb-depth (that, depth-refined), the "
+        "estimates eval --link-estimates links",
     )
     model_arg(p)
     preset_arg(p)

@@ -36,7 +36,7 @@ if TYPE_CHECKING:
 from episurf_viz.linked_set import LinkedDetections
 
 #: The single-view estimates a linked run links (:func:`single_view_estimates`).
-LINK_ESTIMATES = ("one-view", "surfemb")
+LINK_ESTIMATES = ("one-view", "surfemb", "surfemb-depth")
 
 
 def scene_matches(dataset: BopDataset, scene_id: int, path: Path) -> list[MatchedDetection]:
@@ -108,21 +108,32 @@ def single_view_estimates(
     """The single-view estimate of each detection's crop
     (:func:`episurf_viz.scene_run.detection_crop_set`): ``estimates`` ``one-view``,
     ``scene --detection``'s path (EpiSurfEmb's single-view branch with ``config``), or
-    ``surfemb``, SurfEmb (infer.py, :mod:`core.estimator.surfemb_single_view`), the
-    estimates eval's detection rows link. Returns (N, 4, 4) ``cam_T_obj`` mm and (N,) the
-    estimates' scores; ``progress(done, total)`` after each."""
+    ``surfemb``, SurfEmb (infer.py, :mod:`core.estimator.surfemb_single_view`), or
+    ``surfemb-depth``, SurfEmb's estimate depth-refined (``infer_refine_depth.py``): the
+    estimates eval's detection rows link (``eval --link-estimates``). Returns (N, 4, 4)
+    ``cam_T_obj`` mm and (N,) the estimates' scores; ``progress(done, total)`` after each."""
     from core.estimator.estimate import estimate_pose
-    from core.estimator.surfemb_single_view import surfemb_single_view
+    from core.estimator.surfemb_single_view import surfemb_depth_refined, surfemb_single_view
+    from core.synth.render_gl import GLRenderer
     from episurf_viz.scene_run import detection_crop_set
+
+    renderers: dict[int, GLRenderer] = {}
 
     if estimates not in LINK_ESTIMATES:
         raise DataError(f"--link-estimates {estimates}: expected one of {LINK_ESTIMATES}")
     poses, scores = [], []
     for k, match in enumerate(matches):
         crops = detection_crop_set(dataset, match, group.group_id)
-        if estimates == "surfemb":
-            est = surfemb_single_view(crops.views[0], model, dataset, config, device=device)
-            poses.append(np.asarray(est.cam_T_obj, dtype=np.float64))
+        if estimates.startswith("surfemb"):
+            view = crops.views[0]
+            est = surfemb_single_view(view, model, dataset, config, device=device)
+            pose = est.cam_T_obj
+            if estimates == "surfemb-depth":
+                r = est.problem.r
+                renderers.setdefault(r, GLRenderer(r, r))
+                depth = dataset.scene(view.scene_id).depth(view.im_id)
+                pose = surfemb_depth_refined(view, est, dataset, renderers[r], depth)
+            poses.append(np.asarray(pose, dtype=np.float64))
             scores.append(float(est.score))
         else:
             run = estimate_pose(crops, model, dataset, config=config, device=device)

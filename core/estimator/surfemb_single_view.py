@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -33,6 +34,7 @@ from core.config import EstimatorConfig
 from core.data.bop import BopDataset
 from core.data.crops import CropSet, CropView
 from core.data.surface import KeysCache
+from core.estimator.depth_refine import depth_refine
 from core.estimator.problem import Normalisers, Problem
 from core.estimator.single_view import SingleViewConfig, single_view_hypotheses
 from core.estimator.stages import (
@@ -44,6 +46,9 @@ from core.estimator.stages import (
 )
 from core.models.base import CorrespondenceModel
 from core.trace import NullTrace, Trace
+
+if TYPE_CHECKING:
+    from core.synth.render_gl import GLRenderer
 
 #: The fields of :class:`~core.config.EstimatorConfig` that ``surfemb/scripts/infer.py`` sets:
 #: ``estimate_pose``'s defaults (``alpha``, ``max_poses``, ``max_pose_evaluations``,
@@ -156,3 +161,31 @@ def surfemb_single_view(
         timings=res.timings,
         problem=problem,
     )
+
+
+def surfemb_depth_refined(
+    view: CropView,
+    estimate: SurfEmbEstimate,
+    dataset: BopDataset,
+    renderer: GLRenderer,
+    sensor_depth: np.ndarray,
+) -> np.ndarray:
+    """(4, 4) ``cam_T_obj`` (mm) of a SurfEmb estimate of ``view`` after SurfEmb's depth
+    refinement (:func:`core.estimator.depth_refine.depth_refine`, ``infer_refine_depth.py``;
+    the estimate itself where it finds no pixel to use). ``renderer``: a
+    :class:`core.synth.render_gl.GLRenderer` of the crop's size (``r x r``, the model's
+    output resolution), which renders the estimate's depth; ``sensor_depth``: (H, W) the
+    image's depth, mm."""
+    p = estimate.problem
+    mesh = dataset.mesh(p.obj_id)
+    depth_render = renderer.depth_only([mesh], [estimate.cam_T_obj], view.K_crop)
+    ref = depth_refine(
+        estimate.cam_T_obj,
+        p.mask_logits[0].cpu().numpy(),
+        p.queries[0].reshape(p.r, p.r, -1).cpu().numpy(),
+        view.K_crop,
+        view.K,
+        sensor_depth,
+        depth_render,
+    )
+    return ref.cam_T_obj

@@ -78,6 +78,13 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     )
     _detections_arg(p)
     p.add_argument(
+        "--link-estimates",
+        choices=("surfemb", "surfemb-depth"),
+        default="surfemb",
+        help="with --detections: the single-view estimates linked across views, SurfEmb's RGB "
+        "estimates (the default) or their depth refinements (needs depth images)",
+    )
+    p.add_argument(
         "--ray",
         nargs="?",
         const="local",
@@ -181,6 +188,19 @@ def _available_variants(
     return variants
 
 
+def _check_depth_for_linking(args: argparse.Namespace, ds: BopDataset) -> None:
+    """DataError when ``--link-estimates surfemb-depth`` meets a chosen scene without depth
+    images."""
+    from episurf_viz.eval.sets import list_sets
+
+    for i in sorted({s.scene_id for s in list_sets(ds, args.scenes, args.views)}):
+        if not (ds.scene(i).path / "depth").is_dir():
+            raise DataError(
+                f"--link-estimates surfemb-depth links depth-refined estimates; "
+                f"{ds.scene(i).path / 'depth'} does not exist"
+            )
+
+
 def _settings(args: argparse.Namespace) -> EvalSettings:
     """The run's settings: the dataset (resolved path), the model (``--model`` or the
     dataset's default), the rows and the estimator's preset."""
@@ -196,6 +216,9 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
     variants = _available_variants(args, ds, variants)
     if detections is not None:
         detections = str(Path(detections).resolve())
+    link = getattr(args, "link_estimates", "surfemb")
+    if detections is not None and link == "surfemb-depth":
+        _check_depth_for_linking(args, ds)
     return EvalSettings(
         dataset=ds_path,
         split=args.split,
@@ -206,6 +229,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         preset=args.preset,
         variants=variants,
         detections=detections or "",
+        link_estimates=link,
     )
 
 

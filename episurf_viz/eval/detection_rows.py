@@ -158,6 +158,7 @@ def _estimate_singles(
     """Every detection's crop, SurfEmb estimate and (with a depth row) depth refinement."""
     scene = ev.ds.scene(unit.scene_id)
     depth = bool(want & {"detections_single_view_depth", "detections_single_view_depth_mv_refined"})
+    depth |= ev.s.link_estimates == "surfemb-depth" and bool(want & set(DETECTION_LINKED_VARIANTS))
     out = []
     for i in unit.indices:
         with prof("crops"):
@@ -218,13 +219,16 @@ def _notes(unit: GroupDetections, dets: list[Detection], linking: Linking) -> li
 def _link(
     ev: Evaluator, unit: GroupDetections, group: ViewGroup, singles: list[_Single]
 ) -> tuple[GroupLinking, Linking, float]:
-    """The linking of the RGB SurfEmb estimates measured against GT
+    """The linking of the SurfEmb estimates (RGB, or depth-refined:
+    ``EvalSettings.link_estimates``) measured against GT
     (:func:`core.estimator.link_groups.link_and_measure`: each detection's GT instance, the
     links' quality), the GT links' sets and the linking's seconds."""
     dets = [ev.detections[i] for i in unit.indices]
     t0 = time.perf_counter()
     objects = ev.link_objects(sorted({d.obj_id for d in dets}))
-    poses = np.array([s.est.cam_T_obj for s in singles]).reshape(-1, 4, 4)
+    depth = ev.s.link_estimates == "surfemb-depth"
+    poses = [s.cam_T_obj_depth if depth else s.est.cam_T_obj for s in singles]
+    poses = np.array(poses).reshape(-1, 4, 4)
     (measured,) = link_and_measure(ev.ds, [group], dets, poses, objects)
     t_link = time.perf_counter() - t0
     members = gt_link_members(measured.det_gt, np.array([d.score for d in dets]))

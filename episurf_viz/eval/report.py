@@ -141,7 +141,8 @@ def scene_command(inst, settings: EvalSettings) -> str:
         return (
             f"episurf-viz scene {get('scene_id'):06d}{dataset_arg} --detections "
             f"{shlex.quote(settings.detections)} --group {get('group_id')} --obj-id "
-            f"{get('obj_id')} --link-set {get('link_set')} --link-estimates surfemb "
+            f"{get('obj_id')} --link-set {get('link_set')} --link-estimates "
+            f"{settings.link_estimates} "
             f"--seed {settings.seed} --model {settings.model}"
             + (f" --preset {settings.preset}" if settings.preset != "reference" else "")
         )

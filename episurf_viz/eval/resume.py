@@ -36,6 +36,7 @@ _SHOWN_SETTINGS = {
     "variants": "rows",
     "detections": "detections",
     "detections_digest": "detections file contents",
+    "link_estimates": "linked estimates",
 }
 
 

@@ -22,12 +22,15 @@ from core.data.detections import Detection, gt_detection, read_detections, targe
 from core.data.groups import LinkedInstance, ViewGroup, dataset_groups, linked_instances
 from core.data.surface import KeysCache
 from core.errors import DataError
-from core.estimator.depth_refine import depth_refine
 from core.estimator.estimate import estimate_pose
 from core.estimator.linking import LinkObject, link_objects
 from core.estimator.multiview_refine import refine_over_views
 from core.estimator.problem import Normalisers
-from core.estimator.surfemb_single_view import SurfEmbEstimate, surfemb_single_view
+from core.estimator.surfemb_single_view import (
+    SurfEmbEstimate,
+    surfemb_depth_refined,
+    surfemb_single_view,
+)
 from core.metrics.pose_errors import mspd, mssd, symmetric_pixels, symmetric_points, vsd
 from core.metrics.recall import VSD_DELTA_TLESS, VSD_TAUS, valid_gt_mask
 from core.metrics.symmetry import symmetry_transforms
@@ -286,19 +289,9 @@ class SetEvaluator:
     def depth_refined(self, view: CropView, est: SurfEmbEstimate) -> np.ndarray:
         """(4, 4) ``cam_T_obj`` (mm) of a SurfEmb estimate after SurfEmb's depth refinement
         (``infer_refine_depth.py``; the estimate itself where it finds no pixel to use)."""
-        p = est.problem
-        mesh = self.ds.mesh(p.obj_id)
-        depth_render = self._renderer(p.r, p.r).depth_only([mesh], [est.cam_T_obj], view.K_crop)
-        ref = depth_refine(
-            est.cam_T_obj,
-            p.mask_logits[0].cpu().numpy(),
-            p.queries[0].reshape(p.r, p.r, -1).cpu().numpy(),
-            view.K_crop,
-            view.K,
-            self._depth_image(view.scene_id, view.im_id),
-            depth_render,
-        )
-        return ref.cam_T_obj
+        r = est.problem.r
+        depth = self._depth_image(view.scene_id, view.im_id)
+        return surfemb_depth_refined(view, est, self.ds, self._renderer(r, r), depth)
 
     def _depth_image(self, scene_id: int, im_id: int) -> np.ndarray:
         """(H, W) sensor depth of an image of the current set, mm (read once per set)."""

@@ -75,6 +75,11 @@ VARIANT_NAMES = {
 }
 
 
+#: The single-view estimates the detection rows can link: SurfEmb's RGB estimates, or their
+#: depth refinements (``eval --link-estimates``; the same names as ``scene``'s).
+LINK_ESTIMATES = ("surfemb", "surfemb-depth")
+
+
 def gt_links_key(variant: str) -> str:
     """The record key of a linked detection row computed with GT links."""
     return f"{variant}_gt_links"
@@ -185,7 +190,8 @@ class EvalSettings:
     the same path or a change of the code. ``variants``: the rows computed (:data:`VARIANTS`,
     the table's order). ``detections``: the detections file or folder of the detection rows
     ("" for none) and ``detections_digest`` (filled in) its contents' SHA-256, so a resume
-    notices a changed file.
+    notices a changed file. ``link_estimates``: the single-view estimates the detection
+    rows link (:data:`LINK_ESTIMATES`).
     """
 
     dataset: str
@@ -201,9 +207,15 @@ class EvalSettings:
     code: str = ""
     detections: str = ""
     detections_digest: str = ""
+    link_estimates: str = "surfemb"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "preset", canonical_preset(self.preset))
+        if self.link_estimates not in LINK_ESTIMATES:
+            raise DataError(
+                f"--link-estimates {self.link_estimates}: expected one of "
+                + ", ".join(LINK_ESTIMATES)
+            )
         if not self.config:
             cfg = preset_config(self.preset, seed=self.seed).to_dict()
             object.__setattr__(self, "config", json.dumps(cfg, sort_keys=True))
