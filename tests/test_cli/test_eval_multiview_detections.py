@@ -265,3 +265,44 @@ def test_linked_refine_views_refine_a_detection_over_its_sets_views(tmp_path):
     assert [v.im_id for v in crops.views] == [6]
     # the start pose went through the world frame and back: BFGS moves it by rounding only
     np.testing.assert_allclose(view.cam_T_world @ want, refined["cam_T_obj"], atol=1e-4)
+
+
+@pytest.mark.slow
+def test_depth_refined_estimates_link_and_the_command_opens_their_set(tmp_path):
+    """``link_estimates="surfemb-depth"``: object 1's four detections of group 0, whose RGB
+    estimates leave image 11's out (``linked_run``), link into one set from their
+    depth-refined estimates, and the worst-set command (``--link-estimates surfemb-depth``)
+    opens that set."""
+    from dataclasses import replace
+
+    from conftest import FAST_TEST_CONFIG
+
+    from episurf_viz.cli import build_parser
+    from episurf_viz.eval.report import summarize
+    from episurf_viz.linked_run import prepare_linked_scene
+
+    dets = _sample_detections(lambda d: d["category_id"] == 1)
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps(dets))
+    settings = replace(_settings(path, ("detections_multi_view",)), link_estimates="surfemb-depth")
+    ev = SetEvaluator(settings)
+    (unit,) = detection_units(ev.ds, ev.detections, _first_set_of_group(ev.ds), 4)
+    rec = ev.run(unit)
+    (linked,) = rec["linking"]["sets"]
+    assert sorted(linked["members"]) == ["10", "11", "4", "6"]
+    assert rec["linking"]["quality"]["recall"] == 1.0
+    assert "detections_single_view_depth" not in rec  # computed for the links, not a row
+    (worst,) = summarize([rec], settings)["worst_detection_sets"]
+    args = build_parser().parse_args(shlex.split(worst["command"])[1:])
+    assert args.link_estimates == "surfemb-depth"
+    inputs, _ = prepare_linked_scene(
+        args.scene_id,
+        args.detections,
+        obj_id=args.obj_id,
+        group=args.group,
+        link_set=args.link_set,
+        model=args.model,
+        config=FAST_TEST_CONFIG,
+        link_estimates=args.link_estimates,
+    )
+    assert sorted(inputs.linked.chosen_set.members) == [4, 6, 10, 11]
