@@ -78,13 +78,6 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     )
     _detections_arg(p)
     p.add_argument(
-        "--link-estimates",
-        choices=("surfemb", "surfemb-depth"),
-        default="surfemb",
-        help="with --detections: the single-view estimates linked across views, SurfEmb's RGB "
-        "estimates (the default) or their depth refinements (needs depth images)",
-    )
-    p.add_argument(
         "--ray",
         nargs="?",
         const="local",
@@ -111,7 +104,14 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _detections_arg(p: argparse.ArgumentParser) -> None:
-    """``--detections FILE``: the detection rows' input."""
+    """``--detections FILE``: the detection rows' input; ``--link-estimates``."""
+    p.add_argument(
+        "--link-estimates",
+        choices=("surfemb", "surfemb-depth"),
+        default="surfemb",
+        help="with --detections: the single-view estimates linked across views, SurfEmb's RGB "
+        "estimates (the default) or their depth refinements (needs depth images)",
+    )
     p.add_argument(
         "--detections",
         default=None,
