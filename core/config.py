@@ -100,7 +100,8 @@ class EstimatorConfig(PlainConfig):
             the crashing ``infer_refine_multiview.py`` would have done).
         given_refine_views: ``group`` (the reference): crop and refine over every view of
             the set's view group; ``linked``: only the views where the instance is visible
-            (linked by its GT, ``visib_fract`` >= 0.1).
+            (linked by its GT, ``visib_fract`` >= 0.1; for a detection's estimate, the views
+            of its linked set's members).
     Crops (:mod:`core.data.crops`; the reference is ``MultiViewCropper``, i.e.
     ``RandomRotatedMaskCrop(max_angle=0, offset_scale=0, bbox_from_hull=True)``):
         crop_interpolation: RGB resampling. ``nearest``: the reference's (it passes
