@@ -130,6 +130,15 @@ def add_scene_arguments(p: argparse.ArgumentParser) -> None:
         help="with --detections: the linked set to estimate, its index in linking order, "
         ">= 0 (default: the set of the highest-scoring detection)",
     )
+    p.add_argument(
+        "--link-estimates",
+        choices=("one-view", "surfemb", "surfemb-depth"),
+        default="one-view",
+        help="with --detections: the single-view estimates that are linked: one-view "
+        "(EpiSurfEmb's single-view branch with --preset's parameters, the default), surfemb "
+        "(SurfEmb's infer.py configuration) or surfemb-depth (that, depth-refined), the "
+        "estimates eval --link-estimates links",
+    )
     model_arg(p)
     preset_arg(p)
     seed_arg(p)

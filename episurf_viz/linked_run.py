@@ -14,14 +14,14 @@ matches none (a false positive).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.data.bop import BopDataset
-from core.data.crops import CropSet, detection_crop_view
+from core.data.crops import CropSet
 from core.data.detections import Detection
 from core.data.groups import LinkedInstance, ViewGroup, scene_groups
 from core.errors import DataError
@@ -34,6 +34,9 @@ if TYPE_CHECKING:
     from episurf_viz.scene_run import SceneInputs
 
 from episurf_viz.linked_set import LinkedDetections
+
+#: The single-view estimates a linked run links (:func:`single_view_estimates`).
+LINK_ESTIMATES = ("one-view", "surfemb", "surfemb-depth")
 
 
 def scene_matches(dataset: BopDataset, scene_id: int, path: Path) -> list[MatchedDetection]:
@@ -100,20 +103,42 @@ def single_view_estimates(
     config: EstimatorConfig,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    estimates: str = "one-view",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The one-view estimate of each detection's crop (``scene --detection``'s path:
-    :func:`episurf_viz.scene_run.detection_crop_set`, the single-view method with
-    ``config``). Returns (N, 4, 4) ``cam_T_obj`` mm and (N,) the estimates' scores;
-    ``progress(done, total)`` after each."""
+    """The single-view estimate of each detection's crop
+    (:func:`episurf_viz.scene_run.detection_crop_set`): ``estimates`` ``one-view``,
+    ``scene --detection``'s path (EpiSurfEmb's single-view branch with ``config``), or
+    ``surfemb``, SurfEmb (infer.py, :mod:`core.estimator.surfemb_single_view`), or
+    ``surfemb-depth``, SurfEmb's estimate depth-refined (``infer_refine_depth.py``): the
+    estimates eval's detection rows link (``eval --link-estimates``). Returns (N, 4, 4)
+    ``cam_T_obj`` mm and (N,) the estimates' scores; ``progress(done, total)`` after each."""
     from core.estimator.estimate import estimate_pose
+    from core.estimator.surfemb_single_view import surfemb_depth_refined, surfemb_single_view
+    from core.synth.render_gl import GLRenderer
     from episurf_viz.scene_run import detection_crop_set
 
+    renderers: dict[int, GLRenderer] = {}
+
+    if estimates not in LINK_ESTIMATES:
+        raise DataError(f"--link-estimates {estimates}: expected one of {LINK_ESTIMATES}")
     poses, scores = [], []
     for k, match in enumerate(matches):
         crops = detection_crop_set(dataset, match, group.group_id)
-        run = estimate_pose(crops, model, dataset, config=config, device=device)
-        poses.append(np.asarray(run.result.cam_T_obj[0], dtype=np.float64))
-        scores.append(float(run.result.score))
+        if estimates.startswith("surfemb"):
+            view = crops.views[0]
+            est = surfemb_single_view(view, model, dataset, config, device=device)
+            pose = est.cam_T_obj
+            if estimates == "surfemb-depth":
+                r = est.problem.r
+                renderers.setdefault(r, GLRenderer(r, r))
+                depth = dataset.scene(view.scene_id).depth(view.im_id)
+                pose = surfemb_depth_refined(view, est, dataset, renderers[r], depth)
+            poses.append(np.asarray(pose, dtype=np.float64))
+            scores.append(float(est.score))
+        else:
+            run = estimate_pose(crops, model, dataset, config=config, device=device)
+            poses.append(np.asarray(run.result.cam_T_obj[0], dtype=np.float64))
+            scores.append(float(run.result.score))
         if progress is not None:
             progress(k + 1, len(matches))
     return np.array(poses).reshape(-1, 4, 4), np.array(scores)
@@ -140,28 +165,20 @@ def set_crops(dataset: BopDataset, linked: LinkedDetections) -> CropSet:
     """The chosen set's crops in the group's image order: each member's detection crop and,
     for a view without a member, the crop of the set's projected box; with the GT of
     instance ``linked.gt_id`` in each view whose image has it (none for -1)."""
-    from core.estimator.link_groups import projected_detections
+    from core.estimator.link_groups import linked_set_crops
     from episurf_viz.scene_run import add_crop_gt
 
     s = linked.chosen_set
     scene = dataset.scene(linked.group.scene_id)
     by_im: dict[int, Detection] = {im: linked.match_of(n).detection for im, n in s.members.items()}
-    for d in projected_detections(s, linked.group.scene_id):
-        by_im[d.im_id] = d
-    views, world_T_obj = [], None
-    for im_id in [im for im in linked.group.im_ids if im in by_im]:
-        view = detection_crop_view(scene, by_im[im_id])
-        if linked.gt_id >= 0 and any(g.gt_id == linked.gt_id for g in scene.gt(im_id)):
+    crops = linked_set_crops(dataset, linked.group, s, by_im)
+    world_T_obj = None
+    for view in crops.views:
+        if linked.gt_id >= 0 and any(g.gt_id == linked.gt_id for g in scene.gt(view.im_id)):
             add_crop_gt(view, scene, linked.gt_id)
             world_T_obj = view.world_T_cam @ view.cam_T_obj
-        views.append(view)
-    return CropSet(
-        scene_id=linked.group.scene_id,
-        group_id=linked.group.group_id,
-        gt_id=linked.gt_id if world_T_obj is not None else -1,
-        obj_id=linked.obj_id,
-        views=views,
-        world_T_obj=world_T_obj,
+    return replace(
+        crops, gt_id=linked.gt_id if world_T_obj is not None else -1, world_T_obj=world_T_obj
     )
 
 
@@ -238,11 +255,14 @@ def link_chosen(
     link_set: int | None = None,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    estimates: str = "one-view",
 ) -> LinkedDetections:
-    """Estimate the chosen detections one by one (:func:`single_view_estimates`), link
-    them and choose the set (:func:`make_linked`)."""
+    """Estimate the chosen detections one by one (:func:`single_view_estimates` with
+    ``estimates``), link them and choose the set (:func:`make_linked`)."""
     mine = [choice.matches[k] for k in choice.linked]
-    poses, _ = single_view_estimates(dataset, choice.group, mine, model, config, device, progress)
+    poses, _ = single_view_estimates(
+        dataset, choice.group, mine, model, config, device, progress, estimates
+    )
     return make_linked(
         dataset,
         choice.path,
@@ -307,13 +327,15 @@ def prepare_linked_scene(
     preset: str = "reference",
     config: EstimatorConfig | None = None,
     progress: Callable[[int, int], None] | None = None,
+    link_estimates: str = "one-view",
 ) -> tuple[SceneInputs, list[str]]:
     """:func:`episurf_viz.scene_run.prepare_scene` for a linked set: the inputs of the
     multi-view run on the chosen set's crops (every input checked before the model loads:
     :func:`choose_detections`, :func:`link_chosen`, :func:`set_crops`), and notes to print.
     When the object has one detection in the group, the inputs of the one-view run of it,
     with a note saying so. ``config``: default the
-    preset named ``preset`` with ``seed``; it also sets the single-view estimates."""
+    preset named ``preset`` with ``seed``; it also sets the single-view estimates, which
+    ``link_estimates`` chooses (:func:`single_view_estimates`)."""
     from core.config import preset_config
     from episurf_viz.paths import sample_scenes_path
     from episurf_viz.scene_run import load_model, prepare_scene, resolve_model_spec
@@ -342,7 +364,7 @@ def prepare_linked_scene(
         )
         return inputs, [note]
     mdl = load_model(spec, ds, seed=seed, device=device)
-    out = link_chosen(ds, choice, mdl, config, link_set, device, progress)
+    out = link_chosen(ds, choice, mdl, config, link_set, device, progress, link_estimates)
     note = nothing_links_note(out)
     return linked_inputs(ds, out, mdl, spec, config, device), [note] if note else []
 

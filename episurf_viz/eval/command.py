@@ -72,7 +72,9 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         help="rows to compute, comma-separated (default: all): single-view, "
         "single-view-depth, single-view-mv-refined, single-view-depth-mv-refined, multi-view, "
         "multi-view-refined, and with --detections detections-single-view, "
-        "detections-single-view-depth (the depth rows need the dataset's depth images)",
+        "detections-single-view-depth, detections-single-view-mv-refined, "
+        "detections-single-view-depth-mv-refined, detections-multi-view, "
+        "detections-multi-view-refined (the depth rows need the dataset's depth images)",
     )
     _detections_arg(p)
     p.add_argument(
@@ -102,15 +104,24 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _detections_arg(p: argparse.ArgumentParser) -> None:
-    """``--detections FILE``: the detection rows' input."""
+    """``--detections FILE``: the detection rows' input; ``--link-estimates``."""
+    p.add_argument(
+        "--link-estimates",
+        choices=("surfemb", "surfemb-depth"),
+        default="surfemb",
+        help="with --detections: the single-view estimates linked across views, SurfEmb's RGB "
+        "estimates (the default) or their depth refinements (needs depth images)",
+    )
     p.add_argument(
         "--detections",
         default=None,
         metavar="FILE",
-        help="also compute Table 1's detection rows (detections-single-view, "
-        "detections-single-view-depth: SurfEmb on each detection's crop, + depth refinement) "
-        "from a detections file: the BOP challenge's JSON or the reference's folder of .npy "
-        "files; evaluated with BOP's protocol on the images of the chosen view groups",
+        help="also compute Table 1's detection rows from a detections file (SurfEmb on each "
+        "detection's crop, + depth refinement, + multi-view refinement of either; the "
+        "detections linked across views and EpiSurfEmb on each linked set, + multi-view "
+        "refinement; the linking's precision and recall and the AR it loses against GT "
+        "links): the BOP challenge's JSON or the reference's folder of .npy files; evaluated "
+        "with BOP's protocol on the images of the chosen view groups",
     )
 
 
@@ -177,6 +188,19 @@ def _available_variants(
     return variants
 
 
+def _check_depth_for_linking(args: argparse.Namespace, ds: BopDataset) -> None:
+    """DataError when ``--link-estimates surfemb-depth`` meets a chosen scene without depth
+    images."""
+    from episurf_viz.eval.sets import list_sets
+
+    for i in sorted({s.scene_id for s in list_sets(ds, args.scenes, args.views)}):
+        if not (ds.scene(i).path / "depth").is_dir():
+            raise DataError(
+                f"--link-estimates surfemb-depth links depth-refined estimates; "
+                f"{ds.scene(i).path / 'depth'} does not exist"
+            )
+
+
 def _settings(args: argparse.Namespace) -> EvalSettings:
     """The run's settings: the dataset (resolved path), the model (``--model`` or the
     dataset's default), the rows and the estimator's preset."""
@@ -192,6 +216,9 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
     variants = _available_variants(args, ds, variants)
     if detections is not None:
         detections = str(Path(detections).resolve())
+    link = getattr(args, "link_estimates", "surfemb")
+    if detections is not None and link == "surfemb-depth":
+        _check_depth_for_linking(args, ds)
     return EvalSettings(
         dataset=ds_path,
         split=args.split,
@@ -202,6 +229,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         preset=args.preset,
         variants=variants,
         detections=detections or "",
+        link_estimates=link,
     )
 
 
@@ -240,6 +268,8 @@ def _announce(args: argparse.Namespace, settings: EvalSettings, plan: EvalPlan) 
         print(f"backend: Ray tasks on {where}, {threads} thread(s) each")
     if args.out is None:
         print("no --out: no BOP results files, and no partial file to resume an interrupted run")
+    for note in plan.notes:
+        print(f"note: {note}")
     start = plan.start_line()
     if start:
         print(start)
