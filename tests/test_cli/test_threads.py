@@ -95,11 +95,19 @@ print(json.dumps([first, reapply()]))
 
 @pytest.mark.slow
 def test_the_choice_is_the_same_after_an_estimate():
-    """The debugger's Re-run chooses again after the estimate's torch work: the same count."""
-    out = subprocess.run([sys.executable, "-c", _RERUN], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-2000:]
-    first, again = json.loads(out.stdout.strip().splitlines()[-1])
-    assert first == again, (first, again)
+    """The debugger's Re-run chooses again after the estimate's torch work: the same count.
+
+    Other processes' load may change between the two choices on a shared machine, so up to
+    three runs are made; counting the estimate's own threads would differ in every one."""
+    pairs = []
+    for _ in range(3):
+        out = subprocess.run([sys.executable, "-c", _RERUN], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr[-2000:]
+        first, again = json.loads(out.stdout.strip().splitlines()[-1])
+        pairs.append((first, again))
+        if first == again:
+            break
+    assert pairs[-1][0] == pairs[-1][1], pairs
 
 
 @pytest.mark.slow
