@@ -103,9 +103,16 @@ def invert_pose(a_T_b: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def broadcast_shapes(*shapes: tuple[int, ...]) -> torch.Size:
+    """The broadcast of ``shapes``, as ``torch.broadcast_shapes`` gives it (ValueError if they
+    do not broadcast). Computed by numpy: torch's own imports its symbolic-shape machinery
+    and sympy (~0.45 s) on its first call."""
+    return torch.Size(np.broadcast_shapes(*(tuple(s) for s in shapes)))
+
+
 def pose_from_Rt(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Assemble a pose: ``R (..., 3, 3)``, ``t (..., 3)`` mm -> ``(..., 4, 4)`` (broadcast)."""
-    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    batch = broadcast_shapes(R.shape[:-2], t.shape[:-1])
     dtype = torch.promote_types(R.dtype, t.dtype)
     out = torch.zeros(*batch, 4, 4, dtype=dtype, device=R.device)
     out[..., :3, :3] = R
@@ -587,7 +594,7 @@ def kabsch(
         w = torch.ones_like(src[..., 0])
     else:
         w = weights.to(src.dtype)
-    w = torch.broadcast_to(w, torch.broadcast_shapes(w.shape, src.shape[:-1], dst.shape[:-1]))
+    w = torch.broadcast_to(w, broadcast_shapes(w.shape, src.shape[:-1], dst.shape[:-1]))
     wsum = w.sum(-1, keepdim=True)
     tiny = torch.finfo(src.dtype).tiny
     # all-zero weights: fall back to uniform weights

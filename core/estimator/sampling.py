@@ -23,6 +23,7 @@ from core.geometry import (
 from core.kernels.blas import einsum, matmul
 from core.kernels.draw import line_draws
 from core.kernels.numerics import EXP_FLOOR, exp_shifted
+from core.kernels.parallel import run_rows
 
 
 @dataclass
@@ -261,7 +262,13 @@ def draw_batch(
         ok = torch.empty(B, C, dtype=torch.bool)
         args = (problem.queries, problem.u2_base, problem.keys, c_idx, raster.flat, raster.valid)
         args += (u_u2, CDF_BLOCK, EXP_FLOOR, flat_idx, ok)
-        line_draws(*(a.contiguous().numpy() if torch.is_tensor(a) else a for a in args))
+        arrays = [a.contiguous().numpy() if torch.is_tensor(a) else a for a in args]
+        per_row = (False, False, False, True, True, True, True, False, False, True, True)
+
+        def draws(a: int, b: int) -> None:  # rows (u1s) a to b - 1
+            line_draws(*(x[a:b] if r else x for x, r in zip(arrays, per_row, strict=True)))
+
+        run_rows(B, draws, min_rows=4)  # u1s on the process's threads
     else:
         flat_idx, ok = sample_inverse_cdf(lg.reshape(B * C, V * L), u_u2.reshape(B * C, K))
         flat_idx = flat_idx.reshape(B, C, K)

@@ -47,12 +47,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as Fnn
 
 from core.estimator.problem import Normalisers, Problem
 from core.estimator.splat import splat_visible
 from core.geometry import scale_intrinsics
+from core.kernels.parallel import run_rows
 from core.kernels.score import corr_sums, splat_indices
 
 
@@ -189,8 +191,13 @@ def render_low(
         M = (K @ cam_T_obj[:, :3, :].float()).contiguous()  # (b, 3, 4)
         if out is None:
             out = torch.empty(cam_T_obj.shape[0], maps.s * maps.s, dtype=torch.int32)
-        pts = problem.points.float().T.contiguous()  # (3, N)
-        splat_indices(pts.numpy(), M.numpy(), maps.s, 1e-3, out.numpy())
+        pts = problem.points.float().T.contiguous().numpy()  # (3, N)
+        M_np, out_np = M.numpy(), out.numpy()
+
+        def splat(a: int, b: int) -> None:
+            splat_indices(pts, M_np[a:b], maps.s, 1e-3, out_np[a:b])
+
+        run_rows(len(M_np), splat, min_rows=8)  # hypotheses on the process's threads
         return out
     rend = splat_visible(
         problem.points,
@@ -270,8 +277,14 @@ def corr_scores(
     dev = idx.device
     if compiled and dev.type == "cpu":
         q, lse = maps.q[view].contiguous().numpy(), maps.lse[view].contiguous().numpy()
-        keys = problem.keys.contiguous().numpy()
-        return torch.from_numpy(corr_sums(idx.contiguous().numpy(), q, lse, keys, maps.nbr.numpy()))
+        keys, nbr = problem.keys.contiguous().numpy(), maps.nbr.numpy()
+        idx_np, sums = idx.contiguous().numpy(), np.empty(b, dtype=np.float64)
+
+        def corr(a: int, c: int) -> None:
+            sums[a:c] = corr_sums(idx_np[a:c], q, lse, keys, nbr)
+
+        run_rows(b, corr, min_rows=8)  # hypotheses on the process's threads
+        return torch.from_numpy(sums)
     q_pad = torch.cat([maps.q[view], maps.q.new_zeros(1, E)])  # (s*s + 1, E)
     lse_pad = torch.cat([maps.lse[view], maps.lse[view].new_full((1,), math.inf)])
     qt = torch.cat([q_pad, -lse_pad[:, None]], 1)  # (s*s + 1, E + 1) augmented queries

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from core.data.bop import ObjectInfo
+from core.geometry import broadcast_shapes
 
 
 def rotation_about_axis(axis: np.ndarray, angle: float | np.ndarray) -> np.ndarray:
@@ -125,7 +126,7 @@ def _continuous_point_distance(
 ) -> torch.Tensor:
     """:func:`symmetric_point_distance` for ``syms`` with ``continuous_structure`` (axis,
     offset, n): per discrete block, only the two grid angles around the closed-form optimum."""
-    shape = torch.broadcast_shapes(pred.shape, true.shape)
+    shape = broadcast_shapes(pred.shape, true.shape)
     a = pred.expand(shape).reshape(-1, 3)
     b = true.to(pred).expand(shape).reshape(-1, 3)
     k = torch.as_tensor(axis, dtype=pred.dtype, device=pred.device)

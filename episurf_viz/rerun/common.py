@@ -47,11 +47,6 @@ def mesh(scene: SceneView, color: tuple[int, ...]) -> rr.Mesh3D:
     )
 
 
-def closed(tri: np.ndarray) -> np.ndarray:
-    """(3, D) triangle -> (4, D) closed strip."""
-    return np.concatenate([tri, tri[:1]], axis=0)
-
-
 def empty2d() -> np.ndarray:
     return np.zeros((0, 2), dtype=np.float32)
 

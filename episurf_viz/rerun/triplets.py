@@ -6,7 +6,7 @@ import numpy as np
 import rerun as rr
 
 from episurf_viz.rerun import entities
-from episurf_viz.rerun.common import closed, mesh, radius, scalar_series, transform_columns
+from episurf_viz.rerun.common import mesh, radius, scalar_series, transform_columns
 from episurf_viz.view import RunView, style
 
 
@@ -15,25 +15,26 @@ def log_triplets(rec: rr.RecordingStream, vm: RunView) -> None:
     if tv is None:
         return
     r = 0.4 * radius(vm.scene)
-    for t in range(tv.n):
-        rec.set_time(entities.TIMELINE_TRIPLET, sequence=t)
-        rec.log(
-            entities.TRIPLET_X,
-            rr.LineStrips3D([closed(tv.x[t])], colors=[style.TRIANGLE_X_COLOR], radii=r),
-        )
-        rec.log(
-            entities.TRIPLET_C_POSE,
-            rr.LineStrips3D([closed(tv.c_pose[t])], colors=[style.TRIANGLE_C_COLOR], radii=r),
-        )
-        if tv.c_gt is not None:
-            rec.log(
-                entities.TRIPLET_C_GT,
-                rr.LineStrips3D([closed(tv.c_gt[t])], colors=[style.GT_COLOR], radii=r),
-            )
-        if t == 0:
-            rec.log(entities.TRIPLET_POSE_MESH, mesh(vm.scene, (*style.GHOST_COLOR, 120)))
+    rec.set_time(entities.TIMELINE_TRIPLET, sequence=0)
+    rec.log(entities.TRIPLET_POSE_MESH, mesh(vm.scene, (*style.GHOST_COLOR, 120)))
     rec.reset_time()
     steps = [rr.TimeColumn(entities.TIMELINE_TRIPLET, sequence=np.arange(tv.n))]
+    # one row per triplet and entity, sent as columns (one log call per triplet and entity
+    # took ~0.5 s for 1,000 triplets)
+    for path, tris, color in (
+        (entities.TRIPLET_X, tv.x, style.TRIANGLE_X_COLOR),
+        (entities.TRIPLET_C_POSE, tv.c_pose, style.TRIANGLE_C_COLOR),
+        (entities.TRIPLET_C_GT, tv.c_gt, style.GT_COLOR),
+    ):
+        if tris is None:
+            continue
+        strips = np.concatenate([tris, tris[:, :1]], axis=1)  # (n, 4, 3) closed triangles
+        columns = rr.LineStrips3D.columns(
+            strips=list(strips),
+            colors=np.tile(np.asarray(color, dtype=np.uint8), (tv.n, 1)),
+            radii=np.full(tv.n, r, dtype=np.float32),
+        )
+        rec.send_columns(path, indexes=steps, columns=columns)
     rec.send_columns(entities.TRIPLET_POSE, indexes=steps, columns=transform_columns(tv.poses))
     scalar_series(rec, entities.PLOT_TRIPLET_SNR, "SNR", steps, tv.snr, style.SNR_COLOR)
     if tv.pose_err is not None:

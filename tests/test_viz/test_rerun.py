@@ -303,6 +303,22 @@ def test_recording_shows_the_view_model(scene_run_fast, rrd):
     )
     cloud_c = _colors(_static(rrd, "/world/corr", "Points3D:colors"))
     np.testing.assert_array_equal(cloud_c, vm.scene.cloud_colors)
+    # per triplet: its closed triangles (one strip each), colour and radius
+    tv = vm.triplets
+    for ent, tris, color in (
+        ("x", tv.x, style.TRIANGLE_X_COLOR),
+        ("c_pose", tv.c_pose, style.TRIANGLE_C_COLOR),
+        ("c_gt", tv.c_gt, style.GT_COLOR),
+    ):
+        strips = _column(rrd, f"/world/triplet/{ent}", "LineStrips3D:strips", "triplet")
+        colors = _column(rrd, f"/world/triplet/{ent}", "LineStrips3D:colors", "triplet")
+        radii = _column(rrd, f"/world/triplet/{ent}", "LineStrips3D:radii", "triplet")
+        assert sorted(strips) == list(range(tv.n)), ent
+        for t in (0, tv.n // 2, tv.n - 1):
+            want = np.concatenate([tris[t], tris[t][:1]])
+            np.testing.assert_allclose(np.array(strips[t][0]), want, rtol=1e-6, atol=1e-4)
+            assert tuple(_colors(colors[t])[0]) == color, ent
+            assert radii[t] == pytest.approx([0.4 * 0.004 * vm.scene.diameter]), ent
 
 
 def test_same_run_writes_the_same_content(scene_run_fast, tmp_path):

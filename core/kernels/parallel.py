@@ -1,0 +1,86 @@
+"""The compiled loops on the process's torch threads: rows split into contiguous blocks.
+
+The kernels of :mod:`core.kernels` are single-threaded loops over independent rows (a
+hypothesis's z-buffer or correspondence sum, a u1's line draws) that release the GIL
+(``nogil=True``). :func:`run_rows` runs one over ``[0, n)`` in up to ``torch.get_num_threads()``
+contiguous blocks at once: the calling thread takes the first block, a shared thread pool the
+others. Each row is computed by the same code on the same inputs whichever block holds it, so
+the results are the same bit for bit on any thread count (the estimator's thread-count
+independence, docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+__all__ = ["row_blocks", "run_rows"]
+
+_lock = threading.Lock()
+_pool: ThreadPoolExecutor | None = None
+_pool_owner = (-1, 0)  # (pid, workers) of _pool: a forked child or a larger count makes anew
+
+
+def row_blocks(n: int, parts: int) -> list[tuple[int, int]]:
+    """``parts`` contiguous ``(start, stop)`` blocks covering ``[0, n)``, sizes differing by at
+    most one (the first ones larger); fewer blocks when ``n < parts`` (none for ``n = 0``)."""
+    if n < 0 or parts < 1:
+        raise ValueError(f"row_blocks needs n >= 0 and parts >= 1, got n={n}, parts={parts}")
+    parts = min(parts, n)
+    base, extra = divmod(n, parts) if parts else (0, 0)
+    out, a = [], 0
+    for p in range(parts):
+        b = a + base + (p < extra)
+        out.append((a, b))
+        a = b
+    return out
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    """The shared pool with at least ``workers`` threads (made anew after a fork: a forked
+    child has none of its parent's threads)."""
+    global _pool, _pool_owner
+    with _lock:
+        pid = os.getpid()
+        if _pool is None or _pool_owner[0] != pid or _pool_owner[1] < workers:
+            if _pool is not None and _pool_owner[0] == pid:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="episurf-kernel")
+            _pool_owner = (pid, workers)
+        return _pool
+
+
+def run_rows(
+    n: int, run: Callable[[int, int], None], threads: int | None = None, min_rows: int = 1
+) -> None:
+    """Call ``run(start, stop)`` on blocks of ``[0, n)`` concurrently, one per thread.
+
+    Args:
+        n: rows.
+        run: computes rows ``start`` to ``stop - 1`` (writing its own outputs); it must not
+            depend on the blocking, and should release the GIL (a ``nogil`` numba kernel).
+        threads: blocks at most (default ``torch.get_num_threads()``, the process's setting).
+        min_rows: rows per block at least (below that, fewer blocks: a thread's start costs
+            ~50 us).
+
+    The first exception of a block is raised once all blocks have ended.
+    """
+    threads = torch.get_num_threads() if threads is None else threads
+    parts = max(1, min(threads, n // max(min_rows, 1)))
+    if parts == 1:
+        if n:
+            run(0, n)
+        return
+    blocks = row_blocks(n, parts)
+    futures = [_executor(parts - 1).submit(run, a, b) for a, b in blocks[1:]]
+    try:
+        run(*blocks[0])
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
