@@ -16,6 +16,7 @@ from core.data.surface import SurfaceSamples
 from core.geometry import fundamental_from_cameras, invert_pose
 from core.kernels.blas import matmul
 from core.kernels.numerics import EXP_FLOOR, logsumexp_
+from core.kernels.parallel import map_blocks
 from core.models.base import ModelOutput
 
 
@@ -209,13 +210,15 @@ def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> 
     """``sum_j exp(q · k_j)`` (n,) float32 of each row of ``flat`` (n, E), in blocks of
     ``rows`` rows and (``tiled``) tiles of :data:`KEY_TILE` keys; the rows must be bounded by
     :data:`DIRECT_BOUND`."""
-    out = []
-    for c in flat.split(rows):
+
+    def block(c: torch.Tensor) -> torch.Tensor:
         s = None
         for kt in keys.split(KEY_TILE) if tiled else (keys,):
             e = matmul(c, kt.T).exp_().sum(-1)
             s = e if s is None else s.add_(e)
-        out.append(s)
+        return s
+
+    out = map_blocks(block, flat.split(rows))  # blocks on the process's threads
     return torch.cat(out) if out else flat.new_empty(0)
 
 
@@ -230,8 +233,8 @@ def _logsumexp_tiled(flat: torch.Tensor, keys: torch.Tensor, rows: int) -> torch
     value as one pass over all keys up to float32 rounding (the sum runs in another order),
     ~1.6x faster for 70,000 keys on one CPU thread. Returns (n,) float32.
     """
-    out = []
-    for c in flat.split(rows):
+
+    def block(c: torch.Tensor) -> torch.Tensor:
         m = s = None
         for kt in keys.split(KEY_TILE):
             x = matmul(c, kt.T)  # (r, tile)
@@ -240,8 +243,9 @@ def _logsumexp_tiled(flat: torch.Tensor, keys: torch.Tensor, rows: int) -> torch
             e = x.sub_(m_new[:, None]).clamp_min_(EXP_FLOOR).exp_().sum(-1)
             s = e if s is None else s * (m - m_new).exp_() + e
             m = m_new
-        out.append(m + s.log())
-    return torch.cat(out)
+        return m + s.log()
+
+    return torch.cat(map_blocks(block, flat.split(rows)))  # blocks on the process's threads
 
 
 def prepare_problem(

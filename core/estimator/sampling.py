@@ -23,7 +23,7 @@ from core.geometry import (
 from core.kernels.blas import einsum, matmul
 from core.kernels.draw import line_draws
 from core.kernels.numerics import EXP_FLOOR, exp_shifted
-from core.kernels.parallel import run_rows
+from core.kernels.parallel import map_blocks, run_rows
 
 
 @dataclass
@@ -150,15 +150,18 @@ def sample_c(
         c_idx (B, C) int64 and, with ``keep``, the logits (B, N) (else None).
     """
     rows = C_ROWS_CPU if problem.device.type == "cpu" else max(1, len(view))
-    idx, logs = [], []
     kmax = max_norm(problem.keys)
-    for s in range(0, len(view), rows):
+
+    def block(s: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         q = u1_queries(problem, view[s : s + rows], pix[s : s + rows])
         lg = matmul(q, problem.keys.T)  # c_logits
         bounded = bounded_rows(q, problem.keys, kmax=kmax)
-        idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0])
-        if keep:
-            logs.append(lg)
+        drawn = sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0]
+        return drawn, lg if keep else None
+
+    # blocks on the process's threads (CUDA: one block)
+    done = map_blocks(block, range(0, len(view), rows))
+    idx, logs = [d[0] for d in done], [d[1] for d in done]
     if not idx:  # no u1s
         empty = torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device)
         return empty, problem.keys.new_empty(0, problem.N) if keep else None

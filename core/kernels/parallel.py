@@ -1,24 +1,37 @@
-"""The compiled loops on the process's torch threads: rows split into contiguous blocks.
+"""Independent blocks of work on the process's torch threads, as Python threads.
 
-The kernels of :mod:`core.kernels` are single-threaded loops over independent rows (a
-hypothesis's z-buffer or correspondence sum, a u1's line draws) that release the GIL
-(``nogil=True``). :func:`run_rows` runs one over ``[0, n)`` in up to ``torch.get_num_threads()``
-contiguous blocks at once: the calling thread takes the first block, a shared thread pool the
-others. Each row is computed by the same code on the same inputs whichever block holds it, so
-the results are the same bit for bit on any thread count (the estimator's thread-count
-independence, docs/performance.md).
+- :func:`run_rows`: the kernels of :mod:`core.kernels` are single-threaded loops over
+  independent rows (a hypothesis's z-buffer or correspondence sum, a u1's line draws) that
+  release the GIL (``nogil=True``); it runs one over ``[0, n)`` in up to
+  ``torch.get_num_threads()`` contiguous blocks at once.
+- :func:`map_blocks`: a loop of torch ops over blocks of rows (a normaliser's 64-row blocks,
+  stage 2's 16-row blocks) with each block on one Python thread and every op on one intra-op
+  thread. The ops of such loops take ~0.1 ms each, where torch's intra-op threads spend much
+  of their time meeting at the end of every op, and a descheduled one stalls the others
+  (docs/performance.md, "Busy machines"); the float matrix products, which run on one
+  thread anyway (:mod:`core.kernels.blas`), run side by side.
+
+In both the calling thread takes the first share and a shared thread pool the others. Each
+block is computed by the same code on the same inputs (the same shapes: the blocks are the
+caller's) whichever thread runs it, and every op the estimator runs gives the same bits on any
+intra-op thread count, so results are the same bit for bit on any thread count (the
+estimator's thread-count independence, docs/performance.md).
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
 
 import torch
 
-__all__ = ["row_blocks", "run_rows"]
+__all__ = ["map_blocks", "row_blocks", "run_rows"]
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 _lock = threading.Lock()
 _pool: ThreadPoolExecutor | None = None
@@ -84,3 +97,30 @@ def run_rows(
     for e in errors:
         if e is not None:
             raise e
+
+
+def map_blocks(fn: Callable[[T], R], blocks: Sequence[T]) -> list[R]:
+    """``[fn(b) for b in blocks]``, the blocks shared among ``torch.get_num_threads()`` Python
+    threads (contiguous runs of blocks, one run per thread) while torch runs every op on one
+    intra-op thread; the thread count is restored afterwards.
+
+    ``fn`` must depend on its block only (torch ops release the GIL; its Python overhead
+    runs one thread at a time). With one thread, or one block, it runs here as the plain loop.
+    The first exception of a run is raised once all runs have ended.
+    """
+    threads = torch.get_num_threads()
+    parts = min(threads, len(blocks))
+    if parts <= 1:
+        return [fn(b) for b in blocks]
+    out: list = [None] * len(blocks)
+
+    def run(a: int, b: int) -> None:
+        for i in range(a, b):
+            out[i] = fn(blocks[i])
+
+    torch.set_num_threads(1)
+    try:
+        run_rows(len(blocks), run, threads=parts)
+    finally:
+        torch.set_num_threads(threads)
+    return out
