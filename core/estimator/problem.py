@@ -218,7 +218,7 @@ def _sum_exp(flat: torch.Tensor, keys: torch.Tensor, rows: int, tiled: bool) -> 
             s = e if s is None else s.add_(e)
         return s
 
-    out = map_blocks(block, flat.split(rows))  # blocks on the process's threads
+    out = map_blocks(block, flat.split(rows), cpu=flat.device.type == "cpu")
     return torch.cat(out) if out else flat.new_empty(0)
 
 
@@ -245,7 +245,8 @@ def _logsumexp_tiled(flat: torch.Tensor, keys: torch.Tensor, rows: int) -> torch
             m = m_new
         return m + s.log()
 
-    return torch.cat(map_blocks(block, flat.split(rows)))  # blocks on the process's threads
+    # blocks on the process's threads (on the CPU)
+    return torch.cat(map_blocks(block, flat.split(rows), cpu=flat.device.type == "cpu"))
 
 
 def prepare_problem(

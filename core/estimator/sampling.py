@@ -159,8 +159,8 @@ def sample_c(
         drawn = sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0]
         return drawn, lg if keep else None
 
-    # blocks on the process's threads (CUDA: one block)
-    done = map_blocks(block, range(0, len(view), rows))
+    # blocks on the process's threads (CUDA: one block, here)
+    done = map_blocks(block, range(0, len(view), rows), cpu=problem.device.type == "cpu")
     idx, logs = [d[0] for d in done], [d[1] for d in done]
     if not idx:  # no u1s
         empty = torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device)
@@ -263,13 +263,13 @@ def draw_batch(
     if compiled:
         flat_idx = torch.empty(B, C, K, dtype=torch.int64)
         ok = torch.empty(B, C, dtype=torch.bool)
-        args = (problem.queries, problem.u2_base, problem.keys, c_idx, raster.flat, raster.valid)
-        args += (u_u2, CDF_BLOCK, EXP_FLOOR, flat_idx, ok)
-        arrays = [a.contiguous().numpy() if torch.is_tensor(a) else a for a in args]
-        per_row = (False, False, False, True, True, True, True, False, False, True, True)
+        shared = [t.contiguous().numpy() for t in (problem.queries, problem.u2_base, problem.keys)]
+        per_u1 = [t.contiguous().numpy() for t in (c_idx, raster.flat, raster.valid, u_u2)]
+        outs = [flat_idx.numpy(), ok.numpy()]
 
-        def draws(a: int, b: int) -> None:  # rows (u1s) a to b - 1
-            line_draws(*(x[a:b] if r else x for x, r in zip(arrays, per_row, strict=True)))
+        def draws(a: int, b: int) -> None:  # u1s a to b - 1
+            rows = [x[a:b] for x in per_u1]
+            line_draws(*shared, *rows, CDF_BLOCK, EXP_FLOOR, *(x[a:b] for x in outs))
 
         run_rows(B, draws, min_rows=4)  # u1s on the process's threads
     else:

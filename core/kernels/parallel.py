@@ -99,17 +99,18 @@ def run_rows(
             raise e
 
 
-def map_blocks(fn: Callable[[T], R], blocks: Sequence[T]) -> list[R]:
+def map_blocks(fn: Callable[[T], R], blocks: Sequence[T], cpu: bool = True) -> list[R]:
     """``[fn(b) for b in blocks]``, the blocks shared among ``torch.get_num_threads()`` Python
     threads (contiguous runs of blocks, one run per thread) while torch runs every op on one
     intra-op thread; the thread count is restored afterwards.
 
     ``fn`` must depend on its block only (torch ops release the GIL; its Python overhead
-    runs one thread at a time). With one thread, or one block, it runs here as the plain loop.
+    runs one thread at a time). With one thread, one block, or ``cpu=False`` (blocks of
+    another device's tensors: queued on the device anyway), it runs here as the plain loop.
     The first exception of a run is raised once all runs have ended.
     """
     threads = torch.get_num_threads()
-    parts = min(threads, len(blocks))
+    parts = min(threads, len(blocks)) if cpu else 1
     if parts <= 1:
         return [fn(b) for b in blocks]
     out: list = [None] * len(blocks)

@@ -98,6 +98,8 @@ def test_map_blocks_keeps_the_order_runs_ops_on_one_thread_and_restores_the_coun
         assert map_blocks(block, list(range(11))) == [i * i for i in range(11)]
         assert set(inner) == {1}
         assert torch.get_num_threads() == 3
+        inner.clear()  # another device's blocks: the plain loop, the count left alone
+        assert map_blocks(block, [2, 3], cpu=False) == [4, 9] and inner == [3, 3]
         with pytest.raises(ZeroDivisionError):
             map_blocks(lambda i: 1 // (i - 5), list(range(8)))
         assert torch.get_num_threads() == 3
