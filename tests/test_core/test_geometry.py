@@ -604,3 +604,40 @@ def test_random_rotations_uniform_and_reproducible() -> None:
     assert abs(cos.mean().item() + 0.5) < 0.02
     torch.testing.assert_close(G.random_rotations(5, _gen(3)), G.random_rotations(5, _gen(3)))
     assert G.random_rotations(5, _gen(3)).dtype == torch.float32
+
+
+@pytest.mark.parametrize(
+    "shapes", [((2,), (3, 1), (1, 1, 1)), ((), (4,)), ((5, 1, 3), (1, 2, 1)), ((0, 3), (1, 3))]
+)
+def test_broadcast_shapes_is_torchs(shapes) -> None:
+    assert G.broadcast_shapes(*shapes) == torch.broadcast_shapes(*shapes)
+    assert isinstance(G.broadcast_shapes(*shapes), torch.Size)
+
+
+def test_broadcast_shapes_refuses_shapes_that_do_not_broadcast() -> None:
+    with pytest.raises(ValueError, match="cannot be broadcast"):
+        G.broadcast_shapes((2, 3), (4, 3))
+
+
+def test_kabsch_and_poses_do_not_import_sympy() -> None:
+    """torch.broadcast_shapes imports torch's symbolic shapes and sympy (~0.45 s) on first use;
+    stage 4's Kabsch and pose assembly must not pay it (a fresh process checks)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import sys, torch\n"
+        "from core import geometry as G\n"
+        "x = torch.randn(4, 3, 3, dtype=torch.float64)\n"
+        "G.kabsch(x, x + 1.0)\n"
+        "G.pose_from_Rt(torch.eye(3).expand(2, 3, 3), torch.zeros(3))\n"
+        "print('sympy' in sys.modules)\n"
+    )
+    root = str(Path(__file__).parents[2])  # this tree's core, whatever the installed one
+    env = {**os.environ, "PYTHONPATH": root}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env, cwd=root
+    )
+    assert out.stdout.strip() == "False", out.stderr
