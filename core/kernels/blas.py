@@ -51,6 +51,16 @@ def serial_blas(device: torch.device | str | None = "cpu") -> Iterator[None]:
             torch.set_num_threads(n)
 
 
+def swap_thread_count(n: int) -> int:
+    """Set torch's thread count to ``n`` (>= 1) between products: under :func:`serial_blas`'s
+    lock, so never while another Python thread's product runs on its one thread. Returns the
+    count before (:func:`core.kernels.parallel.map_blocks` sets 1 for its blocks, then this)."""
+    with _LOCK:
+        before = torch.get_num_threads()
+        torch.set_num_threads(n)
+        return before
+
+
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` (any shapes :func:`torch.matmul` takes), the same bits on any thread count."""
     with serial_blas(a.device):

@@ -28,6 +28,8 @@ from typing import TypeVar
 
 import torch
 
+from core.kernels.blas import swap_thread_count
+
 __all__ = ["map_blocks", "row_blocks", "run_rows"]
 
 T = TypeVar("T")
@@ -119,9 +121,9 @@ def map_blocks(fn: Callable[[T], R], blocks: Sequence[T], cpu: bool = True) -> l
         for i in range(a, b):
             out[i] = fn(blocks[i])
 
-    torch.set_num_threads(1)
+    before = swap_thread_count(1)
     try:
         run_rows(len(blocks), run, threads=parts)
     finally:
-        torch.set_num_threads(threads)
+        swap_thread_count(before)
     return out

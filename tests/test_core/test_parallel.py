@@ -12,6 +12,7 @@ import torch
 from test_determinism import threads
 
 from core.estimator.problem import logsumexp_subset
+from core.kernels.blas import swap_thread_count
 from core.kernels.parallel import map_blocks, row_blocks, run_rows
 from core.kernels.score import splat_indices
 
@@ -135,3 +136,9 @@ def test_a_forked_child_gets_its_own_pool():
     assert parent.recv() == [(0, 3), (3, 6)]
     p.join(30)
     assert p.exitcode == 0
+
+
+def test_swap_thread_count_returns_the_count_before():
+    with threads(3):
+        assert swap_thread_count(1) == 3 and torch.get_num_threads() == 1
+        assert swap_thread_count(3) == 1 and torch.get_num_threads() == 3
