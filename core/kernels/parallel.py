@@ -8,8 +8,9 @@
   stage 2's 16-row blocks) with each block on one Python thread and every op on one intra-op
   thread. The ops of such loops take ~0.1 ms each, where torch's intra-op threads spend much
   of their time meeting at the end of every op, and a descheduled one stalls the others
-  (docs/performance.md, "Busy machines"); the float matrix products, which run on one
-  thread anyway (:mod:`core.kernels.blas`), run side by side.
+  (docs/performance.md, "Busy machines"); the float matrix products, on one thread anyway,
+  take turns behind :func:`core.kernels.blas.serial_blas`'s lock (short: the exponentials
+  and sums between them run side by side).
 
 In both the calling thread takes the first share and a shared thread pool the others. Each
 block is computed by the same code on the same inputs (the same shapes: the blocks are the
