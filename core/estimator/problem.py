@@ -174,9 +174,10 @@ def logsumexp_subset(
         if tiled:
             out[~direct] = _logsumexp_tiled(rest, keys, rows)
         else:
-            out[~direct] = torch.cat(
-                [logsumexp_(matmul(c, keys.T), dim=-1) for c in rest.split(rows)]
-            )
+            blocks = rest.split(rows)  # on the process's threads (on the CPU)
+            cpu = rest.device.type == "cpu"
+            done = map_blocks(lambda c: logsumexp_(matmul(c, keys.T), dim=-1), blocks, cpu=cpu)
+            out[~direct] = torch.cat(done) if done else rest.new_empty(0)
     return out.reshape(q.shape[:-1]) + offset
 
 

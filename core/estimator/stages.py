@@ -30,6 +30,7 @@ from core.estimator.sampling import DrawBatch, Uniforms, draw_batch, line_segmen
 from core.estimator.scoring import ScoreMaps, combine_scores, score_maps, score_poses
 from core.estimator.triplets import best_triplets
 from core.geometry import transform_points
+from core.kernels.parallel import map_blocks
 from core.metrics.pose_errors import mspd, mssd, rt_errors, symmetric_points
 from core.metrics.symmetry import symmetric_point_distance, symmetry_transforms
 from core.models.base import CorrespondenceModel
@@ -358,14 +359,21 @@ def correspondence_stage(ctx: StageContext, problem: Problem, u1: U1Samples) -> 
     ctx.progress("sample correspondences")
     xs, cidx, valid, view2, uv2 = [], [], [], [], []
     with ctx.timed("sample_c_u2"):
-        for s in range(0, cfg.n_mask_samples, cfg.batch_u1):
+
+        def batch(s: int) -> tuple[torch.Tensor, ...]:  # what is kept of a batch's draws
             sl = slice(s, s + cfg.batch_u1)
             b = draw_batch(problem, u1.view[sl], u1.pix[sl], u1.uniforms.c[sl], u1.uniforms.u2[sl])
-            xs.append(b.x.reshape(-1, 3))
-            cidx.append(b.c_idx[:, :, None].expand(-1, cfg.n_c_per_u1, cfg.n_u2_per_c).reshape(-1))
-            valid.append(b.valid.reshape(-1))
-            view2.append(b.view2.reshape(-1))
-            uv2.append(b.uv2.reshape(-1, 2))
+            ci = b.c_idx[:, :, None].expand(-1, cfg.n_c_per_u1, cfg.n_u2_per_c).reshape(-1)
+            flat = (b.valid.reshape(-1), b.view2.reshape(-1), b.uv2.reshape(-1, 2))
+            return b.x.reshape(-1, 3), ci, *flat
+
+        starts = range(0, cfg.n_mask_samples, cfg.batch_u1)  # batches on the process's threads
+        for x, ci, ok, v2, u2 in map_blocks(batch, starts, cpu=problem.device.type == "cpu"):
+            xs.append(x)
+            cidx.append(ci)
+            valid.append(ok)
+            view2.append(v2)
+            uv2.append(u2)
     c_idx = torch.cat(cidx)
     out = Triangulated(x=torch.cat(xs), c=problem.points[c_idx], valid=torch.cat(valid))
     if ctx.trace.active:
