@@ -4,8 +4,8 @@
   independent rows (a hypothesis's z-buffer or correspondence sum, a u1's line draws) that
   release the GIL (``nogil=True``); it runs one over ``[0, n)`` in up to
   ``torch.get_num_threads()`` contiguous blocks at once.
-- :func:`map_blocks`: a loop of torch ops over blocks of rows (a normaliser's 64-row blocks,
-  stage 2's 16-row blocks) with each block on one Python thread and every op on one intra-op
+- :func:`map_blocks`: a loop of torch ops over blocks (a normaliser's blocks of rows, stages
+  2-3's batches of u1s) with each block on one Python thread and every op on one intra-op
   thread. The ops of such loops take ~0.1 ms each, where torch's intra-op threads spend much
   of their time meeting at the end of every op, and a descheduled one stalls the others
   (docs/performance.md, "Busy machines"); the float matrix products, on one thread anyway,
