@@ -23,6 +23,7 @@ from core.geometry import (
 from core.kernels.blas import einsum, matmul
 from core.kernels.draw import line_draws
 from core.kernels.numerics import EXP_FLOOR, exp_shifted
+from core.kernels.parallel import map_blocks, run_rows
 
 
 @dataclass
@@ -149,15 +150,18 @@ def sample_c(
         c_idx (B, C) int64 and, with ``keep``, the logits (B, N) (else None).
     """
     rows = C_ROWS_CPU if problem.device.type == "cpu" else max(1, len(view))
-    idx, logs = [], []
     kmax = max_norm(problem.keys)
-    for s in range(0, len(view), rows):
+
+    def block(s: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         q = u1_queries(problem, view[s : s + rows], pix[s : s + rows])
         lg = matmul(q, problem.keys.T)  # c_logits
         bounded = bounded_rows(q, problem.keys, kmax=kmax)
-        idx.append(sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0])
-        if keep:
-            logs.append(lg)
+        drawn = sample_inverse_cdf(lg, u[s : s + rows], finite=True, bounded=bounded)[0]
+        return drawn, lg if keep else None
+
+    # blocks on the process's threads (CUDA: one block, here)
+    done = map_blocks(block, range(0, len(view), rows), cpu=problem.device.type == "cpu")
+    idx, logs = [d[0] for d in done], [d[1] for d in done]
     if not idx:  # no u1s
         empty = torch.empty(0, u.shape[1], dtype=torch.int64, device=problem.device)
         return empty, problem.keys.new_empty(0, problem.N) if keep else None
@@ -259,9 +263,15 @@ def draw_batch(
     if compiled:
         flat_idx = torch.empty(B, C, K, dtype=torch.int64)
         ok = torch.empty(B, C, dtype=torch.bool)
-        args = (problem.queries, problem.u2_base, problem.keys, c_idx, raster.flat, raster.valid)
-        args += (u_u2, CDF_BLOCK, EXP_FLOOR, flat_idx, ok)
-        line_draws(*(a.contiguous().numpy() if torch.is_tensor(a) else a for a in args))
+        shared = [t.contiguous().numpy() for t in (problem.queries, problem.u2_base, problem.keys)]
+        per_u1 = [t.contiguous().numpy() for t in (c_idx, raster.flat, raster.valid, u_u2)]
+        outs = [flat_idx.numpy(), ok.numpy()]
+
+        def draws(a: int, b: int) -> None:  # u1s a to b - 1
+            rows = [x[a:b] for x in per_u1]
+            line_draws(*shared, *rows, CDF_BLOCK, EXP_FLOOR, *(x[a:b] for x in outs))
+
+        run_rows(B, draws, min_rows=4)  # u1s on the process's threads
     else:
         flat_idx, ok = sample_inverse_cdf(lg.reshape(B * C, V * L), u_u2.reshape(B * C, K))
         flat_idx = flat_idx.reshape(B, C, K)
