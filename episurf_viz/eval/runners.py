@@ -11,12 +11,12 @@ from typing import Any
 
 import torch
 
-from core.data.groups import LinkedInstance
 from core.errors import DataError
 from core.kernels.allocator import keep_freed_memory
+from episurf_viz.eval.detection_rows import GroupDetections
 from episurf_viz.eval.report import scene_command, summarize, write_variant_csvs
 from episurf_viz.eval.resume import EvalPlan, PartialWriter
-from episurf_viz.eval.sets import SetEvaluator, set_id
+from episurf_viz.eval.sets import SetEvaluator, Unit, set_id
 from episurf_viz.eval.settings import EvalSettings, code_fingerprint
 
 Progress = Callable[[int, int, int], None]
@@ -28,6 +28,25 @@ Fail = Callable[[str, str], None]
 
 
 _WORKER: SetEvaluator | None = None
+
+#: A detection's share of a view group's work, in 4-view instance sets: SurfEmb on its crop and
+#: two multi-view refinements, ~7-8 s against ~21 s per set on one thread (sample scenes).
+DETECTION_WEIGHT = 1 / 3
+
+
+def heaviest_first(units: list[Unit]) -> list[Unit]:
+    """``units`` in the order a pool starts them: the heaviest first (longest processing
+    time first), so that a run does not end on one worker busy with a view group's
+    detections (~7 sets' work) while the others idle. An instance set weighs its views / 4, a
+    view group's detections :data:`DETECTION_WEIGHT` each; ties keep their order. Only the
+    order of the work changes: results are reported in the plan's order."""
+
+    def weight(u: Unit) -> float:
+        if isinstance(u, GroupDetections):
+            return DETECTION_WEIGHT * len(u.indices)
+        return len(u.im_ids) / 4
+
+    return sorted(units, key=weight, reverse=True)
 
 
 def _init_worker(settings: EvalSettings, threads: int = 1) -> None:
@@ -52,7 +71,7 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text}"[:300]
 
 
-def _work(inst: LinkedInstance) -> dict:
+def _work(inst: Unit) -> dict:
     """One set's result, or ``{"set": id, "failed": reason}`` after two tries (an exception
     in one set never ends the run)."""
     reason = ""
@@ -64,7 +83,7 @@ def _work(inst: LinkedInstance) -> dict:
     return {"set": set_id(inst), "failed": reason}
 
 
-def _ray_work(settings: EvalSettings, threads: int, inst: LinkedInstance) -> dict:
+def _ray_work(settings: EvalSettings, threads: int, inst: Unit) -> dict:
     """A Ray task: one set, in a worker process that keeps its evaluator between tasks. A
     worker that runs other code than the driver (another checkout on a cluster machine) fails
     the set with that reason instead of computing other code's numbers."""
@@ -200,7 +219,7 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 
 def _run_pool(
-    todo: list[LinkedInstance],
+    todo: list[Unit],
     settings: EvalSettings,
     workers: int,
     threads: int,
@@ -219,10 +238,10 @@ def _run_pool(
             n, mp_context=ctx, initializer=_init_pool_worker, initargs=(settings, threads)
         )
 
-    broken: list[LinkedInstance] = []
+    broken: list[Unit] = []
     with pool_of(workers) as pool:
         try:
-            futures = {pool.submit(_work, s): s for s in todo}
+            futures = {pool.submit(_work, s): s for s in heaviest_first(todo)}
             for fut in as_completed(futures):
                 try:
                     keep(fut.result())
@@ -243,7 +262,7 @@ def _run_pool(
 
 
 def _run_ray(
-    todo: list[LinkedInstance],
+    todo: list[Unit],
     settings: EvalSettings,
     workers: int,
     threads: int,
@@ -271,7 +290,7 @@ def _run_ray(
             raise DataError(f"--ray: cannot start or reach {where} ({_one_line(e)})") from None
     try:
         task = ray.remote(max_retries=1, num_cpus=threads)(_ray_work)
-        refs = {task.remote(settings, threads, s): s for s in todo}
+        refs = {task.remote(settings, threads, s): s for s in heaviest_first(todo)}
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)

@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 
 from core.data.bop import BopDataset
+from core.data.detections import read_detections
 from core.data.groups import dataset_groups
 from core.metrics.results_csv import read_results
+from episurf_viz.eval.detection_rows import GroupDetections
 from episurf_viz.eval.report import variant_paths
 from episurf_viz.eval.resume import plan_eval
-from episurf_viz.eval.runners import run_eval
-from episurf_viz.eval.sets import SetEvaluator, detection_units
+from episurf_viz.eval.runners import heaviest_first, run_eval
+from episurf_viz.eval.sets import SetEvaluator, detection_units, list_sets
 from episurf_viz.eval.settings import DETECTION_LINKED_VARIANTS, DETECTION_VARIANTS, EvalSettings
 from episurf_viz.paths import sample_scenes_path
 
@@ -306,3 +308,29 @@ def test_depth_refined_estimates_link_and_the_command_opens_their_set(tmp_path):
         link_estimates=args.link_estimates,
     )
     assert sorted(inputs.linked.chosen_set.members) == [4, 6, 10, 11]
+
+
+def test_a_pool_starts_the_heaviest_units_first():
+    """The pool's order: the sample scenes' view groups of detections (~21 detections, ~7
+    sets' work each) before the instance sets, the groups by their detection counts, ties in
+    the plan's order; the same units."""
+    ds = BopDataset(str(SAMPLE))
+    sets = list_sets(ds, None, 4)
+    units = [
+        *sets,
+        *detection_units(
+            ds, read_detections(str(SAMPLE / "detections_simulated.json"), ds), sets, 4
+        ),
+    ]
+    order = heaviest_first(units)
+    assert sorted(map(id, order)) == sorted(map(id, units))
+    groups = [u for u in order if isinstance(u, GroupDetections)]
+    assert len(groups) >= 4 and order[: len(groups)] == groups
+    counts = [len(g.indices) for g in groups]
+    assert counts == sorted(counts, reverse=True) and counts[0] > 3
+    rest = order[len(groups) :]
+    weights = [len(u.im_ids) for u in rest]
+    assert weights == sorted(weights, reverse=True)
+    for w in set(weights):  # ties keep the plan's order
+        same = [u for u in rest if len(u.im_ids) == w]
+        assert same == [u for u in sets if len(u.im_ids) == w]
