@@ -150,7 +150,9 @@ def logsumexp_subset(
 
     Rows are processed in blocks of about ``chunk_elements`` products, in place (the
     default, 1 MB of float32, stays in cache: 2.1x faster than 16 MB blocks for 70,000 keys,
-    the same numbers; each row's value does not depend on the block size). With more than
+    the same numbers; each row's value does not depend on the block size, though it can,
+    rarely, round by the other rows of the call: 11 of 82,323 pixels of a refinement's ``D``
+    differed by up to 5.7e-6 when filled with other pixels). With more than
     ``2 * KEY_TILE`` keys, blocks of rows meet the keys one tile at a time
     (:func:`_logsumexp_tiled`): a block of 3 rows against all 70,000 keys re-read 3.4 MB of
     keys from L3 per block. Rows whose products are bounded by :data:`DIRECT_BOUND` are
