@@ -50,6 +50,34 @@ def _settings(path: Path, variants=DETECTION_VARIANTS, dataset: Path = SAMPLE) -
     )
 
 
+def _open_scene_command(command: str):
+    """The parsed arguments of an ``episurf-viz scene`` command eval printed, and the
+    linked-set inputs it opens (``FAST_TEST_CONFIG`` in place of its ``--preset``, as the
+    test's eval ran)."""
+    from conftest import FAST_TEST_CONFIG
+
+    from episurf_viz.cli import build_parser
+    from episurf_viz.linked_run import prepare_linked_scene
+
+    argv = shlex.split(command)
+    assert argv[:2] == ["episurf-viz", "scene"], command
+    args = build_parser().parse_args(argv[1:])
+    inputs, _ = prepare_linked_scene(
+        args.scene_id,
+        args.detections,
+        dataset=args.dataset,
+        split=args.split,
+        obj_id=args.obj_id,
+        group=args.group,
+        link_set=args.link_set,
+        model=args.model,
+        seed=args.seed,
+        config=FAST_TEST_CONFIG,
+        link_estimates=args.link_estimates,
+    )
+    return args, inputs
+
+
 @pytest.fixture(scope="module")
 def linked_run(tmp_path_factory):
     """One view group, run by ``run_eval`` with a results file: object 1's detections in
@@ -139,29 +167,11 @@ def test_the_worst_sets_command_opens_that_set(linked_run):
     """The command eval names for a linked set, parsed by the CLI, links the same
     detections into the same set (FAST_TEST_CONFIG in place of the named preset, as eval
     ran it)."""
-    from conftest import FAST_TEST_CONFIG
-
-    from episurf_viz.cli import build_parser
-    from episurf_viz.linked_run import prepare_linked_scene
-
     settings, summary, (rec,), _ = linked_run
     worst = summary["worst_detection_sets"]
     assert [w["obj_id"] for w in worst] == [1]
-    argv = shlex.split(worst[0]["command"])
-    assert argv[:2] == ["episurf-viz", "scene"] and "--link-estimates" in argv
-    args = build_parser().parse_args(argv[1:])
-    inputs, _ = prepare_linked_scene(
-        args.scene_id,
-        args.detections,
-        dataset=args.dataset,
-        obj_id=args.obj_id,
-        group=args.group,
-        link_set=args.link_set,
-        model=args.model,
-        seed=args.seed,
-        config=FAST_TEST_CONFIG,
-        link_estimates=args.link_estimates,
-    )
+    assert "--link-estimates" in shlex.split(worst[0]["command"])
+    _, inputs = _open_scene_command(worst[0]["command"])
     linked = inputs.linked
     chosen = linked.chosen_set
     dets = json.loads(Path(settings.detections).read_text())
@@ -277,11 +287,7 @@ def test_depth_refined_estimates_link_and_the_command_opens_their_set(tmp_path):
     opens that set."""
     from dataclasses import replace
 
-    from conftest import FAST_TEST_CONFIG
-
-    from episurf_viz.cli import build_parser
     from episurf_viz.eval.report import summarize
-    from episurf_viz.linked_run import prepare_linked_scene
 
     dets = _sample_detections(lambda d: d["category_id"] == 1)
     path = tmp_path / "dets.json"
@@ -295,18 +301,8 @@ def test_depth_refined_estimates_link_and_the_command_opens_their_set(tmp_path):
     assert rec["linking"]["quality"]["recall"] == 1.0
     assert "detections_single_view_depth" not in rec  # computed for the links, not a row
     (worst,) = summarize([rec], settings)["worst_detection_sets"]
-    args = build_parser().parse_args(shlex.split(worst["command"])[1:])
+    args, inputs = _open_scene_command(worst["command"])
     assert args.link_estimates == "surfemb-depth"
-    inputs, _ = prepare_linked_scene(
-        args.scene_id,
-        args.detections,
-        obj_id=args.obj_id,
-        group=args.group,
-        link_set=args.link_set,
-        model=args.model,
-        config=FAST_TEST_CONFIG,
-        link_estimates=args.link_estimates,
-    )
     assert sorted(inputs.linked.chosen_set.members) == [4, 6, 10, 11]
 
 
