@@ -35,7 +35,6 @@ from core.estimator.link_groups import (
     linked_set_crops,
 )
 from core.estimator.linking import InstanceSet, Linking
-from core.estimator.multiview_refine import refine_over_views
 from core.estimator.surfemb_single_view import SurfEmbEstimate
 from episurf_viz.eval.profile import Profile
 from episurf_viz.eval.settings import (
@@ -71,6 +70,20 @@ class Evaluator(Protocol):
     def group(self, scene_id: int, group_id: int) -> ViewGroup: ...
     def valid_gt(self, scene_id: int, im_id: int) -> set[int]: ...
     def link_objects(self, obj_ids: list[int]) -> dict[int, LinkObject]: ...
+    def start_rows(
+        self,
+        name: str,
+        one: CropSet,
+        crops: CropSet,
+        world_T_obj: np.ndarray,
+        score: float,
+        t: float,
+        want: set[str],
+        prof: Profile,
+        group_im_ids: tuple[int, ...],
+        targets: set[int] | None = None,
+        config: EstimatorConfig | None = None,
+    ) -> dict[str, list]: ...
     def pose_rows(
         self,
         crops: CropSet,
@@ -133,23 +146,12 @@ def _single_rows(
             poses["detections_single_view_depth"] = (s.cam_T_obj_depth, s.t + s.t_depth)
         for name, (cam_T_obj, t) in poses.items():
             world = s.view.world_T_cam @ cam_T_obj
-            if name in want:
-                with prof("metrics"):
-                    row = ev.pose_rows(one, world, s.est.score, t, valid[s.view.im_id])
-                rows[name] += [{**row[0], "detection": i}]
-            refined = f"{name}_mv_refined"
-            if refined not in want:
-                continue
-            t0 = time.perf_counter()
-            with prof("multi-view refinement of single-view"):
-                world_r, _ = refine_over_views(
-                    ev.ds, one, ev.model, world, cfg, keys_cache=ev.keys,
-                    group_im_ids=views.get(k, unit.im_ids),
-                )  # fmt: skip
-            t_r = t + time.perf_counter() - t0
-            with prof("metrics"):
-                row = ev.pose_rows(one, world_r, s.est.score, t_r, valid[s.view.im_id])
-            rows[refined] += [{**row[0], "detection": i}]
+            im_ids = views.get(k, unit.im_ids)
+            got = ev.start_rows(
+                name, one, one, world, s.est.score, t, want, prof, im_ids, valid[s.view.im_id], cfg
+            )
+            for row_name, (row,) in got.items():
+                rows[row_name] += [{**row, "detection": i}]
 
 
 def _estimate_singles(

@@ -221,28 +221,55 @@ class SetEvaluator:
                     t_sv + time.perf_counter() - t0,
                 )
             for name, (world, t) in starts.items():
-                if name in want:
-                    with prof("metrics"):
-                        rows[name] += self.pose_rows(one, world, est.score, t)
-                refined = f"{name}_mv_refined"
-                if refined in want:
-                    t0 = time.perf_counter()
-                    with prof("multi-view refinement of single-view"):
-                        world_r, _ = refine_over_views(
-                            self.ds,
-                            crops,
-                            self.model,
-                            world,
-                            self.cfg,
-                            keys_cache=self.keys,
-                            group_im_ids=self._group_im_ids(crops),
-                        )
-                    t_r = t + time.perf_counter() - t0
-                    with prof("metrics"):
-                        rows[refined] += self.pose_rows(one, world_r, est.score, t_r)
+                got = self.start_rows(
+                    name, one, crops, world, est.score, t, want, prof, self._group_im_ids(crops)
+                )
+                for row_name, r in got.items():
+                    rows[row_name] += r
         for name, r in rows.items():
             if name in want:
                 out[name] = r
+
+    def start_rows(
+        self,
+        name: str,
+        one: CropSet,
+        crops: CropSet,
+        world_T_obj: np.ndarray,
+        score: float,
+        t: float,
+        want: set[str],
+        prof: Profile,
+        group_im_ids: tuple[int, ...],
+        targets: set[int] | None = None,
+        config: EstimatorConfig | None = None,
+    ) -> dict[str, list]:
+        """The rows of one single-view start pose ``world_T_obj`` (4, 4, mm) of the crop
+        ``one``, those of ``want``: the row ``name`` itself and ``name + "_mv_refined"``, its
+        :func:`~core.estimator.multiview_refine.refine_over_views` from ``crops`` over
+        ``group_im_ids`` (``config``: default the run's). ``t``: the start's seconds (the
+        refined row adds the refinement's); ``targets``: as :meth:`pose_rows`."""
+        out = {}
+        if name in want:
+            with prof("metrics"):
+                out[name] = self.pose_rows(one, world_T_obj, score, t, targets)
+        refined = f"{name}_mv_refined"
+        if refined in want:
+            t0 = time.perf_counter()
+            with prof("multi-view refinement of single-view"):
+                world_r, _ = refine_over_views(
+                    self.ds,
+                    crops,
+                    self.model,
+                    world_T_obj,
+                    config or self.cfg,
+                    keys_cache=self.keys,
+                    group_im_ids=group_im_ids,
+                )
+            t_r = t + time.perf_counter() - t0
+            with prof("metrics"):
+                out[refined] = self.pose_rows(one, world_r, score, t_r, targets)
+        return out
 
     def surfemb(self, view: CropView, prof: Profile) -> tuple[SurfEmbEstimate, float]:
         """SurfEmb (infer.py) on one crop with the worker's keys, and its seconds."""
