@@ -64,8 +64,9 @@ from core.estimator.stages import (
 )
 from core.geometry import scale_intrinsics
 from core.kernels.blas import matmul
-from core.kernels.draw import two_level_draws
+from core.kernels.draw import lse_gaps, two_level_draws
 from core.kernels.numerics import EXP_FLOOR, logsumexp
+from core.kernels.parallel import run_rows
 from core.trace import MaskSamples, Result
 
 ROOT_CHOICES = ("random", "fourth_point")
@@ -158,13 +159,31 @@ def low_res(problem: Problem, downsample: int, view: int = 0) -> LowRes:
     )
 
 
-def pixel_log_weights(low: LowRes, keys: torch.Tensor, alpha: float) -> torch.Tensor:
+def pixel_log_weights(
+    low: LowRes, keys: torch.Tensor, alpha: float, compiled: bool | None = None
+) -> torch.Tensor:
     """log p(u) up to a constant, (s*s,) float64, of the joint distribution's pixel marginal.
 
     ``alpha log sigmoid(logit_u) + LSE_c(alpha q_u · k_c) - alpha LSE_c(q_u · k_c)``; the
-    last two terms cancel for alpha = 1 (not computed then).
+    last two terms cancel for alpha = 1 (not computed then). ``compiled``: the two sums of
+    exponentials in one compiled pass per pixel (:func:`core.kernels.draw.lse_gaps`, on the
+    process's threads) instead of torch passes over (rows x N) blocks; None: on the CPU.
+    They round differently (another summation order, :func:`~core.kernels.draw._exp32`):
+    tests compare the two.
     """
     w = alpha * low.log_mask.double()
+    if compiled is None:
+        compiled = keys.device.type == "cpu"
+    if alpha != 1.0 and compiled:
+        q = low.queries.float().contiguous().numpy()
+        keys_t = keys.float().T.contiguous().numpy()
+        gap = np.empty(q.shape[0])
+        run_rows(
+            q.shape[0],
+            lambda a, b: lse_gaps(q, keys_t, alpha, EXP_FLOOR, a, b, gap),
+            min_rows=64,
+        )
+        return w + torch.from_numpy(gap)
     if alpha != 1.0:
         rows = max(1, (1 << 22) // keys.shape[0])
         for sl in torch.arange(low.queries.shape[0], device=keys.device).split(rows):

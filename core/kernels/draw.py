@@ -74,7 +74,7 @@ def _exp32(x):
     return p * _bits_to_float32((np.int32(n) + np.int32(127)) << np.int32(23))
 
 
-__all__ = ["line_draws", "two_level_draws"]
+__all__ = ["line_draws", "lse_gaps", "two_level_draws"]
 
 
 @numba.njit(inline="always", error_model="numpy")
@@ -256,3 +256,50 @@ def _draw_row(row, shift, u, block, lo_clamp, cb, out):
                 k_in = i
                 break
         out[t] = min(jb * block + k_in, n - 1)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
+def lse_gaps(
+    q: np.ndarray,
+    keys_t: np.ndarray,
+    alpha: float,
+    floor: float,
+    start: int,
+    stop: int,
+    out: np.ndarray,
+) -> None:
+    """Per row ``LSE_c(alpha q · k_c) - alpha LSE_c(q · k_c)`` (the single-view sampler's
+    pixel marginal, :func:`core.estimator.single_view.pixel_log_weights`) for the rows
+    ``start`` to ``stop - 1``, without a (rows x N) table: each row's N products into a scratch
+    row (L2-sized), its max, then both sums of exponentials in one pass.
+
+    Args:
+        q: (P, E) float32 row vectors; keys_t: (E, N) float32, the keys channels first (the
+            products vectorise over the keys).
+        alpha: the exponent's factor (applied in float32, as the torch path).
+        floor: the shifted exponents' lower clamp (:data:`core.kernels.numerics.EXP_FLOOR`).
+        out: (P,) float64 output.
+    """
+    E, N = keys_t.shape
+    a32 = np.float32(alpha)
+    lo_clamp = np.float32(floor)
+    d = np.empty(N, np.float32)
+    for r in range(start, stop):
+        for i in range(N):
+            d[i] = np.float32(0.0)
+        for e in range(E):
+            qe = q[r, e]
+            for i in range(N):
+                d[i] += qe * keys_t[e, i]
+        m = np.float32(-np.inf)
+        for i in range(N):
+            m = max(m, d[i])
+        am = a32 * m
+        s1 = np.float32(0.0)
+        s2 = np.float32(0.0)
+        for i in range(N):
+            s1 += _exp32(max(a32 * d[i] - am, lo_clamp))
+            s2 += _exp32(max(d[i] - m, lo_clamp))
+        lse_a = np.float64(am) + np.log(np.float64(s1))
+        lse_1 = np.float64(m) + np.log(np.float64(s2))
+        out[r] = lse_a - alpha * lse_1

@@ -27,6 +27,7 @@ from core.estimator.single_view import (
     SingleViewConfig,
     choose_roots,
     low_res,
+    pixel_log_weights,
     sample_correspondences,
     sample_rows_two_level,
     single_view_hypotheses,
@@ -268,6 +269,38 @@ def test_two_level_compiled_draws_equal_the_torch_path():
     assert (a == b).float().mean() > 0.9995
     assert len(torch.unique(a)) > 900  # draws spread over the keys, tail block included
     assert bool((a >= 896).any()) and int(a.max()) < 1000
+
+
+@pytest.mark.parametrize("sharpness", [1.0, 8.0])
+def test_compiled_pixel_weights_equal_the_torch_path_and_float64(sharpness):
+    """The pixel marginal's ``LSE(alpha q · k) - alpha LSE(q · k)`` in one compiled pass per
+    pixel (the CPU's path) against the torch passes (CUDA's) and against float64: within
+    float32 rounding of the sums; sharp rows (logits ~100) too, whose exponentials would
+    overflow unshifted; rows split among threads alike."""
+    g = torch.Generator().manual_seed(3)
+    s, E, N = 40, 12, 3000
+    low = LowRes(
+        K=torch.eye(3, dtype=F64),
+        s=s,
+        log_mask=torch.nn.functional.logsigmoid(torch.randn(s * s, generator=g)),
+        queries=sharpness * torch.randn(s * s, E, generator=g),
+    )
+    keys = torch.randn(N, E, generator=g)
+    d = low.queries.double() @ keys.double().T
+    want = 1.5 * low.log_mask.double() + torch.logsumexp(1.5 * d, -1) - 1.5 * torch.logsumexp(d, -1)
+    compiled = pixel_log_weights(low, keys, 1.5)
+    torch_path = pixel_log_weights(low, keys, 1.5, compiled=False)
+    atol = 2e-5 * sharpness
+    torch.testing.assert_close(compiled, want, rtol=0, atol=atol)
+    torch.testing.assert_close(torch_path, want, rtol=0, atol=atol)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert torch.equal(pixel_log_weights(low, keys, 1.5), compiled)
+    finally:
+        torch.set_num_threads(before)
+    # alpha = 1: the two terms cancel, the mask alone on either path
+    assert torch.equal(pixel_log_weights(low, keys, 1.0), low.log_mask.double())
 
 
 def test_root_choice_is_uniform_over_valid_roots():
