@@ -1,6 +1,6 @@
 """Inverse-CDF draws of the samplers in compiled loops (CPU): stage 3's u2s along the epipolar
-lines (:func:`line_draws`) and the second level of the single-view sampler
-(:func:`two_level_draws`).
+lines (:func:`line_draws`), the second level of the single-view sampler
+(:func:`two_level_draws`) and its pixel marginal's logsumexps (:func:`lse_gaps`).
 
 - :func:`core.estimator.single_view.sample_rows_two_level` draws a surface sample per draw from
   ``p(c | row) ∝ exp(scale * q_row · k_c)`` over N samples in two levels: the cumulative
