@@ -25,12 +25,14 @@ changes its speed, never its result.
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, TypeVar
 
 import torch
 
 _LOCK = threading.RLock()
+T = TypeVar("T")
 
 
 @contextmanager
@@ -61,13 +63,30 @@ def swap_thread_count(n: int) -> int:
         return before
 
 
+def _serial_call(device: torch.device, fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` as inside :func:`serial_blas`, with the lock taken by a ``with`` statement
+    of this frame: unlike a generator's ``__enter__``, that cannot be interrupted between
+    taking the lock and the block that releases it (a signal's KeyboardInterrupt raised as the
+    generator's ``__enter__`` returns leaves the suspended generator holding the lock for as
+    long as the exception lives: CPython's ``with`` is not signal-safe there)."""
+    if device.type != "cpu":
+        return fn(*args)
+    with _LOCK:
+        n = torch.get_num_threads()
+        if n == 1:
+            return fn(*args)
+        try:
+            torch.set_num_threads(1)
+            return fn(*args)
+        finally:
+            torch.set_num_threads(n)
+
+
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` (any shapes :func:`torch.matmul` takes), the same bits on any thread count."""
-    with serial_blas(a.device):
-        return a @ b
+    return _serial_call(a.device, torch.matmul, a, b)
 
 
 def einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
     """:func:`torch.einsum`, the same bits on any thread count."""
-    with serial_blas(operands[0].device):
-        return torch.einsum(equation, *operands)
+    return _serial_call(operands[0].device, torch.einsum, equation, *operands)

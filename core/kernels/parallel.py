@@ -83,7 +83,8 @@ def run_rows(
         min_rows: rows per block at least (below that, fewer blocks: a thread's start costs
             ~50 us).
 
-    The first exception of a block is raised once all blocks have ended.
+    The first exception of a block is raised once all blocks have ended; an interrupt of the
+    calling thread is raised at once.
     """
     threads = torch.get_num_threads() if threads is None else threads
     parts = max(1, min(threads, n // max(min_rows, 1)))
@@ -95,8 +96,14 @@ def run_rows(
     futures = [_executor(parts - 1).submit(run, a, b) for a, b in blocks[1:]]
     try:
         run(*blocks[0])
-    finally:
-        errors = [f.exception() for f in futures]
+    except Exception:
+        for f in futures:
+            f.exception()
+        raise
+    # an interrupt (KeyboardInterrupt, SystemExit) leaves at once: the other blocks end on
+    # their own, and one of them may wait for a lock that the interrupted frames hold until
+    # the exception is gone (core.kernels.blas._serial_call)
+    errors = [f.exception() for f in futures]
     for e in errors:
         if e is not None:
             raise e
@@ -117,14 +124,20 @@ def map_blocks(fn: Callable[[T], R], blocks: Sequence[T], cpu: bool = True) -> l
     if parts <= 1:
         return [fn(b) for b in blocks]
     out: list = [None] * len(blocks)
+    stop = threading.Event()  # set when the caller is interrupted: the other runs end early
 
     def run(a: int, b: int) -> None:
         for i in range(a, b):
+            if stop.is_set():
+                return
             out[i] = fn(blocks[i])
 
     before = swap_thread_count(1)
     try:
         run_rows(len(blocks), run, threads=parts)
+    except BaseException:
+        stop.set()
+        raise
     finally:
         swap_thread_count(before)
     return out

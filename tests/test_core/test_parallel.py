@@ -142,3 +142,66 @@ def test_swap_thread_count_returns_the_count_before():
     with threads(3):
         assert swap_thread_count(1) == 3 and torch.get_num_threads() == 1
         assert swap_thread_count(3) == 1 and torch.get_num_threads() == 3
+
+
+def _call_in_thread(fn, timeout: float = 5.0) -> BaseException | None:
+    """Run ``fn()`` on another thread; its exception, or None; fails if it has not ended after
+    ``timeout`` s (a deadlock)."""
+    got: list[BaseException | None] = []
+
+    def call():
+        try:
+            fn()
+            got.append(None)
+        except BaseException as e:  # noqa: BLE001 (the test inspects it)
+            got.append(e)
+
+    t = threading.Thread(target=call, daemon=True)
+    t.start()
+    t.join(timeout)
+    assert got, f"still running after {timeout} s"
+    return got[0]
+
+
+def test_an_interrupt_of_the_caller_does_not_wait_for_the_other_blocks():
+    """Ctrl+C or SIGTERM in the calling thread's block, while its frames hold a lock that the
+    other block waits for (a generator context manager interrupted as it enters keeps its lock
+    until the exception is gone): run_rows raises at once instead of waiting for that block."""
+    lock, held, other_started = threading.Lock(), threading.Event(), threading.Event()
+
+    def run(a: int, b: int) -> None:
+        if a == 0:
+            lock.acquire()
+            held.set()
+            assert other_started.wait(5)
+            raise KeyboardInterrupt
+        assert held.wait(5)
+        other_started.set()
+        with lock:
+            pass
+
+    try:
+        e = _call_in_thread(lambda: run_rows(2, run, threads=2))
+        assert isinstance(e, KeyboardInterrupt)
+    finally:
+        lock.release()
+
+
+def test_map_blocks_stops_the_other_runs_after_an_interrupt():
+    """The other threads' runs end after their current block once the caller is interrupted."""
+    done, second = [], threading.Event()
+
+    def fn(b: int) -> int:
+        if b == 0:
+            assert second.wait(5)
+            raise KeyboardInterrupt
+        second.set()
+        threading.Event().wait(0.05)
+        done.append(b)
+        return b
+
+    with threads(2):
+        e = _call_in_thread(lambda: map_blocks(fn, list(range(40))))
+    assert isinstance(e, KeyboardInterrupt)
+    threading.Event().wait(0.3)
+    assert 1 <= len(done) < 19  # the other run (blocks 20-39) stopped early
