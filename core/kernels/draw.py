@@ -258,6 +258,12 @@ def _draw_row(row, shift, u, block, lo_clamp, cb, out):
         out[t] = min(jb * block + k_in, n - 1)
 
 
+SUM_CHUNK = 1024
+"""Keys per float32 partial sum of :func:`lse_gaps` (then summed in float64): one float32 sum
+over 70,000 keys was 2.5e-5 from float64, chunks of 1,024 1.8e-6 (torch's sum 7.6e-6), ~7 %
+slower."""
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "reassoc"})
 def lse_gaps(
     q: np.ndarray,
@@ -271,7 +277,8 @@ def lse_gaps(
     """Per row ``LSE_c(alpha q · k_c) - alpha LSE_c(q · k_c)`` (the single-view sampler's
     pixel marginal, :func:`core.estimator.single_view.pixel_log_weights`) for the rows
     ``start`` to ``stop - 1``, without a (rows x N) table: each row's N products into a scratch
-    row (L2-sized), its max, then both sums of exponentials in one pass.
+    row (L2-sized), its max, then both sums of exponentials in one pass (float32 sums of
+    :data:`SUM_CHUNK` keys, added in float64).
 
     Args:
         q: (P, E) float32 row vectors; keys_t: (E, N) float32, the keys channels first (the
@@ -295,11 +302,14 @@ def lse_gaps(
         for i in range(N):
             m = max(m, d[i])
         am = a32 * m
-        s1 = np.float32(0.0)
-        s2 = np.float32(0.0)
-        for i in range(N):
-            s1 += _exp32(max(a32 * d[i] - am, lo_clamp))
-            s2 += _exp32(max(d[i] - m, lo_clamp))
-        lse_a = np.float64(am) + np.log(np.float64(s1))
-        lse_1 = np.float64(m) + np.log(np.float64(s2))
-        out[r] = lse_a - alpha * lse_1
+        s1 = 0.0  # float64 sums of float32 sums over chunks of keys
+        s2 = 0.0
+        for c in range(0, N, SUM_CHUNK):
+            t1 = np.float32(0.0)
+            t2 = np.float32(0.0)
+            for i in range(c, min(c + SUM_CHUNK, N)):
+                t1 += _exp32(max(a32 * d[i] - am, lo_clamp))
+                t2 += _exp32(max(d[i] - m, lo_clamp))
+            s1 += np.float64(t1)
+            s2 += np.float64(t2)
+        out[r] = (np.float64(am) + np.log(s1)) - alpha * (np.float64(m) + np.log(s2))
