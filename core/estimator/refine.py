@@ -292,12 +292,15 @@ class RefineObjective:
             return 0.0, np.zeros(6)
         if not self.compiled:
             dev = self.p.device
-            # one thread on the CPU: torch splits full reductions (the mean over the points,
-            # autograd's sums) by the thread count, so their bits would depend on it
-            with serial_blas(dev):
+
+            def value_grad() -> tuple[torch.Tensor, torch.Tensor | None]:
                 xt = torch.tensor(x, dtype=torch.float64, device=dev, requires_grad=True)
                 J = self.value(xt)
-                (grad,) = torch.autograd.grad(J, xt, allow_unused=True)
+                return J, torch.autograd.grad(J, xt, allow_unused=True)[0]
+
+            # one thread on the CPU: torch splits full reductions (the mean over the points,
+            # autograd's sums) by the thread count, so their bits would depend on it
+            J, grad = serial_blas(dev, value_grad)
             g = np.zeros(6) if grad is None else grad.cpu().numpy()
             return J.item(), g
         R, dR = axis_angle_to_matrix_jacobian(x[:3])

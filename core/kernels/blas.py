@@ -11,9 +11,9 @@ and 2 threads. Every other torch op the estimator runs gives the same bits on an
 reductions to one number over >= 32,768 elements, which do not (torch splits them by thread),
 are not used on its paths.
 
-So the estimator's float matrix products run on one BLAS thread: :func:`serial_blas` sets
-torch's thread count to 1 for the enclosed products only (the ops around them keep every
-thread) and restores it. The cost, measured on 2 cores (scene 000001, paper settings): ~5-10
+So the estimator's float matrix products run on one BLAS thread: :func:`serial_blas` calls a
+function with torch's thread count at 1 (the ops around the call keep every thread) and
+restores it. The cost, measured on 2 cores (scene 000001, paper settings): ~5-10
 % of an estimate on 2 threads, which was 1.15-1.25x faster than on 1 thread. On other devices
 the products are left as they are.
 
@@ -25,32 +25,13 @@ changes its speed, never its result.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import torch
 
 _LOCK = threading.RLock()
 T = TypeVar("T")
-
-
-@contextmanager
-def serial_blas(device: torch.device | str | None = "cpu") -> Iterator[None]:
-    """Run the enclosed matrix products of ``device`` (CPU by default) on one thread."""
-    if device is not None and torch.device(device).type != "cpu":
-        yield
-        return
-    with _LOCK:
-        n = torch.get_num_threads()
-        if n == 1:
-            yield
-            return
-        torch.set_num_threads(1)
-        try:
-            yield
-        finally:
-            torch.set_num_threads(n)
 
 
 def swap_thread_count(n: int) -> int:
@@ -63,13 +44,16 @@ def swap_thread_count(n: int) -> int:
         return before
 
 
-def _serial_call(device: torch.device, fn: Callable[..., T], *args: Any) -> T:
-    """``fn(*args)`` as inside :func:`serial_blas`, with the lock taken by a ``with`` statement
-    of this frame: unlike a generator's ``__enter__``, that cannot be interrupted between
-    taking the lock and the block that releases it (a signal's KeyboardInterrupt raised as the
-    generator's ``__enter__`` returns leaves the suspended generator holding the lock for as
-    long as the exception lives: CPython's ``with`` is not signal-safe there)."""
-    if device.type != "cpu":
+def serial_blas(device: torch.device | str | None, fn: Callable[..., T], *args: Any) -> T:
+    """``fn(*args)`` with its matrix products of ``device`` (the CPU; None = the CPU) on one
+    thread: torch's thread count is 1 for the call, under the lock, and restored after.
+
+    A call, not a context manager, so that the lock is taken by a ``with`` statement of this
+    frame: a generator context manager interrupted by a signal (KeyboardInterrupt) just as its
+    ``__enter__`` returns keeps the lock for as long as the exception lives, and a product on
+    another thread then waits for it (CPython's ``with`` is not signal-safe there).
+    """
+    if device is not None and torch.device(device).type != "cpu":
         return fn(*args)
     with _LOCK:
         n = torch.get_num_threads()
@@ -84,9 +68,9 @@ def _serial_call(device: torch.device, fn: Callable[..., T], *args: Any) -> T:
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` (any shapes :func:`torch.matmul` takes), the same bits on any thread count."""
-    return _serial_call(a.device, torch.matmul, a, b)
+    return serial_blas(a.device, torch.matmul, a, b)
 
 
 def einsum(equation: str, *operands: torch.Tensor) -> torch.Tensor:
     """:func:`torch.einsum`, the same bits on any thread count."""
-    return _serial_call(operands[0].device, torch.einsum, equation, *operands)
+    return serial_blas(operands[0].device, torch.einsum, equation, *operands)

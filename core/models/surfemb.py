@@ -102,13 +102,17 @@ class Siren(nn.Module):
         starts = list(range(0, len(x), SIREN_BLOCK)) or [0]
         if len(starts) > 1 and len(x) - starts[-1] < 64:
             starts.pop()
-        out = []
-        with serial_blas(x.device):  # the same keys on any thread count (core.kernels.blas)
+
+        def blocks() -> list[torch.Tensor]:
+            out = []
             for a, b in zip(starts, starts[1:] + [len(x)], strict=True):
                 h = x[a:b]
                 for layer in layers:
                     h = layer.linear(h).mul_(layer.omega).sin_()
                 out.append(last(h))
+            return out
+
+        out = serial_blas(x.device, blocks)  # the same keys on any thread count
         return torch.cat(out) if len(out) != 1 else out[0]
 
 

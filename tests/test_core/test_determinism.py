@@ -54,18 +54,20 @@ def test_products_round_the_same_on_any_thread_count():
 
 
 def test_serial_blas_restores_the_thread_count():
+    def count() -> int:
+        return torch.get_num_threads()
+
+    def fail() -> None:
+        raise RuntimeError
+
     with threads(3):
-        with serial_blas():
-            assert torch.get_num_threads() == 1
-            with serial_blas():  # nested
-                assert torch.get_num_threads() == 1
-            assert torch.get_num_threads() == 1
+        assert serial_blas("cpu", count) == 1
+        assert serial_blas(None, lambda: serial_blas("cpu", count)) == 1  # nested
         assert torch.get_num_threads() == 3
-        with pytest.raises(RuntimeError), serial_blas():
-            raise RuntimeError
+        with pytest.raises(RuntimeError):
+            serial_blas("cpu", fail)
         assert torch.get_num_threads() == 3
-        with serial_blas("meta"):  # other devices: left alone
-            assert torch.get_num_threads() == 3
+        assert serial_blas("meta", count) == 3  # other devices: left alone
 
 
 def _arrays(trace: MemoryTrace) -> dict[str, np.ndarray]:
