@@ -8,11 +8,16 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from core.errors import DataError
 from episurf_viz import checks
 from episurf_viz.paths import sample_scenes_path
+
+if TYPE_CHECKING:
+    from core.config import EstimatorConfig
 
 
 def _open_dataset(args: argparse.Namespace):
@@ -211,7 +216,6 @@ def _prepare_scene_inputs(args: argparse.Namespace):
         return inputs, []
     from tqdm import tqdm
 
-    from episurf_viz.linked_run import prepare_linked_scene
     from episurf_viz.threads import apply_threads
 
     apply_threads(args.threads)  # before the estimates; printed with the run's
@@ -222,23 +226,37 @@ def _prepare_scene_inputs(args: argparse.Namespace):
         bar.update(done - bar.n)
 
     try:
-        return prepare_linked_scene(
-            args.scene_id,
-            args.detections,
-            dataset=args.dataset,
-            split=args.split,
-            obj_id=args.obj_id,
-            group=args.group,
-            link_set=args.link_set,
-            model=args.model,
-            seed=args.seed,
-            device=args.device,
-            preset=args.preset,
-            progress=progress,
-            link_estimates=args.link_estimates,
-        )
+        return linked_scene_inputs(args, progress=progress)
     finally:
         bar.close()
+
+
+def linked_scene_inputs(
+    args: argparse.Namespace,
+    config: EstimatorConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+):
+    """:func:`episurf_viz.linked_run.prepare_linked_scene` for ``scene``'s parsed options
+    (``scene --detections FILE`` without ``--detection``); ``config`` in place of
+    ``--preset`` (the tests' reduced parameters)."""
+    from episurf_viz.linked_run import prepare_linked_scene
+
+    return prepare_linked_scene(
+        args.scene_id,
+        args.detections,
+        dataset=args.dataset,
+        split=args.split,
+        obj_id=args.obj_id,
+        group=args.group,
+        link_set=args.link_set,
+        model=args.model,
+        seed=args.seed,
+        device=args.device,
+        preset=args.preset,
+        config=config,
+        progress=progress,
+        link_estimates=args.link_estimates,
+    )
 
 
 def _check_detection_options(args: argparse.Namespace) -> None:

@@ -172,9 +172,11 @@ def pixel_log_weights(
     tests compare the two.
     """
     w = alpha * low.log_mask.double()
+    if alpha == 1.0:
+        return w
     if compiled is None:
         compiled = keys.device.type == "cpu"
-    if alpha != 1.0 and compiled:
+    if compiled:
         q = low.queries.float().contiguous().numpy()
         keys_t = keys.float().T.contiguous().numpy()
         gap = np.empty(q.shape[0])
@@ -184,11 +186,10 @@ def pixel_log_weights(
             min_rows=64,
         )
         return w + torch.from_numpy(gap)
-    if alpha != 1.0:
-        rows = max(1, (1 << 22) // keys.shape[0])
-        for sl in torch.arange(low.queries.shape[0], device=keys.device).split(rows):
-            dots = matmul(low.queries[sl], keys.T)
-            w[sl] += (logsumexp(alpha * dots) - alpha * logsumexp(dots)).double()
+    rows = max(1, (1 << 22) // keys.shape[0])
+    for sl in torch.arange(low.queries.shape[0], device=keys.device).split(rows):
+        dots = matmul(low.queries[sl], keys.T)
+        w[sl] += (logsumexp(alpha * dots) - alpha * logsumexp(dots)).double()
     return w
 
 

@@ -102,7 +102,7 @@ def run_rows(
         raise
     # an interrupt (KeyboardInterrupt, SystemExit) leaves at once: the other blocks end on
     # their own, and one of them may wait for a lock that the interrupted frames hold until
-    # the exception is gone (core.kernels.blas._serial_call)
+    # the exception is gone (see core.kernels.blas.serial_blas)
     errors = [f.exception() for f in futures]
     for e in errors:
         if e is not None:

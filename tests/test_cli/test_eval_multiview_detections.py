@@ -57,24 +57,12 @@ def _open_scene_command(command: str):
     from conftest import FAST_TEST_CONFIG
 
     from episurf_viz.cli import build_parser
-    from episurf_viz.linked_run import prepare_linked_scene
+    from episurf_viz.commands import linked_scene_inputs
 
     argv = shlex.split(command)
     assert argv[:2] == ["episurf-viz", "scene"], command
     args = build_parser().parse_args(argv[1:])
-    inputs, _ = prepare_linked_scene(
-        args.scene_id,
-        args.detections,
-        dataset=args.dataset,
-        split=args.split,
-        obj_id=args.obj_id,
-        group=args.group,
-        link_set=args.link_set,
-        model=args.model,
-        seed=args.seed,
-        config=FAST_TEST_CONFIG,
-        link_estimates=args.link_estimates,
-    )
+    inputs, _ = linked_scene_inputs(args, config=FAST_TEST_CONFIG)
     return args, inputs
 
 
