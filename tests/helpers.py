@@ -153,3 +153,20 @@ def run_cli(args: list[str], tmp_path: Path, cwd: Path, timeout: float = 180):
         timeout=timeout,
     )
     return p.returncode, p.stdout, p.stderr
+
+
+def live_views(sr) -> list:
+    """The live views a :class:`episurf_viz.run.live.LiveFeed` hands its sinks during the run
+    ``sr`` (one per stage end, none coalesced): ``SceneRun.live`` of each prefix of the
+    finished run's trace that ends with a :data:`episurf_viz.run.live.STAGE_ENDS` artifact."""
+    from core.trace import MemoryTrace
+    from episurf_viz.run.live import STAGE_ENDS
+    from episurf_viz.run.scene_run import SceneRun
+
+    out = []
+    for i, artifact in enumerate(sr.trace.artifacts):
+        if isinstance(artifact, STAGE_ENDS):
+            prefix = MemoryTrace(draws_wanted=list(sr.trace.draw_indices))
+            prefix.artifacts = sr.trace.artifacts[: i + 1]
+            out.append(SceneRun.live(sr.inputs, prefix, sr.command))
+    return out

@@ -5,18 +5,21 @@
 command's own split of that time: start-up and imports, input checks, the run's set-up
 (dataset, instance, crops, model load), each estimator stage (the last one with the result and
 its diagnostics against GT), the printed summary, and the recording (view model, rerun log,
-file). With the viewers, ``first_page_s`` is the command's start (``scene 000001`` serving)
-to the viser page answering (served while the estimate runs) and ``both_pages_s`` to the
-rerun web viewer answering too (once the recording is written).
+file). With the viewers (``scene 000001`` serving, ``--profile``), ``first_page_s`` is the
+command's start to both pages answering (served before the estimate) and ``stage_ready_s``,
+per Stage button of the viser page, the process's start to the button showing (the stage's
+panel and 3D nodes on the page; the command's ``profile`` line says when).
 """
 
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -51,27 +54,32 @@ def _answers(port: int) -> bool:
         return False
 
 
-def page_latency(dataset: Path | None, preset: str, threads: int) -> dict[str, float]:
-    """``first_page_s`` and ``both_pages_s`` (module doc) of one serving ``scene 000001``,
-    stopped with SIGINT once both pages answer (or after 600 s)."""
+def page_latency(dataset: Path | None, preset: str, threads: int) -> dict[str, Any]:
+    """``first_page_s`` and ``stage_ready_s`` (module doc) of one serving ``scene 000001``,
+    stopped with SIGINT once the run is shown (or after 600 s)."""
     from episurf_viz.rerun import free_port
 
     port, rerun_port = free_port(), free_port()
     cmd = [sys.executable, "-m", "episurf_viz", "scene", "000001", "--preset", preset]
     cmd += ["--threads", str(threads), "--port", str(port), "--rerun-port", str(rerun_port)]
+    cmd += ["--profile"]
     if dataset is not None:
         cmd += ["--dataset", str(dataset)]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    out: dict[str, float] = {}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    out: dict[str, Any] = {}
     try:
-        while "both_pages_s" not in out and time.perf_counter() - t0 < 600:
-            if proc.poll() is not None:
+        while "stage_ready_s" not in out and time.perf_counter() - t0 < 600:
+            if proc.poll() is not None and lines.empty():
                 raise DataError(f"bench: serving 'scene 000001' exited ({proc.returncode})")
-            if "first_page_s" not in out and _answers(port):
+            if "first_page_s" not in out and _answers(port) and _answers(rerun_port):
                 out["first_page_s"] = time.perf_counter() - t0
-            if "first_page_s" in out and _answers(rerun_port):
-                out["both_pages_s"] = time.perf_counter() - t0
+            while not lines.empty():
+                line = lines.get()
+                if line.startswith("profile: "):
+                    out["stage_ready_s"] = json.loads(line.removeprefix("profile: "))["shown"]
             time.sleep(0.05)
     finally:
         proc.send_signal(signal.SIGINT)
@@ -87,8 +95,6 @@ def format_split(report: dict[str, Any]) -> str:
     parts = ", ".join(f"{k} {v:.2f}" for k, v in report["scene_parts_s"].items())
     line = f"scene 000001 end to end {report['scene_wall_s']:.2f} s: {parts}"
     if "first_page_s" in report:
-        line += (
-            f"\nserving: viser page after {report['first_page_s']:.2f} s, both pages after "
-            f"{report.get('both_pages_s', float('nan')):.2f} s"
-        )
+        ready = ", ".join(f"{k} {v:.2f}" for k, v in report.get("stage_ready_s", {}).items())
+        line += f"\nserving: both pages after {report['first_page_s']:.2f} s; shown: {ready}"
     return line

@@ -7,7 +7,9 @@ import argparse
 import json
 import os
 import shutil
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,7 +27,10 @@ from episurf_viz.commands.options import (
 from episurf_viz.run.request import SceneRequest
 
 if TYPE_CHECKING:
+    from episurf_viz.rerun import LiveRecording, RerunServer
     from episurf_viz.run.scene_run import RunCache
+    from episurf_viz.viser.live import LivePage
+    from episurf_viz.viser.progress import ProgressPage
 
 
 def _add_detection_arguments(p: argparse.ArgumentParser) -> None:
@@ -148,7 +153,7 @@ class _Profile:
 
     def __init__(self) -> None:
         self.parts: dict[str, float] = {"start-up and imports": _seconds_since_process_start()}
-        self._last = time.perf_counter()
+        self._last = self._t0 = time.perf_counter()
 
     def mark(self, part: str) -> None:
         """The time since the previous mark goes to ``part``."""
@@ -156,22 +161,29 @@ class _Profile:
         self.parts[part] = self.parts.get(part, 0.0) + now - self._last
         self._last = now
 
-    def line(self) -> str:
+    def since_start(self, t: float) -> float:
+        """``time.perf_counter()`` value ``t`` as seconds since the process started."""
+        return self.parts["start-up and imports"] + t - self._t0
+
+    def line(self, shown: dict[str, float] | None = None) -> str:
+        """The JSON line; with ``shown`` (Stage button -> ``perf_counter`` when it showed on
+        the served page), ``"shown"``: Stage button -> seconds since the process started."""
         wall = sum(self.parts.values())
-        return "profile: " + json.dumps(
-            {**{k: round(v, 3) for k, v in self.parts.items()}, "wall": round(wall, 3)}
-        )
+        out: dict = {**{k: round(v, 3) for k, v in self.parts.items()}, "wall": round(wall, 3)}
+        if shown:
+            out["shown"] = {k: round(self.since_start(t), 3) for k, t in shown.items()}
+        return "profile: " + json.dumps(out)
 
 
 def _seconds_since_process_start() -> float:
-    """Wall seconds since this process started (Linux ``/proc``; 0 elsewhere)."""
+    """Wall seconds since this process started (Linux: its start in ``/proc/self/stat``, in
+    clock ticks since boot, against the boot-time clock; 0 elsewhere)."""
     try:
         with open("/proc/self/stat") as f:
             ticks = int(f.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/stat") as f:
-            btime = next(int(ln.split()[1]) for ln in f if ln.startswith("btime"))
-        return max(0.0, time.time() - (btime + ticks / os.sysconf("SC_CLK_TCK")))
-    except (OSError, ValueError, IndexError, StopIteration):
+        since_boot = time.clock_gettime(time.CLOCK_BOOTTIME)
+        return max(0.0, since_boot - ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError, AttributeError):
         return 0.0
 
 
@@ -180,22 +192,32 @@ def run(args: argparse.Namespace) -> int:
     prof = _Profile() if args.profile else None
     _check_detection_options(args)
     _check_scene_outputs(args)
+    if not args.no_serve:
+        return _serve_live(args, prof)
     request = SceneRequest.from_args(args)
     from episurf_viz.run.scene_run import RunCache
 
-    cache = RunCache()  # the dataset, model, its outputs and keys, for the debugger's re-runs
+    cache = RunCache()
     inputs, notes = _prepare_scene_inputs(request, args.threads, cache)
     if prof is not None:
         prof.mark("input checks")
-    page = None if args.no_serve else _progress_page(args, inputs)
-    try:
-        sr = _estimate_scene(args, inputs, prof, page, cache)
-        _print_summary(args, sr, notes)
-    except BaseException:
-        if page is not None:
-            page.stop()
-        raise
-    return _record_and_serve(args, sr, prof, page, cache)
+    sr = _estimate_scene(args, inputs, prof, cache=cache)
+    _print_summary(args, sr, notes)
+    if prof is not None:
+        prof.mark("summary")
+    import tempfile
+
+    from episurf_viz.rerun import write_recording
+
+    rrd = args.save
+    if rrd is None:  # --no-serve without --save: a new folder, kept (the path is printed)
+        rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{sr.scene_id:06d}.rrd"
+    write_recording(sr, rrd, force=args.force)
+    print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+    if prof is not None:
+        prof.mark("recording (view model, rerun log, file)")
+        print(prof.line())
+    return 0
 
 
 def _print_summary(args: argparse.Namespace, sr, notes: list[str]) -> None:
@@ -266,14 +288,43 @@ def _check_detection_options(args: argparse.Namespace) -> None:
         )
 
 
+#: ``scene``'s options that choose how a run is shown or kept, not what is estimated: left
+#: out of the command a recording stores (the same run served or not records the same),
+#: with whether each takes a value.
+VIEWER_OPTIONS = {
+    "--save": True,
+    "--force": False,
+    "--no-serve": False,
+    "--profile": False,
+    "--port": True,
+    "--rerun-port": True,
+}
+
+
+def _run_options(argv: list[str]) -> list[str]:
+    """``argv`` without :data:`VIEWER_OPTIONS` (``--opt V`` and ``--opt=V`` forms)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        name = a.split("=", 1)[0]
+        if name in VIEWER_OPTIONS:
+            skip = VIEWER_OPTIONS[name] and "=" not in a
+            continue
+        out.append(a)
+    return out
+
+
 def _scene_command(args: argparse.Namespace, inputs) -> str:
-    """The command line recorded with a scene run: this process's ``episurf-viz`` arguments,
-    with what was chosen by default named (``--detection K``; a linked set's ``--obj-id``,
+    """The command line recorded with a scene run: this process's ``episurf-viz`` arguments
+    without how it is shown or kept (:data:`VIEWER_OPTIONS`), with what was chosen by
+    default named (``--detection K``; a linked set's ``--obj-id``,
     ``--group``, ``--link-set``), so that the recording's command replays the same run."""
     import shlex
     import sys
 
-    argv = ["episurf-viz", *sys.argv[1:]]
+    argv = ["episurf-viz", *_run_options(sys.argv[1:])]
     if inputs.detection is not None and args.detection is None:
         argv += ["--detection", str(inputs.detection.index)]
     linked = inputs.linked
@@ -299,27 +350,17 @@ def _check_scene_outputs(args: argparse.Namespace) -> None:
         _check_ports_free((args.port, "--port"), (args.rerun_port, "--rerun-port"))
 
 
-def _progress_page(args: argparse.Namespace, inputs):
-    """The viser page served while the estimate runs (:mod:`episurf_viz.viser.progress`):
-    the crops and the stage running; its address printed at once."""
-    from episurf_viz.rerun import free_port
-    from episurf_viz.viser.progress import ProgressPage
-
-    page = ProgressPage(inputs, port=args.port or free_port())
-    print(f"viser debugger:     {page.url}")
-    return page
-
-
 def _estimate_scene(
     args: argparse.Namespace,
     inputs,
     prof: _Profile | None,
     page=None,
     cache: RunCache | None = None,
+    trace=None,
 ):
     """The traced estimate of prepared inputs (:class:`episurf_viz.run.scene_run.SceneInputs`)
     on ``--threads``, with a progress bar of its stages (and each stage's time in ``prof``;
-    each stage's name on the served ``page``, and the error that stops it)."""
+    each stage's name on the served ``page``), into ``trace`` if given."""
     from episurf_viz.run.scene_run import estimate_scene
     from episurf_viz.run.threads import apply_threads
 
@@ -342,11 +383,8 @@ def _estimate_scene(
 
         prof_stage = ["run set-up"]
     try:
-        sr = estimate_scene(inputs, progress=say, command=_scene_command(args, inputs), cache=cache)
-    except Exception as e:
-        if page is not None:
-            page.fail(" ".join(str(e).split()) or type(e).__name__)
-        raise
+        command = _scene_command(args, inputs)
+        sr = estimate_scene(inputs, progress=say, command=command, cache=cache, trace=trace)
     finally:
         bar.close()
     if prof is not None:
@@ -354,56 +392,119 @@ def _estimate_scene(
     return sr
 
 
-def _record_and_serve(
-    args: argparse.Namespace, sr, prof: _Profile | None, page=None, cache: RunCache | None = None
-) -> int:
-    """Write the recording of a scene run (``--save``, else a temporary file) and, unless
-    ``--no-serve``, serve it in the rerun web viewer beside the viser debugger (built on the
-    served progress ``page``'s server) until Ctrl+C; a temporary recording is removed at the
-    end."""
+def _serve_live(args: argparse.Namespace, prof: _Profile | None) -> int:
+    """``scene`` without ``--no-serve``: both pages served first (their addresses printed at
+    once; nothing but viser imported for them), then the inputs read and checked (bad ones:
+    the pages stop, one line, exit 2) and the crops shown, each stage shown in both as it
+    ends (the viser page, :mod:`episurf_viz.viser.live`; the rerun viewer, streamed by
+    :class:`episurf_viz.rerun.LiveRecording`, which writes ``--save`` or a temporary file
+    as it goes), then the finished run with its Re-run actions until Ctrl+C. An error in a
+    stage is shown on the page and printed; the pages stay up with the stages done until
+    Ctrl+C (exit 1; 2 for bad input). A temporary recording is removed at the end."""
     import tempfile
 
-    from episurf_viz.rerun import serve_recording, write_recording
+    from episurf_viz.rerun import free_port, serve_live
+    from episurf_viz.viser.progress import ProgressPage
 
     temp_dir: Path | None = None
     rrd = args.save
     if rrd is None:  # a recording only for serving: removed when the command ends
         temp_dir = Path(tempfile.mkdtemp(prefix="episurf-viz-"))
-        rrd = temp_dir / f"scene_{sr.scene_id:06d}.rrd"
-    viewer = debugger = None
+        rrd = temp_dir / f"scene_{args.scene_id}.rrd"
+    served = _Served()
     try:
+        served.viewer = serve_live(port=args.rerun_port, wait=False)  # starts beside the page
+        served.start = ProgressPage(port=args.port or free_port())
+        print(f"viser debugger:     {served.start.url}")
+        served.viewer.wait_ready()
+        print(f"rerun web viewer:   {served.viewer.url}")
         if prof is not None:
-            prof.mark("summary")
-        write_recording(sr, rrd, force=args.force)
-        print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
-        if prof is not None:
-            prof.mark("recording (view model, rerun log, file)")
-            print(prof.line())
-        if args.no_serve:
-            temp_dir = None  # the printed recording is this command's result: kept
-            return 0
-
-        from episurf_viz.run.actions import scene_actions
-        from episurf_viz.viser import ViserDebugger
-
-        viewer = serve_recording(rrd, port=args.rerun_port)
-        # the Re-run folder re-runs GT instances; a detection's run has none
-        actions = scene_actions(sr, cache) if sr.detection is None else None
-        debugger = ViserDebugger(sr, actions=actions, server=page.take_server())
-        print(f"viser debugger:     {debugger.url}")
-        print(f"rerun web viewer:   {viewer.url}")
-        print("press Ctrl+C to stop")
-        try:
-            debugger.wait()
-        except KeyboardInterrupt:
-            pass
-        return 0
+            prof.mark("pages")
+        return _estimate_live(args, prof, served, rrd, print_path=temp_dir is None)
     finally:
-        if debugger is not None:
-            debugger.stop()
-        elif page is not None:
-            page.stop()
-        if viewer is not None:
-            viewer.stop()
+        served.stop()
         if temp_dir is not None:
             shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+@dataclass
+class _Served:
+    """What a serving ``scene`` has started, stopped together at its end."""
+
+    start: ProgressPage | None = None
+    viewer: RerunServer | None = None
+    page: LivePage | None = None
+    recording: LiveRecording | None = None
+
+    def stop(self) -> None:
+        if self.recording is not None:
+            self.recording.close()
+        if self.page is not None:
+            self.page.stop()
+        elif self.start is not None:
+            self.start.stop()
+        if self.viewer is not None:
+            self.viewer.stop()
+
+
+def _estimate_live(
+    args: argparse.Namespace, prof: _Profile | None, served: _Served, rrd: Path, print_path: bool
+) -> int:
+    """The served run, once both pages answer (:func:`_serve_live`): inputs, crops on the
+    page, the estimate fed stage by stage to both viewers, the finished run, Ctrl+C."""
+    from episurf_viz.rerun import LiveRecording
+    from episurf_viz.run.actions import scene_actions
+    from episurf_viz.run.live import LiveFeed, LiveTrace
+    from episurf_viz.run.scene_run import RunCache
+    from episurf_viz.viser.live import LivePage
+
+    start = served.start
+    cache = RunCache()  # the dataset, model, its outputs and keys, for the re-runs
+    request = SceneRequest.from_args(args)
+    inputs, notes = _prepare_scene_inputs(request, args.threads, cache)
+    if prof is not None:
+        prof.mark("input checks")
+    start.show_inputs(inputs)
+    page = served.page = LivePage(start)
+    recording = served.recording = LiveRecording(
+        rrd, grpc_url=served.viewer.grpc_url, force=args.force
+    )
+    trace = LiveTrace(draws_wanted=inputs.request.draws)
+    command = _scene_command(args, inputs)
+    feed = LiveFeed(inputs, trace, command, [page.show_run, recording.update])
+    try:
+        sr = _estimate_scene(args, inputs, prof, start, cache, trace)
+    except Exception as e:
+        feed.close()
+        recording.close()
+        start.fail(" ".join(str(e).split()) or type(e).__name__)
+        print(f"episurf-viz: error: {start.error}", file=sys.stderr)
+        print("the pages show the stages done; press Ctrl+C to stop")
+        _wait(start)
+        return 2 if isinstance(e, DataError) else 1
+    feed.close()
+    _print_summary(args, sr, notes)
+    if prof is not None:
+        prof.mark("summary")
+    recording.update(sr)
+    recording.close()
+    if print_path:
+        print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
+    if prof is not None:
+        prof.mark("recording (view model, rerun log, file)")
+    # the Re-run folder re-runs GT instances; a detection's run has none
+    page.finish(sr, scene_actions(sr, cache) if sr.detection is None else None)
+    if prof is not None:
+        prof.mark("debugger")
+        print(prof.line(page.shown_at))
+    print("press Ctrl+C to stop")
+    _wait(page)
+    return 0
+
+
+def _wait(page) -> None:
+    """Serve until Ctrl+C (or SIGTERM, which ``main`` turns into it)."""
+    try:
+        page.wait()
+    except KeyboardInterrupt:
+        pass

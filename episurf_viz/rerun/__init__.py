@@ -1,11 +1,12 @@
 """The rerun recording: a thin renderer of the view model (:mod:`episurf_viz.view`).
 
 ``write_recording`` logs the view model of a scene run to an ``.rrd`` file with a default
-blueprint (:mod:`.recording`; one file per stage: :mod:`.info`, :mod:`.cameras`,
+blueprint (:mod:`.recording`, where ``LiveRecording`` writes and streams the same while the
+run is estimated, stage by stage; one file per stage: :mod:`.info`, :mod:`.cameras`,
 :mod:`.draws`, :mod:`.triplets`, :mod:`.hypotheses`, :mod:`.refinement`; the layout in
 :mod:`.blueprint`; every entity path and timeline name, which both use, in
 :mod:`.entities`), ``check_recording`` validates a file, ``serve_recording`` starts the
-rerun web viewer on 127.0.0.1 for it (:mod:`.server`).
+rerun web viewer on 127.0.0.1 for it, ``serve_live`` for a live stream (:mod:`.server`).
 
 Frames and units: everything 3D is in the scene's world frame (a table frame, z up), mm.
 Cameras follow OpenCV (x right, y down, z forward). Our pixel convention puts the centre
@@ -77,25 +78,61 @@ viser debugger.
 
 from __future__ import annotations
 
-from episurf_viz.rerun.recording import (
-    APP_ID,
-    STAGES,
-    check_recording,
-    recording_id,
-    rerun_binary,
-    write_recording,
-)
-from episurf_viz.rerun.server import RerunServer, free_port, port_free, serve_recording
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from episurf_viz.rerun.binary import rerun_binary
+    from episurf_viz.rerun.recording import (
+        APP_ID,
+        STAGES,
+        LiveRecording,
+        check_recording,
+        recording_id,
+        write_recording,
+    )
+    from episurf_viz.rerun.server import (
+        RerunServer,
+        free_port,
+        port_free,
+        serve_live,
+        serve_recording,
+    )
+
+#: each name of the package, by its module: imported when first used, so that serving the
+#: web viewer (:mod:`.server`) does not import the rerun SDK and the view model with it.
+_LAZY = {
+    "APP_ID": "recording",
+    "STAGES": "recording",
+    "LiveRecording": "recording",
+    "check_recording": "recording",
+    "recording_id": "recording",
+    "write_recording": "recording",
+    "rerun_binary": "binary",
+    "RerunServer": "server",
+    "free_port": "server",
+    "port_free": "server",
+    "serve_live": "server",
+    "serve_recording": "server",
+}
 
 __all__ = [
     "APP_ID",
     "STAGES",
+    "LiveRecording",
     "RerunServer",
     "check_recording",
     "free_port",
     "port_free",
     "recording_id",
     "rerun_binary",
+    "serve_live",
     "serve_recording",
     "write_recording",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)

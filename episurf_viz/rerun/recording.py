@@ -2,7 +2,9 @@
 
 ``write_recording`` renders the view model (:mod:`episurf_viz.view`) stage by stage
 (:data:`STAGES`, one file per stage in this package) to an ``.rrd`` file with a default
-blueprint; ``check_recording`` validates a file with ``rerun rrd verify``.
+blueprint; :class:`LiveRecording` writes the same while the run is estimated, each stage
+when it is done, and streams it to a rerun viewer; ``check_recording`` validates a file
+with ``rerun rrd verify``.
 
 The file is written under a temporary name in the target folder and renamed when done.
 On Ctrl+C the partial recording is still finalised (footer written, property
@@ -32,6 +34,7 @@ from pathlib import Path
 import rerun as rr
 
 from core.errors import DataError
+from episurf_viz.rerun.binary import disable_analytics, rerun_binary
 from episurf_viz.rerun.blueprint import build_blueprint
 from episurf_viz.rerun.cameras import log_cameras, log_correspondences, log_masks, log_objects
 from episurf_viz.rerun.detections import log_detections
@@ -41,7 +44,7 @@ from episurf_viz.rerun.info import log_info, log_result
 from episurf_viz.rerun.refinement import log_refinement
 from episurf_viz.rerun.triplets import log_triplets
 from episurf_viz.run.scene_run import SceneRun
-from episurf_viz.view import RunView, build_view
+from episurf_viz.view import RunView, build_view, viewable
 
 APP_ID = "episurf-viz"
 RRD_MAGIC = b"RRF"  # the first bytes of every .rrd file ("RRF2" for this rerun)
@@ -61,6 +64,20 @@ STAGES: tuple[Callable[[rr.RecordingStream, RunView], None], ...] = (
     log_refinement,
     log_result,
 )
+
+
+#: when a live recording (:class:`LiveRecording`) can log a stage logger: once the view
+#: model's 3D stage named here is ready (:func:`episurf_viz.view.ready_stages`), at once
+#: (None: the inputs are enough), or, for a logger not named, once the run is done.
+LIVE_STAGE: dict[Callable[[rr.RecordingStream, RunView], None], str | None] = {
+    log_detections: None,
+    log_cameras: None,
+    log_masks: "masks",
+    log_draws: "draws",
+    log_correspondences: "draws",
+    log_triplets: "triplets",
+    log_hypotheses: "hypotheses",
+}
 
 
 def recording_id(sr: SceneRun) -> str:
@@ -99,14 +116,8 @@ def _sigint_ignored() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
-def write_recording(sr: SceneRun, path: Path, force: bool = False) -> None:
-    """Log every stage of ``sr.trace`` to a rerun recording at ``path`` (``.rrd``).
-
-    Refuses to overwrite an existing file unless ``force`` (DataError). Writes to a
-    temporary file in the same folder and renames it at the end; on Ctrl+C the partial
-    recording is finalised and renamed all the same, then the interrupt is re-raised.
-    """
-    path = Path(path)
+def _check_target(path: Path, force: bool) -> None:
+    """DataError (one line) unless a recording can be written at ``path``."""
     if path.suffix != ".rrd":
         raise DataError(f"{path}: a rerun recording must end in .rrd")
     if path.is_dir():
@@ -115,7 +126,10 @@ def write_recording(sr: SceneRun, path: Path, force: bool = False) -> None:
         raise DataError(f"{path} exists; pass --force to overwrite it")
     if not path.parent.is_dir():
         raise DataError(f"{path}: folder {path.parent} does not exist")
-    vm = build_view(sr)
+
+
+def _temp_beside(path: Path) -> Path:
+    """An empty temporary file in ``path``'s folder (renamed to ``path`` when done)."""
     try:
         fd, tmp_name = tempfile.mkstemp(
             prefix=f".{path.stem}.", suffix=".partial.rrd", dir=path.parent
@@ -123,7 +137,20 @@ def write_recording(sr: SceneRun, path: Path, force: bool = False) -> None:
     except OSError as e:
         raise DataError(f"{path}: cannot write in folder {path.parent} ({e.strerror})") from None
     os.close(fd)
-    tmp = Path(tmp_name)
+    return Path(tmp_name)
+
+
+def write_recording(sr: SceneRun, path: Path, force: bool = False) -> None:
+    """Log every stage of ``sr.trace`` to a rerun recording at ``path`` (``.rrd``).
+
+    Refuses to overwrite an existing file unless ``force`` (DataError). Writes to a
+    temporary file in the same folder and renames it at the end; on Ctrl+C the partial
+    recording is finalised and renamed all the same, then the interrupt is re-raised.
+    """
+    path = Path(path)
+    _check_target(path, force)
+    vm = build_view(sr)
+    tmp = _temp_beside(path)
     rec = _open_stream(sr)
     written: list[str] = []
     done = interrupted = False
@@ -139,6 +166,67 @@ def write_recording(sr: SceneRun, path: Path, force: bool = False) -> None:
     finally:
         with _sigint_ignored():
             _finish(rec, tmp, path, keep=done or interrupted, complete=done, written=written)
+
+
+class LiveRecording:
+    """A recording written, and streamed to a rerun viewer, while the run is estimated.
+
+    :meth:`update` takes each live view of the run (``SceneRun.live``) and then the
+    finished run, and logs every stage logger of :data:`STAGES` as soon as what it shows
+    is there (:data:`LIVE_STAGE`); the content, once finished, is what
+    :func:`write_recording` writes for the finished run. The file is written under a
+    temporary name beside ``path`` and renamed by :meth:`close` (complete or not: its
+    ``write`` property says which stages it holds).
+
+    Attributes:
+        path: the target file; ``grpc_url``: the viewer's proxy the stream is sent to too
+        (None: the file only); ``written``: the stages logged so far.
+    """
+
+    def __init__(self, path: Path, grpc_url: str | None = None, force: bool = False):
+        self.path = Path(path)
+        _check_target(self.path, force)
+        self.grpc_url = grpc_url
+        self._tmp = _temp_beside(self.path)
+        self._rec: rr.RecordingStream | None = None
+        self._lock = threading.Lock()
+        self.written: list[str] = []
+        self._closed = False
+
+    def update(self, sr: SceneRun) -> None:
+        """Log the stages that ``sr`` (live or finished) can show and were not logged."""
+        with self._lock:
+            if self._closed or not viewable(sr):
+                return
+            vm = build_view(sr)
+            if self._rec is None:
+                self._rec = _open_stream(sr)
+                sinks = [rr.FileSink(self._tmp)]
+                if self.grpc_url is not None:
+                    sinks.append(rr.GrpcSink(self.grpc_url))
+                self._rec.set_sinks(*sinks, default_blueprint=build_blueprint(vm))
+            for stage in STAGES:
+                name = stage.__name__.removeprefix("log_")
+                needs = LIVE_STAGE.get(stage, "done")
+                ready = sr.done or needs is None or needs in vm.stages
+                if name not in self.written and ready:
+                    stage(self._rec, vm)
+                    self.written.append(name)
+            self._rec.flush()
+
+    def close(self) -> None:
+        """Finalise the file (footer, ``write`` property) and rename it to ``path``; an
+        update that never came (a run without GT that failed) leaves no file."""
+        with self._lock, _sigint_ignored():
+            if self._closed:
+                return
+            self._closed = True
+            if self._rec is None:
+                self._tmp.unlink(missing_ok=True)
+                return
+            names = [stage.__name__.removeprefix("log_") for stage in STAGES]
+            written = [n for n in names if n in self.written]  # in write_recording's order
+            _finish(self._rec, self._tmp, self.path, True, written == names, written)
 
 
 def _finish(
@@ -157,31 +245,6 @@ def _finish(
             os.replace(tmp, path)
         else:
             tmp.unlink(missing_ok=True)
-
-
-def rerun_binary() -> Path:
-    """The real rerun CLI/viewer binary shipped in the rerun-sdk wheel (not the wrapper)."""
-    import rerun_cli
-
-    exe = Path(rerun_cli.__file__).parent / "rerun"
-    if not exe.is_file():
-        raise DataError(f"{exe}: the rerun binary is missing; reinstall rerun-sdk")
-    return exe
-
-
-_analytics_done = False
-
-
-def _disable_analytics() -> None:
-    """Run ``rerun analytics disable`` once per process (it has no environment switch)."""
-    global _analytics_done
-    if _analytics_done:
-        return
-    _analytics_done = True
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
-        subprocess.run(
-            [str(rerun_binary()), "analytics", "disable"], capture_output=True, timeout=30
-        )
 
 
 def _verify_reason(output: str) -> str:
@@ -213,7 +276,7 @@ def check_recording(path: Path) -> None:
         raise DataError(f"{path}: not a valid rerun recording (the file is empty)")
     if not head.startswith(RRD_MAGIC):
         raise DataError(f"{path}: not a valid rerun recording (no rerun file header)")
-    _disable_analytics()
+    disable_analytics()
     try:
         out = subprocess.run(
             [str(rerun_binary()), "rrd", "verify", str(path)],

@@ -1,4 +1,5 @@
-"""rerun: the web viewer as a child process serving a recording on 127.0.0.1, and ports."""
+"""rerun: the web viewer as a child process on 127.0.0.1, serving a recording file or what a
+logging stream sends it (:func:`serve_live`), and ports."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from core.errors import DataError
-from episurf_viz.rerun.recording import _disable_analytics, rerun_binary
+from episurf_viz.rerun.binary import disable_analytics, rerun_binary
 
 
 def port_free(port: int) -> bool:
@@ -49,15 +50,18 @@ def _listening(port: int) -> bool:
 
 
 class RerunServer:
-    """A running ``rerun FILE --serve-web`` child (its own process group).
+    """A running ``rerun [FILE] --serve-web`` child (its own process group): without a file
+    its gRPC proxy takes a logging stream (``rr.GrpcSink(grpc_url)``) and forwards it to
+    every page, late ones included.
 
     Attributes:
         url: the web viewer page with the recording loaded (http, 127.0.0.1).
         grpc_url: the gRPC proxy the page reads the recording from.
         web_port, grpc_port: the two ports; ``pid``: the child (= its process group id).
+        path: the file served (None: a stream's).
     """
 
-    def __init__(self, path: Path, web_port: int, grpc_port: int, log_path: Path):
+    def __init__(self, path: Path | None, web_port: int, grpc_port: int, log_path: Path):
         self.path = path
         self.web_port = web_port
         self.grpc_port = grpc_port
@@ -67,7 +71,7 @@ class RerunServer:
         self._log = open(log_path, "wb")  # noqa: SIM115 (closed in stop)
         cmd = [
             str(rerun_binary()),
-            str(path),
+            *([str(path)] if path is not None else []),
             "--serve-web",
             "--bind",
             "127.0.0.1",
@@ -87,21 +91,23 @@ class RerunServer:
         self._stopped = False
         atexit.register(self.stop)
 
-    def _wait_ready(self, timeout: float) -> None:
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        """Wait until both ports listen (DataError, the child stopped, if it exits first or
+        ``timeout`` s pass)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
+            what = self.path if self.path is not None else "a live recording"
             if self.proc.poll() is not None:
                 tail = self.log_tail()
                 self.stop()
                 raise DataError(
-                    f"rerun web viewer for {self.path} exited with code {self.proc.returncode}"
-                    f": {tail}"
+                    f"rerun web viewer for {what} exited with code {self.proc.returncode}: {tail}"
                 )
             if _listening(self.web_port) and _listening(self.grpc_port):
                 return
             time.sleep(0.1)
         self.stop()
-        raise DataError(f"rerun web viewer for {self.path} did not start within {timeout:.0f} s")
+        raise DataError(f"rerun web viewer for {what} did not start within {timeout:.0f} s")
 
     def log_tail(self, n: int = 400) -> str:
         """The end of the child's output (one line)."""
@@ -156,6 +162,18 @@ def serve_recording(path: Path, port: int = 9090, timeout: float = 30.0) -> Reru
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
+    return _serve(path.resolve(), port, timeout)
+
+
+def serve_live(port: int = 9090, timeout: float = 30.0, wait: bool = True) -> RerunServer:
+    """The rerun web viewer on 127.0.0.1 for a recording being logged: send it with
+    ``rr.GrpcSink(server.grpc_url)`` (:class:`.recording.LiveRecording`); ``port`` and
+    ``timeout`` as for :func:`serve_recording`; ``wait=False`` returns at once (call
+    ``server.wait_ready()`` before using it)."""
+    return _serve(None, port, timeout, wait)
+
+
+def _serve(path: Path | None, port: int, timeout: float, wait: bool = True) -> RerunServer:
     if not 0 <= int(port) <= 65535:
         raise DataError(f"port {port}: expected 0 to 65535 (0: any free port)")
     if port and not _port_free(port):
@@ -164,9 +182,10 @@ def serve_recording(path: Path, port: int = 9090, timeout: float = 30.0) -> Reru
     grpc_port = _free_port()
     while grpc_port == web_port:
         grpc_port = _free_port()
-    _disable_analytics()
+    disable_analytics()
     fd, log_name = tempfile.mkstemp(prefix="episurf-rerun-", suffix=".log")
     os.close(fd)
-    server = RerunServer(path.resolve(), web_port, grpc_port, Path(log_name))
-    server._wait_ready(timeout)
+    server = RerunServer(path, web_port, grpc_port, Path(log_name))
+    if wait:
+        server.wait_ready(timeout)
     return server

@@ -16,7 +16,14 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 from core.data.groups import linked_instances, scene_groups
-from episurf_viz.run.scene_run import RunCache, SceneRun, run_scene
+from episurf_viz.run.live import LiveFeed, LiveTrace
+from episurf_viz.run.scene_run import (
+    RunCache,
+    SceneRun,
+    estimate_scene,
+    prepare_scene,
+    run_scene,
+)
 from episurf_viz.run.threads import reapply
 
 
@@ -48,14 +55,15 @@ class SceneActions:
         scene_ids: the dataset's scenes.
         groups: ``groups(scene_id)``: that scene's multi-view group ids.
         instances: ``instances(scene_id, group_id)``: the group's linked instances.
-        rerun: ``rerun(request, progress)``: a new traced run (``progress(stage)`` is called
-            at each estimator stage, from the calling thread).
+        rerun: ``rerun(request, progress, watch=None)``: a new traced run (``progress(stage)``
+            is called at each estimator stage, from the calling thread; ``watch(live)`` with a
+            live view of the run after each stage, ``SceneRun.live``, from a feed thread).
     """
 
     scene_ids: tuple[int, ...]
     groups: Callable[[int], list[int]]
     instances: Callable[[int, int], list[InstanceChoice]]
-    rerun: Callable[[RerunRequest, Callable[[str], None]], SceneRun]
+    rerun: Callable[..., SceneRun]
 
 
 def scene_actions(sr: SceneRun, cache: RunCache | None = None) -> SceneActions:
@@ -77,7 +85,11 @@ def scene_actions(sr: SceneRun, cache: RunCache | None = None) -> SceneActions:
         grp = next(g for g in scene_groups(ds, int(scene_id)) if g.group_id == int(group_id))
         return [InstanceChoice(i.gt_id, i.obj_id, len(i.im_ids)) for i in linked_instances(ds, grp)]
 
-    def rerun(req: RerunRequest, progress: Callable[[str], None]) -> SceneRun:
+    def rerun(
+        req: RerunRequest,
+        progress: Callable[[str], None],
+        watch: Callable[[SceneRun], None] | None = None,
+    ) -> SceneRun:
         reapply()
         cfg = dataclasses.replace(sr.config, seed=req.seed, n_mask_samples=req.n_mask_samples)
         request = dataclasses.replace(
@@ -98,6 +110,16 @@ def scene_actions(sr: SceneRun, cache: RunCache | None = None) -> SceneActions:
             config=cfg,
         )
         command = f"{sr.command.split(' (re-run')[0]} (re-run from the viser GUI)"
-        return run_scene(request, progress=progress, command=command, cache=cache)
+        if watch is None:
+            return run_scene(request, progress=progress, command=command, cache=cache)
+        inputs = prepare_scene(request, progress, cache)
+        trace = LiveTrace(draws_wanted=request.draws)
+        feed = LiveFeed(inputs, trace, command, [watch])
+        try:
+            return estimate_scene(
+                inputs, progress=progress, command=command, cache=cache, trace=trace
+            )
+        finally:
+            feed.close()
 
     return SceneActions(tuple(int(s) for s in ds.scene_ids), groups, instances, rerun)

@@ -60,18 +60,32 @@ class SceneRun:
 
     Attributes:
         inputs: the run's request and what was read and built from it.
-        run: the estimator run (result, problem for probes); ``trace``: every artifact.
+        run: the estimator run (result, problem for probes), or None for a live view of an
+            estimate still running (:meth:`live`); ``trace``: every artifact (so far).
         command: the command line that reproduces this run; ``version``: package version;
         ``versions``: the installed versions of the packages that shape a run
         (:func:`episurf_viz.run.versions.dependency_versions`), stored in every recording.
     """
 
     inputs: SceneInputs
-    run: Run
+    run: Run | None
     trace: MemoryTrace
     command: str
     version: str = __version__
     versions: dict[str, str] = field(default_factory=dependency_versions)
+
+    @classmethod
+    def live(cls, inputs: SceneInputs, trace: MemoryTrace, command: str) -> SceneRun:
+        """A view of an estimate still running: the artifacts ``trace`` holds now (a copy of
+        its list, so that the estimate can go on emitting), no run yet."""
+        so_far = MemoryTrace(draws_wanted=list(trace.draw_indices))
+        so_far.artifacts = list(trace.artifacts)
+        return cls(inputs, None, so_far, command)
+
+    @property
+    def done(self) -> bool:
+        """Whether the estimate has finished (False for a live view, :meth:`live`)."""
+        return self.run is not None
 
     # the inputs, read through (one source: ``inputs``)
     @property
@@ -367,16 +381,20 @@ def estimate_scene(
     progress: Callable[[str], None] | None = None,
     command: str | None = None,
     cache: RunCache | None = None,
+    trace: MemoryTrace | None = None,
 ) -> SceneRun:
     """Run the estimator on prepared inputs with a full trace (the request's ``draws`` draws
     in full).
 
     ``progress`` is called with each stage's name; ``command``: the command line recorded
     (default: this process's ``episurf-viz`` arguments); ``cache``: the model's outputs and
-    keys of earlier runs with the same model (:class:`RunCache`)."""
+    keys of earlier runs with the same model (:class:`RunCache`); ``trace``: an empty trace
+    to fill (one that tells listeners of each artifact, :class:`episurf_viz.run.live.LiveTrace`;
+    default a new :class:`core.trace.MemoryTrace` of the request's draws)."""
     from core.estimator.estimate import estimate_pose
 
-    trace = MemoryTrace(draws_wanted=inputs.request.draws)
+    if trace is None:
+        trace = MemoryTrace(draws_wanted=inputs.request.draws)
     run = estimate_pose(
         inputs.crops,
         inputs.model,

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.metrics.symmetry import symmetry_transforms
-from core.trace import Correspondences, Inputs, Masks, MaskSamples
+from core.trace import Correspondences, Inputs, Masks, MaskSamples, Result
 from episurf_viz.run.scene_run import SceneRun
 from episurf_viz.view import style
 
@@ -63,9 +63,10 @@ class SceneView:
         symmetries: (S, 4, 4) the object's symmetry transforms, identity first
             (:func:`core.metrics.symmetry.symmetry_transforms`: what every GT distance of a
             surface point is taken over).
-        gt_pose, est_pose: (4, 4) world_T_obj (GT None if unknown); ``ref_pose``: the GT
-            pose if known, else the estimate (where p(c|u1) is drawn); ``centre``: (3,)
-            world centre of the mesh at ``ref_pose``.
+        gt_pose, est_pose: (4, 4) world_T_obj (GT None if unknown; the estimate None while
+            it runs, a live view); ``ref_pose``: the GT pose if known, else the estimate
+            (where p(c|u1) is drawn); ``centre``: (3,) world centre of the mesh at
+            ``ref_pose``.
         n_u1: number of drawn u1s (0: single view).
         cloud, cloud_err, cloud_colors: every valid correspondence x (core's
             ``Correspondences.valid``), (M, 3) float32 world mm, (M,) mm or None, (M, 3)
@@ -80,7 +81,7 @@ class SceneView:
     surface: np.ndarray
     symmetries: np.ndarray
     gt_pose: np.ndarray | None
-    est_pose: np.ndarray
+    est_pose: np.ndarray | None
     ref_pose: np.ndarray
     centre: np.ndarray
     n_u1: int
@@ -96,8 +97,20 @@ class SceneView:
         return f"Mask probabilities over the crops; {self.n_u1} u1s ({per})."
 
 
+def estimate_pose_of(sr: SceneRun) -> np.ndarray | None:
+    """The run's estimate, world_T_obj (4, 4) float64; None while the estimate runs."""
+    res = sr.trace.get(Result) if sr.run is None else sr.run.result
+    return None if res is None else np.asarray(res.world_T_obj, dtype=np.float64)
+
+
+def viewable(sr: SceneRun) -> bool:
+    """Whether the scene can be shown yet: it needs a pose to centre on (GT, else the
+    estimate, known once the run is done)."""
+    return sr.crops.world_T_obj is not None or estimate_pose_of(sr) is not None
+
+
 def build_scene(sr: SceneRun) -> SceneView:
-    """The static view model of a scene run."""
+    """The static view model of a scene run (or of one still running, :func:`viewable`)."""
     tr = sr.trace
     masks: Masks | None = tr.get(Masks)
     samples: MaskSamples | None = tr.get(MaskSamples)
@@ -105,7 +118,9 @@ def build_scene(sr: SceneRun) -> SceneView:
     mesh = sr.dataset.mesh(sr.crops.obj_id)
     verts = np.asarray(mesh.vertices, dtype=np.float32)
     gt = sr.crops.world_T_obj
-    est = np.asarray(sr.run.result.world_T_obj, dtype=np.float64)
+    est = estimate_pose_of(sr)
+    if gt is None and est is None:
+        raise ValueError("a run without GT is shown once its estimate is done (viewable)")
     ref = np.asarray(gt if gt is not None else est, dtype=np.float64)
     centre = verts.mean(axis=0).astype(np.float64) @ ref[:3, :3].T + ref[:3, 3]
     cams = []

@@ -62,7 +62,10 @@ def error_rows(sr: SceneRun) -> list[tuple[str, str, str | None]]:
 
 
 def result_markdown(sr: SceneRun) -> str:
-    """The errors (refined and unrefined) and the timings, as markdown tables."""
+    """The errors (refined and unrefined) and the timings, as markdown tables (a line while
+    the estimate runs)."""
+    if sr.run is None:
+        return "the estimate is running: its errors and timings come when it is done"
     res = sr.run.result
     out = [f"method **{res.method}**, score {res.score:.3f}"]
     rows = error_rows(sr)

@@ -26,8 +26,30 @@ the same callbacks in the calling thread).
 
 from __future__ import annotations
 
-from episurf_viz.viser.app import ViserDebugger
-from episurf_viz.viser.common import LAYERS, PANELS, STAGES, pose_of_handle
-from episurf_viz.viser.export import unique_path
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from episurf_viz.viser.app import ViserDebugger
+    from episurf_viz.viser.common import LAYERS, PANELS, STAGES, pose_of_handle
+    from episurf_viz.viser.export import unique_path
+
+#: each name of the package, by its module: imported when first used, so that a light
+#: module of the package (:mod:`.progress`, the page served before the run's inputs are
+#: read) does not import the estimator and the view model with it.
+_LAZY = {
+    "ViserDebugger": "app",
+    "LAYERS": "common",
+    "PANELS": "common",
+    "STAGES": "common",
+    "pose_of_handle": "common",
+    "unique_path": "export",
+}
 
 __all__ = ["LAYERS", "PANELS", "STAGES", "ViserDebugger", "pose_of_handle", "unique_path"]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)

@@ -8,6 +8,12 @@ call that enters a stage) and nothing else: :mod:`.scene` (Layers), :mod:`.draws
 (Result, Masks), :mod:`.rerun_panel` (Re-run, with the command's actions) and
 :mod:`.export` (Share); the play thread in :mod:`.workers`.
 
+A run still being estimated (``sr.done`` False: a live view, :meth:`SceneRun.live`) shows the
+stages done so far: the Stage buttons list only those (:func:`episurf_viz.view.ready_stages`),
+the progress line names the stage running; :meth:`ViserDebugger.show_run` rebuilds the page
+for each later view, and for the finished run (with its Re-run actions), keeping the stage
+the user chose.
+
 One control chooses the stage: the Stage buttons (Masks, Draw, Probe, Triplet, Hypothesis,
 Refinement, Result). Choosing one shows its panel and its 3D nodes; moving a panel's slider
 also enters its stage (and the buttons follow).
@@ -30,7 +36,7 @@ import viser
 from core.trace import Draw
 from episurf_viz.run.actions import SceneActions
 from episurf_viz.run.scene_run import SceneRun
-from episurf_viz.view import RunView, build_view
+from episurf_viz.view import RunView, build_view, viewable
 from episurf_viz.view.draws import DrawView
 from episurf_viz.view.summary import STAGE_TEXT
 from episurf_viz.viser import workers
@@ -72,8 +78,20 @@ class StageControls:
     """The top of the GUI: the run's title, the Stage buttons, the shown stage's legend."""
 
     title: viser.GuiMarkdownHandle
+    progress: viser.GuiMarkdownHandle
     stage: viser.GuiButtonGroupHandle
     info: viser.GuiMarkdownHandle
+
+
+def ready_panels(vm: RunView) -> dict[str, str]:
+    """The Stage buttons of a view model: each button whose 3D stage it can show
+    (``vm.stages``; Probe needs the finished run), label -> stage."""
+    every = panels_for(vm.detections is not None)
+    return {
+        label: stage
+        for label, stage in every.items()
+        if stage == DETECTIONS_STAGE or (stage in vm.stages and (label != "Probe" or vm.sr.done))
+    }
 
 
 class ViserDebugger:
@@ -117,13 +135,16 @@ class ViserDebugger:
             actions: the command's scene choices and re-run (the Re-run folder; without
                 them the debugger shows ``sr`` only).
             server: a running, empty server to build on instead of a new one (the page
-                served while the run was estimated: :mod:`episurf_viz.viser.progress`);
+                served while the run was estimated: :mod:`episurf_viz.viser.live`);
                 ``port``, ``host`` and ``verbose`` are then unused.
         """
         self.sr = sr
+        self.progress_text = ""
+        self._chosen: str | None = None  # the Stage button the user chose (kept on rebuilds)
         self.image_plane = float(image_plane)
         self.save_dir = Path(save_dir) if save_dir is not None else Path.cwd()
         self.actions = actions
+        self._kept_actions = actions  # while a re-run is shown live (without its folder)
         self._stop_event = threading.Event()
         self._stopped = False
         if server is None:
@@ -178,8 +199,9 @@ class ViserDebugger:
             ViewGeom.make(c.index, c.K_crop, c.cam_T_world, c.res, self.image_plane * c.distance)
             for c in vs.cameras
         ]
-        self.stage, self.panel = "result", "Result"
-        self.panels = panels_for(self.vm.detections is not None)
+        self.panels = ready_panels(self.vm)
+        first = self._chosen if self._chosen in self.panels else list(self.panels)[-1]
+        self.stage, self.panel = "result", first
         gui = self.server.gui
         ctx = PanelContext(gui, self.server.scene, self.vm, self.geoms, self.guard, self._enter)
         with self.server.atomic():
@@ -189,11 +211,7 @@ class ViserDebugger:
             self.draw_stage.on_show(lambda _dv: self._highlight())
             self.controls = self._build_controls()
             self.folders: dict[str, viser.GuiFolderHandle] = {}
-            self.detections_panel = None
-            if self.vm.detections is not None:
-                self.detections_panel = self._in_folder(
-                    DETECTIONS_PANEL, lambda: DetectionsPanel(ctx)
-                )
+            self.detections_panel = self._in_folder(DETECTIONS_PANEL, lambda: DetectionsPanel(ctx))
             self.masks_panel = self._in_folder("Masks", lambda: MasksPanel(ctx))
             self.draw_panel = self._in_folder("Draw", lambda: DrawPanel(ctx, self.draw_stage))
             self.probe_panel = self._in_folder("Probe", lambda: ProbePanel(ctx, self.draw_stage))
@@ -206,14 +224,22 @@ class ViserDebugger:
             self.layers = LayersPanel(ctx, self.nodes, self.look)
             self.rerun_panel = None
             if self.actions is not None:
-                self.rerun_panel = RerunPanel(ctx, self.actions, self._replace_run, rerun_status)
+                self.rerun_panel = RerunPanel(
+                    ctx,
+                    self.actions,
+                    self._rerun_done,
+                    rerun_status,
+                    on_live=self._rerun_live,
+                    say=self.show_progress,
+                )
             sr = self.sr
             stem = f"episurf_scene_{sr.scene_id:06d}_g{sr.group.group_id}_gt{sr.instance.gt_id}"
             self.share = SharePanel(
                 ctx, self.save_dir / f"{stem}.html", self.server.get_scene_serializer
             )
-            for i, fr in enumerate(self.nodes.frustums):
-                fr.on_click(self.probe_panel.click_callback(i))
+            if self.probe_panel is not None:
+                for i, fr in enumerate(self.nodes.frustums):
+                    fr.on_click(self.probe_panel.click_callback(i))
             for label, folder in self.folders.items():
                 folder.visible = label == self.panel
             self._set_stage(self.panels[self.panel])
@@ -228,16 +254,34 @@ class ViserDebugger:
             f"{_instance_label(sr)} (obj {inst.obj_id}), {len(self.geoms)} views, "
             f"seed {sr.config.seed}  \n`{sr.command}`"
         )
+        progress = gui.add_markdown(self.progress_text)
         stage = gui.add_button_group("Stage", tuple(self.panels))
         stage.on_click(self.guard.locked(lambda: self.select(stage.value)))
-        return StageControls(title, stage, gui.add_markdown(""))
+        return StageControls(title, progress, stage, gui.add_markdown(""))
 
-    def _in_folder(self, label: str, build: Callable[[], P]) -> P:
-        """``build()`` inside the Stage button ``label``'s folder (kept in ``folders``)."""
+    def _in_folder(self, label: str, build: Callable[[], P]) -> P | None:
+        """``build()`` inside the Stage button ``label``'s folder (kept in ``folders``);
+        None, and nothing built, when the button is not shown (a stage not done yet)."""
+        if label not in self.panels:
+            return None
         with self.server.gui.add_folder(label) as folder:
             panel = build()
         self.folders[label] = folder
         return panel
+
+    def show_progress(self, text: str) -> None:
+        """The progress line under the title (markdown; empty once the run is shown done)."""
+        with self.guard.held():
+            self.progress_text = text
+            if not self._stopped:
+                self.controls.progress.content = text
+
+    def show_run(self, sr: SceneRun, actions: SceneActions | None = None) -> None:
+        """Show another view of the run being estimated (``sr.done`` False) or the finished
+        run (with ``actions``, its Re-run folder): the page rebuilt, the chosen stage kept."""
+        with self.guard.held():
+            self.actions = self._kept_actions = actions
+            self._replace_run(sr, "")
 
     def _replace_run(self, sr: SceneRun, status: str) -> None:
         """Show a new run (a re-run's result): every node and panel rebuilt."""
@@ -249,15 +293,36 @@ class ViserDebugger:
             self.server.scene.reset()
             self._build(rerun_status=status)
 
+    def _rerun_live(self, live: SceneRun) -> None:
+        """A live view of a re-run: shown (without actions while it runs) if it can be."""
+        if viewable(live) and ready_panels(build_view(live)):
+            with self.guard.held():
+                self._kept_actions = (
+                    self.actions if self.actions is not None else self._kept_actions
+                )
+                self.actions = None
+                self._replace_run(live, "")
+
+    def _rerun_done(self, sr: SceneRun | None, status: str) -> None:
+        """The re-run's result (None: it failed; the stages shown stay): shown with the
+        Re-run folder back and ``status`` in it."""
+        with self.guard.held():
+            if self.actions is None:
+                self.actions = self._kept_actions
+            self.progress_text = "" if sr is not None else status
+            self._replace_run(sr if sr is not None else self.sr, status)
+
     def _tick(self) -> None:
-        self.draw_panel.advance_if_playing()
-        self.refinement_panel.advance_if_playing()
+        for panel in (self.draw_panel, self.refinement_panel):
+            if panel is not None:
+                panel.advance_if_playing()
 
     # ------------------------------------------------------------------ the stage control
 
     def select(self, what: str) -> None:
         """Show a stage: a Stage button label (``"Hypothesis"``) or a 3D stage name
-        (``"hypotheses"``): its panel, its 3D nodes, the Stage buttons on it."""
+        (``"hypotheses"``): its panel, its 3D nodes, the Stage buttons on it; the page shows
+        it again when it is rebuilt (:meth:`show_run`)."""
         of_stage = {**PANEL_OF_STAGE, DETECTIONS_STAGE: DETECTIONS_PANEL}
         if what in self.panels:
             panel = what
@@ -266,6 +331,7 @@ class ViserDebugger:
         else:
             raise ValueError(f"unknown stage {what!r}; one of {', '.join(self.panels)}")
         with self.guard.block():
+            self._chosen = panel
             prev, self.panel = self.panel, panel
             if self.controls.stage.value != panel:
                 self.guard.set_quietly(self.controls.stage, panel)
@@ -285,10 +351,11 @@ class ViserDebugger:
         self.nodes.show_stage(stage)
         self._highlight()
         self.layers.apply(stage)
-        if stage == "refinement" and self.vm.refinement is not None:
-            self.refinement_panel.show(self.refinement_panel.iterate)
-        elif prev == "refinement":
-            self.refinement_panel.leave()
+        refine = self.refinement_panel
+        if stage == "refinement" and self.vm.refinement is not None and refine is not None:
+            refine.show(refine.iterate)
+        elif prev == "refinement" and refine is not None:
+            refine.leave()
         if self.detections_panel is not None:
             self.detections_panel.show(stage == DETECTIONS_STAGE)
         self.controls.info.content = (
@@ -315,7 +382,7 @@ class ViserDebugger:
         """Re-run the estimator with the Re-run folder's settings (see
         :meth:`.rerun_panel.RerunPanel.start`); RuntimeError without ``actions``."""
         if self.rerun_panel is None:
-            raise RuntimeError("this debugger was built without actions: it cannot re-run")
+            raise RuntimeError("this debugger has no actions (or its run is not done): no re-run")
         return self.rerun_panel.start(wait=wait, **overrides)
 
     def save_scene(self, path: str | Path | None = None, fmt: str | None = None) -> Path:
@@ -339,6 +406,8 @@ class ViserDebugger:
     def time_step(self, n: int = 10) -> dict[str, float]:
         """Mean latency (ms) of stepping the draw slider and of a live probe, ``n`` of each
         (see :func:`.workers.time_step`)."""
+        if self.draw_panel is None or self.probe_panel is None:
+            raise RuntimeError("the run is not done: no draws to step or pixels to probe")
         stepper = self.draw_panel.handles.stepper
         step = self.guard.locked(lambda: stepper.step(1)) if self.vm.n_draws >= 2 else None
         return workers.time_step(step, self.probe, self.vm.scene.cameras, n)

@@ -14,11 +14,11 @@ import numpy as np
 import viser
 from viser.transforms import SO3
 
-from episurf_viz.view import style
+from episurf_viz.view import STAGES, style
 from episurf_viz.view.scene import SceneView
 
-#: 3D stages: each has a group of scene nodes (masks .. hypotheses) or moves shared ones.
-STAGES = ("masks", "draws", "triplets", "hypotheses", "refinement", "result")
+#: 3D stages (the view model's): each has a group of scene nodes (masks .. hypotheses) or
+#: moves shared ones.
 #: the Stage buttons: label -> the 3D stage it shows (Probe shows the draws stage).
 PANELS = {
     "Masks": "masks",

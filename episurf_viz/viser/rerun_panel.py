@@ -1,6 +1,8 @@
 """viser: the Re-run folder: choose a scene, group, instance, seed and number of mask samples,
 re-run the estimator in a worker thread (the command's
-:class:`episurf_viz.run.actions.SceneActions`), then hand the new run to the debugger."""
+:class:`episurf_viz.run.actions.SceneActions`), showing each stage as it ends as the command's
+run did (``on_live``: the page rebuilt without this folder, the progress line naming the
+stage), then hand the new run to the debugger."""
 
 from __future__ import annotations
 
@@ -46,7 +48,10 @@ class RerunHandles:
 
 class RerunPanel:
     """The Re-run folder. ``on_result(run, status)`` replaces the shown run (it is called in
-    the worker thread; ``status``: the line to show after the rebuild)."""
+    the worker thread; ``status``: the line to show after the rebuild; ``run`` None: the
+    re-run failed after showing some stages, keep them); with ``on_live``,
+    ``on_live(live)`` shows each live view of the re-run (from a feed thread) and
+    ``say(text)`` the progress line while it runs (the folder is rebuilt away meanwhile)."""
 
     NO_INSTANCE = "none"
 
@@ -54,10 +59,13 @@ class RerunPanel:
         self,
         ctx: PanelContext,
         actions: SceneActions,
-        on_result: Callable[[SceneRun, str], None],
+        on_result: Callable[[SceneRun | None, str], None],
         status: str = "",
+        on_live: Callable[[SceneRun], None] | None = None,
+        say: Callable[[str], None] | None = None,
     ):
         self.ctx, self.actions, self.on_result = ctx, actions, on_result
+        self.on_live, self.say = on_live, say
         self._thread: threading.Thread | None = None
         sr, gui = ctx.vm.sr, ctx.gui
         self._scene_of_label = {f"{s:06d}": s for s in actions.scene_ids}
@@ -134,18 +142,34 @@ class RerunPanel:
     def _work(self, req: RerunRequest) -> None:
         h = self.handles
         t0 = time.perf_counter()
+        gone = threading.Event()  # the page was rebuilt for a live view: no folder to update
 
         def say(step: str) -> None:
-            k = RUN_STEPS.index(step) if step in RUN_STEPS else 0
-            h.progress.value = 100.0 * (k + 0.5) / len(RUN_STEPS)
-            h.status.content = f"re-running: **{step}** ({time.perf_counter() - t0:.1f} s)"
+            text = f"re-running: **{step}** ({time.perf_counter() - t0:.1f} s)"
+            if self.say is not None:
+                self.say(text)
+            if not gone.is_set():
+                k = RUN_STEPS.index(step) if step in RUN_STEPS else 0
+                h.progress.value = 100.0 * (k + 0.5) / len(RUN_STEPS)
+                h.status.content = text
+
+        watch = None
+        if self.on_live is not None:
+
+            def watch(live: SceneRun) -> None:
+                gone.set()
+                self.on_live(live)
 
         h.button.disabled = True
         h.progress.visible = True
         try:
-            new = self.actions.rerun(req, say)
-        except Exception as e:  # shown in the GUI; the old scene stays
-            h.status.content = f"re-run failed: `{type(e).__name__}: {e}`"
+            new = self.actions.rerun(req, say, watch)
+        except Exception as e:  # shown in the GUI; the stages shown so far stay
+            text = f"re-run failed: `{type(e).__name__}: {e}`"
+            if gone.is_set():
+                self.on_result(None, text)  # the folder back, under the stages shown
+                return
+            h.status.content = text
             h.progress.visible = False
             h.button.disabled = False
             return

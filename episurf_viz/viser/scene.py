@@ -28,7 +28,8 @@ class SceneNodes:
     Attributes:
         grid, world: the table grid and the world frame.
         frustums, labels: one camera frustum (showing its crop) and one label per view.
-        gt_mesh: the object at the GT pose (None without GT); ``est_mesh``: at the estimate.
+        gt_mesh: the object at the GT pose (None without GT); ``est_mesh``: at the estimate
+            (None while it runs).
         cloud: every valid triangulated x (None without draws).
         stage_frames: per stage of :data:`NODE_STAGES`, the frame its own nodes hang under.
         u1_samples: the masks stage's drawn u1s on the image planes (None without draws).
@@ -41,7 +42,7 @@ class SceneNodes:
     frustums: list[viser.CameraFrustumHandle]
     labels: list[viser.LabelHandle]
     gt_mesh: viser.MeshHandle | None
-    est_mesh: viser.MeshHandle
+    est_mesh: viser.MeshHandle | None
     cloud: viser.PointCloudHandle | None
     stage_frames: dict[str, viser.FrameHandle]
     u1_samples: viser.PointCloudHandle | None
@@ -143,18 +144,22 @@ def build_scene_nodes(ctx: PanelContext) -> SceneNodes:
     )
 
 
-def _meshes(sc: viser.SceneApi, vs: SceneView) -> tuple[viser.MeshHandle | None, viser.MeshHandle]:
+def _meshes(
+    sc: viser.SceneApi, vs: SceneView
+) -> tuple[viser.MeshHandle | None, viser.MeshHandle | None]:
     """The object at the GT pose (green, half transparent; None without GT) and at the
-    estimate (blue)."""
+    estimate (blue; None while the estimate runs)."""
     kw: dict[str, Any] = dict(vertices=vs.verts, faces=vs.faces, flat_shading=False)
     gt = None
     if vs.gt_pose is not None:
         gt = sc.add_mesh_simple(
             "/gt_mesh", color=style.GT_COLOR, opacity=0.45, **kw, **pose_kw(vs.gt_pose)
         )
-    est = sc.add_mesh_simple(
-        "/est_mesh", color=style.EST_COLOR, opacity=0.9, **kw, **pose_kw(vs.est_pose)
-    )
+    est = None
+    if vs.est_pose is not None:
+        est = sc.add_mesh_simple(
+            "/est_mesh", color=style.EST_COLOR, opacity=0.9, **kw, **pose_kw(vs.est_pose)
+        )
     return gt, est
 
 

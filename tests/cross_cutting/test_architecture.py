@@ -321,13 +321,15 @@ def test_episurf_viz_imports_only_from_lower_layers():
 
 
 def test_viser_panels_do_not_import_the_app_or_touch_private_attributes():
-    """Every module of ``episurf_viz/viser/`` but ``app.py`` and the package's ``__init__``
-    (which re-exports the app's debugger)."""
+    """Every module of ``episurf_viz/viser/`` but ``app.py``, the package's ``__init__``
+    (which re-exports the app's debugger) and ``live.py`` (the page that hosts the debugger
+    while a run is estimated)."""
     bad: set[tuple[str, int, str]] = set()
     for name, mod in modules().items():
         if not _matches(name, "episurf_viz.viser") or name in (
             "episurf_viz.viser",
             "episurf_viz.viser.app",
+            "episurf_viz.viser.live",
         ):
             continue
         for imp in imports(name):

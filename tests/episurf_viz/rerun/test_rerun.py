@@ -23,6 +23,7 @@ from rerun.chunk import RrdReader
 from core.errors import DataError
 from core.trace import Correspondences, Hypotheses, MemoryTrace, Refinement, Triplets
 from episurf_viz.rerun import (
+    LiveRecording,
     check_recording,
     entities,
     recording_id,
@@ -34,6 +35,7 @@ from episurf_viz.rerun import recording as rerun_recording
 from episurf_viz.run.versions import dependency_versions
 from episurf_viz.view import build_view, style
 from episurf_viz.view.summary import result_markdown
+from tests.helpers import live_views
 
 TIMELINES = {"draw", "triplet", "hypothesis", "refine_iter"}
 
@@ -360,6 +362,66 @@ def test_recording_without_gt(scene_run_fast, tmp_path):
     assert ("/plots/hypothesis/pose_err_mm", "hypothesis") not in rows
     assert rows[("/world/estimate/mesh", None)] == 1
     assert rows[("/world/draw/x", "draw")] == len(scene_run_fast.trace.draws)
+
+
+# ------------------------------------------------------------------------------ live
+
+
+def test_a_live_recording_logs_each_stage_when_it_ends_and_equals_the_written_one(
+    scene_run_fast, tmp_path
+):
+    """Fed the live views of the run (each stage's end) and then the run, the live
+    recording holds what ``write_recording`` writes for the finished run; the stages that
+    need the finished run (the estimate, refinement, summary) wait for it."""
+    live = LiveRecording(tmp_path / "live.rrd")
+    logged = []
+    for view in live_views(scene_run_fast):
+        live.update(view)
+        logged.append(list(live.written))
+    assert logged[0] == ["detections", "cameras", "masks"]
+    assert logged[-1][-1] == "hypotheses" and "objects" not in logged[-1]
+    live.update(scene_run_fast)
+    live.close()
+    write_recording(scene_run_fast, tmp_path / "written.rrd")
+    assert _canonical(tmp_path / "live.rrd") == _canonical(tmp_path / "written.rrd")
+    assert _chunks(tmp_path / "live.rrd", blueprint=True), "no default blueprint"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.rrd", "written.rrd"]
+
+
+def test_a_live_recording_cut_short_is_kept_and_says_what_it_holds(scene_run_fast, tmp_path):
+    path = tmp_path / "cut.rrd"
+    live = LiveRecording(path)
+    for view in live_views(scene_run_fast)[:2]:  # u1s, then the draws: then an error
+        live.update(view)
+    live.close()
+    check_recording(path)
+    rows = _rows(path)
+    assert rows[("/world/draw/x", "draw")] == len(scene_run_fast.trace.draws)
+    assert ("/world/hypothesis", "hypothesis") not in rows
+    assert ("/world/estimate/mesh", None) not in rows
+    assert _static(path, "/__properties/write", "complete") == [False]
+    assert _static(path, "/__properties/write", "stages") == [
+        "detections,cameras,masks,draws,correspondences"
+    ]
+    with pytest.raises(DataError, match="exists; pass --force"):
+        LiveRecording(path)
+
+
+def test_a_live_run_without_gt_is_recorded_when_it_is_done(scene_run_fast, tmp_path):
+    """Without GT there is no pose to centre the scene on until the estimate: nothing is
+    logged before, and a run that never ends leaves no file."""
+    no_gt = _without_gt(scene_run_fast)
+    live = LiveRecording(tmp_path / "never.rrd")
+    for view in live_views(no_gt):
+        live.update(view)
+    assert live.written == []
+    live.close()
+    assert list(tmp_path.iterdir()) == []
+    live = LiveRecording(tmp_path / "done.rrd")
+    live.update(no_gt)
+    live.close()
+    write_recording(no_gt, tmp_path / "written.rrd")
+    assert _canonical(tmp_path / "done.rrd") == _canonical(tmp_path / "written.rrd")
 
 
 # ------------------------------------------------------------------------------ safety

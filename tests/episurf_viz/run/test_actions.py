@@ -52,3 +52,8 @@ def test_rerun_reuses_the_model_outputs_and_equals_a_fresh_run():
     assert fresh.model is not model
     assert _digests(again) == _digests(fresh)
     assert _digests(again) != _digests(first)  # another seed: other draws
+    # watched stage by stage (the debugger's progressive Re-run): the same run again
+    views = []
+    watched = actions.rerun(req, lambda _stage: None, views.append)
+    assert views and not any(v.done for v in views)
+    assert _digests(watched) == _digests(fresh)

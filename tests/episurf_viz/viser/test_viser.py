@@ -517,17 +517,21 @@ def test_rerun_choices_map_labels_to_values(scene_run_fast):
 
 
 def test_panels_have_a_narrow_context():
-    """No viser module but app.py imports app, imports inside a function, touches another
-    object's private attribute or reaches core beyond core.trace (types and definitions)."""
+    """No viser module but app.py (and live.py, the page that hosts it while a run is
+    estimated) imports app, imports inside a function, touches another object's private
+    attribute or reaches core beyond core.trace (types and definitions)."""
     folder = Path(__file__).parents[3] / "episurf_viz" / "viser"
     for path in folder.glob("*.py"):
         tree = ast.parse(path.read_text())
         mods = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
         mods += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
         assert not [m for m in mods if m.startswith("core") and m != "core.trace"], path
-        if path.name not in ("app.py", "__init__.py"):
+        if path.name not in ("app.py", "__init__.py", "live.py"):
             assert "episurf_viz.viser.app" not in mods, path
         top = {id(n) for n in tree.body}
+        for block in tree.body:  # `if TYPE_CHECKING:` imports are top-level too
+            if isinstance(block, ast.If) and getattr(block.test, "id", "") == "TYPE_CHECKING":
+                top |= {id(n) for n in block.body}
         nested = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
         assert all(id(n) in top for n in nested), f"{path}: import inside a function"
         private = [
@@ -543,12 +547,30 @@ def test_panels_have_a_narrow_context():
 
 @pytest.mark.slow
 def test_rerun_rebuilds_scene(scene_run_fast):
+    """A re-run shows each stage as it ends (the page rebuilt without the Re-run folder, the
+    progress line naming the stage), then the new run with the folder back."""
     d = ViserDebugger(scene_run_fast, port=_port(), actions=scene_actions(scene_run_fast))
+    shown: list[tuple[tuple[str, ...], bool, str]] = []
+    replace = d._replace_run
+
+    def watch(sr, status):
+        replace(sr, status)
+        shown.append((tuple(d.panels), d.rerun_panel is None, d.controls.progress.content))
+
+    d._replace_run = watch
     try:
         h = d.rerun_panel.handles
         h.seed.value = 5
         h.masks.value = 300
         d.rerun(wait=True)
+        assert [s[0] for s in shown[:4]] == [
+            ("Masks",),
+            ("Masks", "Draw"),
+            ("Masks", "Draw", "Triplet"),
+            ("Masks", "Draw", "Triplet", "Hypothesis"),
+        ], shown
+        assert all(no_folder and "re-running" in line for _, no_folder, line in shown[:4])
+        assert shown[-1][0] == tuple(PANELS) and not shown[-1][1] and shown[-1][2] == ""
         assert "re-ran" in d.rerun_panel.handles.status.content
         assert d.sr is not scene_run_fast and d.sr.config.seed == 5
         assert d.sr.config.n_mask_samples == 300
