@@ -156,9 +156,10 @@ def run_cli(args: list[str], tmp_path: Path, cwd: Path, timeout: float = 180):
 
 
 def live_views(sr) -> list:
-    """The live views a :class:`episurf_viz.run.live.LiveFeed` hands its sinks during the run
-    ``sr`` (one per stage end, none coalesced): ``SceneRun.live`` of each prefix of the
-    finished run's trace that ends with a :data:`episurf_viz.run.live.STAGE_ENDS` artifact."""
+    """The live views a :class:`episurf_viz.run.live.LiveFeed` hands its sinks after each
+    stage of the run ``sr`` (none coalesced; not the first, of the inputs alone):
+    ``SceneRun.live`` of each prefix of the finished run's trace that ends with a
+    :data:`episurf_viz.run.live.STAGE_ENDS` artifact."""
     from core.trace import MemoryTrace
     from episurf_viz.run.live import STAGE_ENDS
     from episurf_viz.run.scene_run import SceneRun

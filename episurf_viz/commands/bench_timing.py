@@ -61,10 +61,13 @@ def _time_runs(
     return out
 
 
-def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, float]:
+def viewer_latency(
+    dataset: Path | None, device: str, n: int = 20, repeats: int = 3
+) -> dict[str, float]:
     """Latency of stepping a draw and of a live probe in the viser debugger (server side), and
-    ``rerun_s``: the debugger's Re-run with another seed (the model's outputs and keys reused)
-    beside ``estimate_s``, that run's own estimate from the command (wall seconds)."""
+    ``rerun_s``: the debugger's Re-run with another seed (the model's outputs and keys reused;
+    the median of ``repeats``, seeds +1, +2, ...) beside ``estimate_s``, the command's own
+    run (dataset, model and crops included; wall seconds)."""
     from episurf_viz.rerun import free_port
     from episurf_viz.run.actions import RerunRequest, scene_actions
     from episurf_viz.run.request import SceneRequest
@@ -82,12 +85,13 @@ def viewer_latency(dataset: Path | None, device: str, n: int = 20) -> dict[str, 
     finally:
         dbg.stop()
     rerun = scene_actions(sr, cache).rerun
-    t0 = time.perf_counter()
-    rerun(
-        RerunRequest(1, sr.group.group_id, None, sr.config.seed + 1, sr.config.n_mask_samples),
-        lambda _stage: None,
-    )
-    return {**out, "rerun_s": time.perf_counter() - t0, "estimate_s": estimate_s}
+    times = []
+    for k in range(1, repeats + 1):
+        req = RerunRequest(1, sr.group.group_id, None, sr.config.seed + k, sr.config.n_mask_samples)
+        t0 = time.perf_counter()
+        rerun(req, lambda _stage: None)
+        times.append(time.perf_counter() - t0)
+    return {**out, "rerun_s": statistics.median(times), "estimate_s": estimate_s}
 
 
 def thread_independence(
@@ -277,7 +281,8 @@ def run_bench(
             report.update(page_latency(dataset, preset, torch.get_num_threads()))
     if viewer:
         say("viewer latency")
-        report["viewer_ms"] = viewer_latency(dataset, device)
+        report["viewer_ms"] = viewer_latency(dataset, device, repeats=repeats)
+        report["rerun_ratio"] = report["viewer_ms"]["rerun_s"] / report["total_s"]
     if scaling:
         report["scaling_total_s"] = _scaling(crops, model, bop_dataset, config, device, say)
     return report
@@ -314,7 +319,8 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(
             f"viser debugger: step a draw {v['step_ms']:.1f} ms, probe a pixel "
             f"{v['probe_ms']:.1f} ms (mean of {v['n']}); Re-run with another seed "
-            f"{v['rerun_s']:.2f} s against {v['estimate_s']:.2f} s for the command's run"
+            f"{v['rerun_s']:.2f} s ({report['rerun_ratio']:.2f}x the total; the command's run "
+            f"{v['estimate_s']:.2f} s with its dataset, model and crops)"
         )
     for what, rows in report.get("scaling_total_s", {}).items():
         lines.append(f"total s vs {what}: " + ", ".join(f"{k}: {v:.2f}" for k, v in rows.items()))

@@ -195,24 +195,43 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_serve:
         return _serve_live(args, prof)
     request = SceneRequest.from_args(args)
+    import tempfile
+
+    from episurf_viz.rerun import LiveRecording
+    from episurf_viz.run.live import LiveFeed, LiveTrace
     from episurf_viz.run.scene_run import RunCache
 
     cache = RunCache()
     inputs, notes = _prepare_scene_inputs(request, args.threads, cache)
     if prof is not None:
         prof.mark("input checks")
-    sr = _estimate_scene(args, inputs, prof, cache=cache)
-    _print_summary(args, sr, notes)
-    if prof is not None:
-        prof.mark("summary")
-    import tempfile
-
-    from episurf_viz.rerun import write_recording
-
     rrd = args.save
     if rrd is None:  # --no-serve without --save: a new folder, kept (the path is printed)
-        rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{sr.scene_id:06d}.rrd"
-    write_recording(sr, rrd, force=args.force)
+        rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{inputs.scene_id:06d}.rrd"
+    # the recording is written stage by stage beside the estimate, as a served run's is
+    recording = LiveRecording(rrd, force=args.force)
+    trace = LiveTrace(draws_wanted=inputs.request.draws)
+    feed = LiveFeed(inputs, trace, _scene_command(args, inputs), [recording.update])
+    try:
+        sr = _estimate_scene(args, inputs, prof, cache=cache, trace=trace)
+    except KeyboardInterrupt:  # (and SIGTERM): stopped by the user, nothing is left
+        feed.close(wait=False)
+        recording.discard()
+        raise
+    except Exception:  # a failed stage: the recording keeps the stages done
+        feed.close()
+        recording.close()
+        if rrd.exists():
+            print(f"recording (the stages done): {rrd}")
+        raise
+    try:  # Ctrl+C from here on leaves the recording finalised with the stages written
+        feed.close()
+        _print_summary(args, sr, notes)
+        if prof is not None:
+            prof.mark("summary")
+        recording.update(sr)
+    finally:
+        recording.close()
     print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
     if prof is not None:
         prof.mark("recording (view model, rerun log, file)")
@@ -474,6 +493,10 @@ def _estimate_live(
     feed = LiveFeed(inputs, trace, command, [page.show_run, recording.update])
     try:
         sr = _estimate_scene(args, inputs, prof, start, cache, trace)
+    except KeyboardInterrupt:  # stopped by the user: no file is left
+        feed.close(wait=False)
+        recording.discard()
+        raise
     except Exception as e:
         feed.close()
         recording.close()

@@ -176,7 +176,7 @@ class LiveRecording:
     is there (:data:`LIVE_STAGE`); the content, once finished, is what
     :func:`write_recording` writes for the finished run. The file is written under a
     temporary name beside ``path`` and renamed by :meth:`close` (complete or not: its
-    ``write`` property says which stages it holds).
+    ``write`` property says which stages it holds), or removed by :meth:`discard`.
 
     Attributes:
         path: the target file; ``grpc_url``: the viewer's proxy the stream is sent to too
@@ -190,6 +190,7 @@ class LiveRecording:
         self._tmp = _temp_beside(self.path)
         self._rec: rr.RecordingStream | None = None
         self._lock = threading.Lock()
+        self._opening = threading.Lock()
         self.written: list[str] = []
         self._closed = False
 
@@ -199,20 +200,30 @@ class LiveRecording:
             if self._closed or not viewable(sr):
                 return
             vm = build_view(sr)
-            if self._rec is None:
-                self._rec = _open_stream(sr)
-                sinks = [rr.FileSink(self._tmp)]
-                if self.grpc_url is not None:
-                    sinks.append(rr.GrpcSink(self.grpc_url))
-                self._rec.set_sinks(*sinks, default_blueprint=build_blueprint(vm))
+            with self._opening:  # never a new file after discard() removed it
+                if self._closed:
+                    return
+                if self._rec is None:
+                    self._rec = _open_stream(sr)
+                    sinks = [rr.FileSink(self._tmp)]
+                    if self.grpc_url is not None:
+                        sinks.append(rr.GrpcSink(self.grpc_url))
+                    self._rec.set_sinks(*sinks, default_blueprint=build_blueprint(vm))
             for stage in STAGES:
                 name = stage.__name__.removeprefix("log_")
                 needs = LIVE_STAGE.get(stage, "done")
                 ready = sr.done or needs is None or needs in vm.stages
-                if name not in self.written and ready:
+                if name not in self.written and ready and not self._closed:
                     stage(self._rec, vm)
                     self.written.append(name)
             self._rec.flush()
+
+    def discard(self) -> None:
+        """An interrupted run: remove the file being written, at once (a logger still
+        running in another thread finishes into the removed file); nothing is left."""
+        with self._opening:
+            self._closed = True
+            self._tmp.unlink(missing_ok=True)
 
     def close(self) -> None:
         """Finalise the file (footer, ``write`` property) and rename it to ``path``; an

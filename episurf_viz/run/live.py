@@ -1,11 +1,11 @@
 """A run that viewers watch while it is estimated: a trace that tells of each artifact, and a
 feed that hands the viewers a live view of the run after each stage.
 
-The estimate emits into a :class:`LiveTrace`; a :class:`LiveFeed` listens to it and, when an
-artifact ends a stage (:data:`STAGE_ENDS`), hands ``SceneRun.live`` (the inputs and the
-artifacts so far, no run yet) to each sink in its own thread, so that the estimate never
-waits on a viewer. The sinks get every stage in order; after the estimate, :meth:`LiveFeed.close`
-waits for them to catch up::
+The estimate emits into a :class:`LiveTrace`; a :class:`LiveFeed` listens to it and, at its
+start and when an artifact ends a stage (:data:`STAGE_ENDS`), hands ``SceneRun.live`` (the
+inputs and the artifacts so far, no run yet) to each sink in its own thread, so that the
+estimate never waits on a viewer. The sinks get every stage in order; after the estimate,
+:meth:`LiveFeed.close` waits for them to catch up::
 
     trace = LiveTrace(draws_wanted=inputs.request.draws)
     feed = LiveFeed(inputs, trace, command, sinks=[page.show_run, recording.update])
@@ -48,8 +48,9 @@ class LiveTrace(MemoryTrace):
 
 
 class LiveFeed:
-    """Hands each sink a live view of the run (``SceneRun.live``) after each stage, from one
-    worker thread (stages that end while a sink is busy are shown together, once).
+    """Hands each sink a live view of the run (``SceneRun.live``) at once (the inputs alone)
+    and after each stage, from one worker thread (stages that end while a sink is busy are
+    shown together, once).
 
     A sink that raises is reported on stderr once and dropped: the estimate and the other
     sinks go on.
@@ -67,6 +68,7 @@ class LiveFeed:
         self._pending: queue.Queue[bool] = queue.Queue()
         self._thread = threading.Thread(target=self._work, name="live-feed", daemon=True)
         trace.listeners.append(self._listen)
+        self._pending.put(True)  # the inputs, before any stage
         self._thread.start()
 
     def _listen(self, artifact: Any) -> None:
@@ -93,9 +95,11 @@ class LiveFeed:
                 print(f"live view: {name} failed ({type(e).__name__}: {e})", file=sys.stderr)
                 self.sinks.remove(sink)
 
-    def close(self) -> None:
-        """Stop listening and wait until the sinks have shown every stage that ended."""
+    def close(self, wait: bool = True) -> None:
+        """Stop listening and wait until the sinks have shown every stage that ended (or,
+        ``wait=False``, an interrupted run: return at once; the thread ends after its view)."""
         if self._listen in self.trace.listeners:
             self.trace.listeners.remove(self._listen)
         self._pending.put(False)
-        self._thread.join()
+        if wait:
+            self._thread.join()

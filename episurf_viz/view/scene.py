@@ -153,7 +153,12 @@ def build_scene(sr: SceneRun) -> SceneView:
         cloud_err = None if corr.x_err is None else corr.x_err[ok]
     else:
         cloud, cloud_err = np.zeros((0, 3), np.float32), None
-    surface = inputs.surface_points if inputs is not None else sr.run.surface.points
+    if inputs is not None:
+        surface = inputs.surface_points
+    elif sr.run is not None:
+        surface = sr.run.surface.points
+    else:  # a live view before the estimate's first artifact
+        surface = np.zeros((0, 3), np.float32)
     return SceneView(
         diameter=diameter,
         cameras=cams,

@@ -62,6 +62,12 @@ from episurf_viz.viser.triplets import TripletPanel
 
 P = TypeVar("P")
 
+#: what the page says before the first stage ends (a live view with no Stage button yet).
+WAITING_TEXT = (
+    "The cameras with their crops and the GT pose (green); each stage's button, panel and 3D "
+    "nodes appear here when it ends."
+)
+
 
 def _instance_label(sr: SceneRun) -> str:
     """What the title calls the run's instance: ``GT 3``, or for a detection's run
@@ -79,7 +85,7 @@ class StageControls:
 
     title: viser.GuiMarkdownHandle
     progress: viser.GuiMarkdownHandle
-    stage: viser.GuiButtonGroupHandle
+    stage: viser.GuiButtonGroupHandle | None
     info: viser.GuiMarkdownHandle
 
 
@@ -200,7 +206,7 @@ class ViserDebugger:
             for c in vs.cameras
         ]
         self.panels = ready_panels(self.vm)
-        first = self._chosen if self._chosen in self.panels else list(self.panels)[-1]
+        first = self._chosen if self._chosen in self.panels else next(reversed(self.panels), "")
         self.stage, self.panel = "result", first
         gui = self.server.gui
         ctx = PanelContext(gui, self.server.scene, self.vm, self.geoms, self.guard, self._enter)
@@ -242,7 +248,7 @@ class ViserDebugger:
                     fr.on_click(self.probe_panel.click_callback(i))
             for label, folder in self.folders.items():
                 folder.visible = label == self.panel
-            self._set_stage(self.panels[self.panel])
+            self._set_stage(self.panels.get(self.panel, "result"))
             if self.vm.n_draws:
                 self.draw_stage.show(self.vm.draw(0))
 
@@ -255,8 +261,10 @@ class ViserDebugger:
             f"seed {sr.config.seed}  \n`{sr.command}`"
         )
         progress = gui.add_markdown(self.progress_text)
-        stage = gui.add_button_group("Stage", tuple(self.panels))
-        stage.on_click(self.guard.locked(lambda: self.select(stage.value)))
+        stage = None  # no stage done yet (a live view): the cameras, crops and GT only
+        if self.panels:
+            stage = gui.add_button_group("Stage", tuple(self.panels))
+            stage.on_click(self.guard.locked(lambda: self.select(stage.value)))
         return StageControls(title, progress, stage, gui.add_markdown(""))
 
     def _in_folder(self, label: str, build: Callable[[], P]) -> P | None:
@@ -358,9 +366,12 @@ class ViserDebugger:
             refine.leave()
         if self.detections_panel is not None:
             self.detections_panel.show(stage == DETECTIONS_STAGE)
-        self.controls.info.content = (
-            self.vm.scene.masks_text() if stage == "masks" else STAGE_TEXT[stage]
-        )
+        if not self.panels:
+            self.controls.info.content = WAITING_TEXT
+        elif stage == "masks":
+            self.controls.info.content = self.vm.scene.masks_text()
+        else:
+            self.controls.info.content = STAGE_TEXT[stage]
 
     def _highlight(self) -> None:
         """The camera of the shown u1 in the u1 colour while the draws stage is on."""

@@ -22,8 +22,8 @@ import time
 
 from episurf_viz.run.actions import SceneActions
 from episurf_viz.run.scene_run import SceneRun
-from episurf_viz.view import build_view, viewable
-from episurf_viz.viser.app import ViserDebugger, ready_panels
+from episurf_viz.view import viewable
+from episurf_viz.viser.app import ViserDebugger
 from episurf_viz.viser.progress import ProgressPage
 
 
@@ -44,10 +44,11 @@ class LivePage:
         self.shown_at: dict[str, float] = {}
 
     def show_run(self, sr: SceneRun, actions: SceneActions | None = None) -> None:
-        """Show a live view of the run, or the finished run (with its Re-run ``actions``), if
-        any of its stages can be shown: the debugger built on the page's server at the
-        first, rebuilt at each later (the stage the user chose kept)."""
-        if not viewable(sr) or not ready_panels(build_view(sr)):
+        """Show a live view of the run (the cameras, crops and GT before any stage ends), or
+        the finished run (with its Re-run ``actions``), once it can be shown (a run without
+        GT when it is done): the debugger built on the page's server at the first, rebuilt
+        at each later (the stage the user chose kept)."""
+        if not viewable(sr):
             return
         with self.progress.lock:
             if self.debugger is None:

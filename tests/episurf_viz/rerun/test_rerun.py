@@ -32,6 +32,7 @@ from episurf_viz.rerun import (
     write_recording,
 )
 from episurf_viz.rerun import recording as rerun_recording
+from episurf_viz.run.scene_run import SceneRun
 from episurf_viz.run.versions import dependency_versions
 from episurf_viz.view import build_view, style
 from episurf_viz.view.summary import result_markdown
@@ -374,6 +375,8 @@ def test_a_live_recording_logs_each_stage_when_it_ends_and_equals_the_written_on
     recording holds what ``write_recording`` writes for the finished run; the stages that
     need the finished run (the estimate, refinement, summary) wait for it."""
     live = LiveRecording(tmp_path / "live.rrd")
+    live.update(SceneRun.live(scene_run_fast.inputs, MemoryTrace(), scene_run_fast.command))
+    assert live.written == ["detections", "cameras"]  # before any stage: the cameras
     logged = []
     for view in live_views(scene_run_fast):
         live.update(view)

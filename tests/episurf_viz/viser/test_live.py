@@ -10,13 +10,14 @@ import time
 
 import pytest
 
+from core.trace import MemoryTrace
 from episurf_viz.run.live import STAGE_ENDS, LiveFeed, LiveTrace
 from episurf_viz.run.request import SceneRequest
-from episurf_viz.run.scene_run import estimate_scene, prepare_scene
+from episurf_viz.run.scene_run import SceneRun, estimate_scene, prepare_scene
 from episurf_viz.view import build_view
 from episurf_viz.view.summary import result_markdown
 from episurf_viz.viser import PANELS
-from episurf_viz.viser.app import ready_panels
+from episurf_viz.viser.app import WAITING_TEXT, ready_panels
 from episurf_viz.viser.live import LivePage
 from episurf_viz.viser.progress import ProgressPage
 from tests.conftest import FAST_TEST_CONFIG
@@ -35,6 +36,12 @@ def test_the_page_fills_stage_by_stage_and_keeps_the_chosen_stage(scene_run_fast
         start.show_inputs(sr.inputs)
         assert start.text.startswith("estimating: starting")
         page = LivePage(start)
+        # before any stage ends: the cameras with their crops and the GT, no Stage button
+        page.show_run(SceneRun.live(sr.inputs, MemoryTrace(), sr.command))
+        d = page.debugger
+        assert d.controls.stage is None and d.controls.info.content == WAITING_TEXT
+        assert len(d.nodes.frustums) == len(sr.crops.views)
+        assert d.nodes.gt_mesh is not None and d.nodes.est_mesh is None
         start.stage("sample correspondences")
         assert "sample correspondences" in start.text
         shown = []
@@ -130,11 +137,11 @@ def test_a_browser_sees_the_crops_while_the_estimate_runs_then_each_stage():
     page = LivePage(start)
     trace = _SlowTrace(draws_wanted=2)
     sinks = [page.show_run, lambda _sr: trace.shown.set()]
-    feed = LiveFeed(inputs, trace, "episurf-viz scene 000001 --model oracle", sinks)
     go, done = threading.Event(), threading.Event()
 
     def estimate() -> None:
         go.wait()
+        feed = LiveFeed(inputs, trace, "episurf-viz scene 000001 --model oracle", sinks)
         sr = estimate_scene(inputs, progress=start.stage, trace=trace, command=feed.command)
         feed.close()
         page.finish(sr)
