@@ -40,10 +40,10 @@ def _summary(path) -> str:
 
 def _streamed(viewer_url: str, dest) -> list[tuple]:
     """What a client of the rerun viewer's gRPC proxy receives (``rerun download``, cut
-    after a few seconds: a live stream has no end), decoded as :func:`_canonical`."""
+    after 6 s: a live stream has no end), decoded as :func:`_canonical`."""
     grpc = urllib.parse.parse_qs(urllib.parse.urlparse(viewer_url).query)["url"][0]
     dest.mkdir()
-    cmd = ["timeout", "10", str(rerun_binary()), "download", grpc, "-o", str(dest)]
+    cmd = ["timeout", "6", str(rerun_binary()), "download", grpc, "-o", str(dest)]
     subprocess.run(cmd, capture_output=True, env={**os.environ, "RUST_LOG": "off"})
     (got,) = list(dest.glob("*.rrd"))
     with warnings.catch_warnings():  # a cut stream has no footer: read whole, as rerun says

@@ -20,6 +20,7 @@ from episurf_viz.viser import PANELS
 from episurf_viz.viser.app import WAITING_TEXT, ready_panels
 from episurf_viz.viser.live import LivePage
 from episurf_viz.viser.progress import ProgressPage
+from tests import browser
 from tests.conftest import FAST_TEST_CONFIG
 from tests.helpers import live_views
 
@@ -99,20 +100,12 @@ def test_an_error_keeps_the_stages_done_and_says_where_it_stopped(scene_run_fast
 # --------------------------------------------------------------------------- real browser
 
 
-def _browser():
-    try:
-        from tests import browser
-    except ImportError:
-        return None
-    return browser if browser.have_chromium() else None
-
-
 class _SlowTrace(LiveTrace):
     """A live trace that holds the estimate for a while at its start and, after each stage,
     until the page shows it and a while more (the estimate slowed on purpose, so that a
     browser sees each state of the page); ``shown`` is set by the feed's last sink."""
 
-    pause_s = 4.0
+    pause_s = 3.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -128,9 +121,8 @@ class _SlowTrace(LiveTrace):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(_browser() is None, reason="needs /usr/bin/chromium and playwright")
+@pytest.mark.skipif(not browser.have_chromium(), reason="needs /usr/bin/chromium and playwright")
 def test_a_browser_sees_the_crops_while_the_estimate_runs_then_each_stage():
-    browser = _browser()
     inputs = prepare_scene(SceneRequest(1, model="oracle", config=FAST_TEST_CONFIG, draws=2))
     start = ProgressPage(port=_port())
     start.show_inputs(inputs)
