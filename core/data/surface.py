@@ -23,9 +23,12 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:
+    import trimesh
 
 DEFAULT_N_SURFACE = 70_000
 
@@ -79,6 +82,8 @@ def sample_surface(
         cached = _read_cached(path, n)
         if cached is not None:
             return cached
+    import trimesh.sample  # here, not at import: the config (its default n) is read without it
+
     # Rejection sampling keeps points about `radius` apart; ask for more than n so that
     # spacing stays even, then take the first n (the order is random).
     radius = np.sqrt(mesh.area / (n * np.pi)) * 1.0

@@ -28,6 +28,14 @@ def test_help_and_option_errors_import_no_estimator():
         assert not any(_imported_after(code).values()), argv
 
 
+def test_parsing_a_whole_command_imports_no_estimator():
+    """argparse converts the string defaults too (``--preset reference``): a served
+    ``scene``'s pages start after the parse."""
+    code = "from episurf_viz.cli import build_parser\nbuild_parser().parse_args(['scene', '1'])"
+    got = _imported_after(code)
+    assert not any(got.values()), got
+
+
 def test_the_first_pages_need_neither_torch_nor_the_rerun_sdk():
     code = (
         "from episurf_viz.viser.progress import ProgressPage\n"
