@@ -198,7 +198,6 @@ def run(args: argparse.Namespace) -> int:
     import tempfile
 
     from episurf_viz.rerun import LiveRecording
-    from episurf_viz.run.live import LiveFeed, LiveTrace
     from episurf_viz.run.scene_run import RunCache
 
     cache = RunCache()
@@ -208,30 +207,13 @@ def run(args: argparse.Namespace) -> int:
     rrd = args.save
     if rrd is None:  # --no-serve without --save: a new folder, kept (the path is printed)
         rrd = Path(tempfile.mkdtemp(prefix="episurf-viz-")) / f"scene_{inputs.scene_id:06d}.rrd"
-    # the recording is written stage by stage beside the estimate, as a served run's is
     recording = LiveRecording(rrd, force=args.force)
-    trace = LiveTrace(draws_wanted=inputs.request.draws)
-    feed = LiveFeed(inputs, trace, _scene_command(args, inputs), [recording.update])
     try:
-        sr = _estimate_scene(args, inputs, prof, cache=cache, trace=trace)
-    except KeyboardInterrupt:  # (and SIGTERM): stopped by the user, nothing is left
-        feed.close(wait=False)
-        recording.discard()
-        raise
+        _estimate_recorded(args, inputs, notes, prof, cache, recording)
     except Exception:  # a failed stage: the recording keeps the stages done
-        feed.close()
-        recording.close()
         if rrd.exists():
             print(f"recording (the stages done): {rrd}")
         raise
-    try:  # Ctrl+C from here on leaves the recording finalised with the stages written
-        feed.close()
-        _print_summary(args, sr, notes)
-        if prof is not None:
-            prof.mark("summary")
-        recording.update(sr)
-    finally:
-        recording.close()
     print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
     if prof is not None:
         prof.mark("recording (view model, rerun log, file)")
@@ -411,6 +393,46 @@ def _estimate_scene(
     return sr
 
 
+def _estimate_recorded(
+    args: argparse.Namespace,
+    inputs,
+    notes: list[str],
+    prof: _Profile | None,
+    cache: RunCache,
+    recording: LiveRecording,
+    page: LivePage | None = None,
+):
+    """The estimate with its recording written stage by stage beside it (and each live view
+    on the served ``page``), then the summary printed and the recording finished. Ctrl+C or
+    SIGTERM during the estimate removes the recording; a failed stage finishes it with the
+    stages done and re-raises; Ctrl+C after the estimate still finishes it."""
+    from episurf_viz.run.live import LiveFeed, LiveTrace
+
+    trace = LiveTrace(draws_wanted=inputs.request.draws)
+    sinks = [recording.update] if page is None else [page.show_run, recording.update]
+    feed = LiveFeed(inputs, trace, _scene_command(args, inputs), sinks)
+    progress = None if page is None else page.progress
+    try:
+        sr = _estimate_scene(args, inputs, prof, progress, cache, trace)
+    except KeyboardInterrupt:  # (and SIGTERM): stopped by the user, nothing is left
+        feed.close(wait=False)
+        recording.discard()
+        raise
+    except Exception:
+        feed.close()
+        recording.close()
+        raise
+    try:
+        feed.close()
+        _print_summary(args, sr, notes)
+        if prof is not None:
+            prof.mark("summary")
+        recording.update(sr)
+    finally:
+        recording.close()
+    return sr
+
+
 def _serve_live(args: argparse.Namespace, prof: _Profile | None) -> int:
     """``scene`` without ``--no-serve``: both pages served first (their addresses printed at
     once; nothing but viser imported for them), then the inputs read and checked (bad ones:
@@ -473,7 +495,6 @@ def _estimate_live(
     page, the estimate fed stage by stage to both viewers, the finished run, Ctrl+C."""
     from episurf_viz.rerun import LiveRecording
     from episurf_viz.run.actions import scene_actions
-    from episurf_viz.run.live import LiveFeed, LiveTrace
     from episurf_viz.run.scene_run import RunCache
     from episurf_viz.viser.live import LivePage
 
@@ -488,29 +509,14 @@ def _estimate_live(
     recording = served.recording = LiveRecording(
         rrd, grpc_url=served.viewer.grpc_url, force=args.force
     )
-    trace = LiveTrace(draws_wanted=inputs.request.draws)
-    command = _scene_command(args, inputs)
-    feed = LiveFeed(inputs, trace, command, [page.show_run, recording.update])
     try:
-        sr = _estimate_scene(args, inputs, prof, start, cache, trace)
-    except KeyboardInterrupt:  # stopped by the user: no file is left
-        feed.close(wait=False)
-        recording.discard()
-        raise
+        sr = _estimate_recorded(args, inputs, notes, prof, cache, recording, page)
     except Exception as e:
-        feed.close()
-        recording.close()
         start.fail(" ".join(str(e).split()) or type(e).__name__)
         print(f"episurf-viz: error: {start.error}", file=sys.stderr)
         print("the pages show the stages done; press Ctrl+C to stop")
         _wait(start)
         return 2 if isinstance(e, DataError) else 1
-    feed.close()
-    _print_summary(args, sr, notes)
-    if prof is not None:
-        prof.mark("summary")
-    recording.update(sr)
-    recording.close()
     if print_path:
         print(f"recording: {rrd} ({rrd.stat().st_size / 1e6:.1f} MB)")
     if prof is not None:

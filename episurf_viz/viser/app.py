@@ -150,7 +150,7 @@ class ViserDebugger:
         self.image_plane = float(image_plane)
         self.save_dir = Path(save_dir) if save_dir is not None else Path.cwd()
         self.actions = actions
-        self._kept_actions = actions  # while a re-run is shown live (without its folder)
+        self._rerunning = False  # a re-run shown live: no Re-run folder until it ends
         self._stop_event = threading.Event()
         self._stopped = False
         if server is None:
@@ -229,7 +229,7 @@ class ViserDebugger:
             self.result_panel = self._in_folder("Result", lambda: ResultPanel(ctx))
             self.layers = LayersPanel(ctx, self.nodes, self.look)
             self.rerun_panel = None
-            if self.actions is not None:
+            if self.actions is not None and not self._rerunning:
                 self.rerun_panel = RerunPanel(
                     ctx,
                     self.actions,
@@ -288,7 +288,7 @@ class ViserDebugger:
         """Show another view of the run being estimated (``sr.done`` False) or the finished
         run (with ``actions``, its Re-run folder): the page rebuilt, the chosen stage kept."""
         with self.guard.held():
-            self.actions = self._kept_actions = actions
+            self.actions = actions
             self._replace_run(sr, "")
 
     def _replace_run(self, sr: SceneRun, status: str) -> None:
@@ -302,21 +302,18 @@ class ViserDebugger:
             self._build(rerun_status=status)
 
     def _rerun_live(self, live: SceneRun) -> None:
-        """A live view of a re-run: shown (without actions while it runs) if it can be."""
-        if viewable(live) and ready_panels(build_view(live)):
+        """A live view of a re-run: shown (without the Re-run folder while it runs) once it
+        can be (:func:`episurf_viz.view.viewable`)."""
+        if viewable(live):
             with self.guard.held():
-                self._kept_actions = (
-                    self.actions if self.actions is not None else self._kept_actions
-                )
-                self.actions = None
+                self._rerunning = True
                 self._replace_run(live, "")
 
     def _rerun_done(self, sr: SceneRun | None, status: str) -> None:
         """The re-run's result (None: it failed; the stages shown stay): shown with the
         Re-run folder back and ``status`` in it."""
         with self.guard.held():
-            if self.actions is None:
-                self.actions = self._kept_actions
+            self._rerunning = False
             self.progress_text = "" if sr is not None else status
             self._replace_run(sr if sr is not None else self.sr, status)
 

@@ -563,13 +563,14 @@ def test_rerun_rebuilds_scene(scene_run_fast):
         h.seed.value = 5
         h.masks.value = 300
         d.rerun(wait=True)
-        assert [s[0] for s in shown[:4]] == [
+        assert [s[0] for s in shown[:5]] == [
+            (),  # the new run's cameras, crops and GT, before any stage ends
             ("Masks",),
             ("Masks", "Draw"),
             ("Masks", "Draw", "Triplet"),
             ("Masks", "Draw", "Triplet", "Hypothesis"),
         ], shown
-        assert all(no_folder and "re-running" in line for _, no_folder, line in shown[:4])
+        assert all(no_folder and "re-running" in line for _, no_folder, line in shown[:5])
         assert shown[-1][0] == tuple(PANELS) and not shown[-1][1] and shown[-1][2] == ""
         assert "re-ran" in d.rerun_panel.handles.status.content
         assert d.sr is not scene_run_fast and d.sr.config.seed == 5
